@@ -1,0 +1,3 @@
+from abhm_cli.cli import main
+
+main()
