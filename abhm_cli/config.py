@@ -70,6 +70,8 @@ class TrainSettings:
     batch_size: int = 4096
     learning_rate: float = 0.02
     checkpoint_every: int = 500
+    warmup_fraction: float = 0.2       # first steps fit weights only (kernels fixed), then everything
+    neighbour_refresh: int = 50        # steps between rebuilds of the hinge spatial hash
     seed: int = 0
     threads: int = 0                   # torch threads; 0 leaves torch's default
 

@@ -1,0 +1,186 @@
+"""Point tables: labelled points ``t,x,y,occupied``, query points ``x,y`` and predictions
+``x,y,occupancy,variance``. Specs: formats/csv-points.md, formats/query-points.md.
+
+Files may hold millions of rows: the fast path hands the data lines to ``np.loadtxt`` (a C parser
+in numpy >= 1.23); only when that fails or a value is out of range are the lines parsed again one
+by one, to name the first bad line.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from abhm_cli.atomic import atomic_open
+from abhm_cli.errors import InputError
+from abhm_cli.formats.detect import is_ignorable, open_text, require_file
+from abhm_cli.scan import LabelledPoints
+
+POINTS_COLUMNS = ("t", "x", "y", "occupied")
+QUERY_COLUMNS = ("x", "y")
+PREDICTION_COLUMNS = ("x", "y", "occupancy", "variance")
+_CHUNK_ROWS = 100_000
+
+# A row check returns None or what is wrong with the row (values already parsed as floats).
+RowCheck = Callable[[Sequence[float], Sequence[str]], "str | None"]
+
+
+def read_points(path: Path) -> LabelledPoints:
+    """Read a labelled-points CSV (header ``t,x,y,occupied``); points sharing a ``t`` form one scan."""
+    data = _read_table(Path(path), POINTS_COLUMNS, _points_ok, _check_point)
+    return LabelledPoints(data[:, 0], data[:, 1], data[:, 2], data[:, 3].astype(np.uint8))
+
+
+def write_points(path: Path, points: LabelledPoints) -> None:
+    """Write labelled points with header ``t,x,y,occupied``, atomically, in the order given.
+
+    The ``scan`` column is not written: a reader regroups points by ``t``.
+    """
+    columns = (points.t, points.x, points.y, points.occupied.astype(np.int64))
+    _write_table(Path(path), POINTS_COLUMNS, columns)
+
+
+def read_query_points(path: Path) -> np.ndarray:
+    """Read query points (header ``x,y``) as an (N, 2) float64 array, in file order."""
+    return _read_table(Path(path), QUERY_COLUMNS, _finite_xy_ok, _check_finite_xy)
+
+
+def write_predictions(path: Path, xy: np.ndarray, occupancy: np.ndarray, variance: np.ndarray) -> None:
+    """Write one ``x,y,occupancy,variance`` row per query point, in the order given, atomically."""
+    xy = np.asarray(xy, dtype=np.float64)
+    occupancy = np.asarray(occupancy, dtype=np.float64).reshape(-1)
+    variance = np.asarray(variance, dtype=np.float64).reshape(-1)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise ValueError(f"xy must have shape (N, 2), not {xy.shape}")
+    if not xy.shape[0] == occupancy.shape[0] == variance.shape[0]:
+        raise ValueError(f"{xy.shape[0]} points, {occupancy.shape[0]} occupancies, {variance.shape[0]} variances")
+    _write_table(Path(path), PREDICTION_COLUMNS, (xy[:, 0], xy[:, 1], occupancy, variance))
+
+
+def read_predictions(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read a predictions CSV back as ``(xy (N, 2), occupancy (N,), variance (N,))``."""
+    data = _read_table(Path(path), PREDICTION_COLUMNS, _finite_xy_ok, _check_finite_xy)
+    return data[:, :2].copy(), data[:, 2].copy(), data[:, 3].copy()
+
+
+def write_query_points(path: Path, xy: np.ndarray) -> None:
+    """Write query points with header ``x,y``, atomically (for tests and examples)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise ValueError(f"xy must have shape (N, 2), not {xy.shape}")
+    _write_table(Path(path), QUERY_COLUMNS, (xy[:, 0], xy[:, 1]))
+
+
+# --- checks: vectorised for the fast path, per row for the message ---------------------------------
+
+def _points_ok(data: np.ndarray) -> bool:
+    return bool(np.all(np.isfinite(data[:, :3])) and np.all((data[:, 3] == 0) | (data[:, 3] == 1)))
+
+
+def _check_point(values: Sequence[float], fields: Sequence[str]) -> str | None:
+    for name, value, text in zip(POINTS_COLUMNS[:3], values, fields):
+        if not math.isfinite(value):
+            return f"{name} must be finite, found {text.strip()!r}"
+    if values[3] not in (0.0, 1.0):
+        return f"occupied must be 0 or 1, found {fields[3].strip()!r}"
+    return None
+
+
+def _finite_xy_ok(data: np.ndarray) -> bool:
+    return bool(np.all(np.isfinite(data[:, :2])))
+
+
+def _check_finite_xy(values: Sequence[float], fields: Sequence[str]) -> str | None:
+    for name, value, text in zip("xy", values, fields):
+        if not math.isfinite(value):
+            return f"{name} must be finite, found {text.strip()!r}"
+    return None
+
+
+# --- reading ---------------------------------------------------------------------------------------
+
+def _read_table(path: Path, columns: tuple[str, ...], table_ok: Callable[[np.ndarray], bool], row_check: RowCheck) -> np.ndarray:
+    require_file(path)
+    with open_text(path) as handle:
+        _read_header(handle, path, columns)
+        data = _fast_parse(handle, len(columns))
+    if data is not None and table_ok(data):
+        return data
+    return _slow_parse(path, columns, row_check)
+
+
+def _read_header(handle: IO[str], path: Path, columns: tuple[str, ...]) -> int:
+    expected = ",".join(columns)
+    lineno = 0
+    for line in iter(handle.readline, ""):
+        lineno += 1
+        if is_ignorable(line):
+            continue
+        if [f.strip() for f in line.split(",")] != list(columns):
+            raise InputError(path, f"line {lineno}: header must be {expected!r}, found {line.strip()[:80]!r}")
+        return lineno
+    raise InputError(path, f"empty file: no header line; expected {expected!r}")
+
+
+def _fast_parse(handle: IO[str], ncols: int) -> np.ndarray | None:
+    rows = (line for line in handle if not is_ignorable(line))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+            data = np.loadtxt(rows, delimiter=",", dtype=np.float64, ndmin=2, comments=None)
+    except ValueError:
+        return None
+    if data.size == 0:
+        return np.zeros((0, ncols))
+    return data if data.shape[1] == ncols else None
+
+
+def _slow_parse(path: Path, columns: tuple[str, ...], row_check: RowCheck) -> np.ndarray:
+    """Parse line by line; raise InputError at the first bad line, else return the table."""
+    rows: list[list[float]] = []
+    with open_text(path) as handle:
+        header_line = _read_header(handle, path, columns)
+        for lineno, line in enumerate(handle, header_line + 1):
+            if is_ignorable(line):
+                continue
+            fields = line.rstrip("\r\n").split(",")
+            if len(fields) != len(columns):
+                raise InputError(path, f"line {lineno}: {len(fields)} fields, expected {len(columns)} ({','.join(columns)})")
+            values = [_number(path, lineno, name, text) for name, text in zip(columns, fields)]
+            problem = row_check(values, fields)
+            if problem:
+                raise InputError(path, f"line {lineno}: {problem}")
+            rows.append(values)
+    return np.array(rows, dtype=np.float64).reshape(-1, len(columns))
+
+
+def _number(path: Path, lineno: int, name: str, text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise InputError(path, f"line {lineno}: {name} is not a number: {text.strip()!r}") from None
+
+
+# --- writing ---------------------------------------------------------------------------------------
+
+def _write_table(path: Path, columns: tuple[str, ...], data: Sequence[np.ndarray]) -> None:
+    lengths = {len(c) for c in data}
+    if len(lengths) > 1:
+        raise ValueError(f"columns {', '.join(columns)} have different lengths {sorted(lengths)}")
+    with atomic_open(path, "w", encoding="utf-8", newline="\n") as out:
+        out.write(",".join(columns) + "\n")
+        for chunk in _row_chunks(data):
+            out.write(chunk)
+
+
+def _row_chunks(data: Sequence[np.ndarray]) -> Iterator[str]:
+    """Rows as text, ``_CHUNK_ROWS`` at a time; floats as the shortest repr that reads back exactly."""
+    n = len(data[0]) if data else 0
+    for start in range(0, n, _CHUNK_ROWS):
+        texts = [map(repr, column[start : start + _CHUNK_ROWS].tolist()) for column in data]
+        yield "".join(",".join(row) + "\n" for row in zip(*texts))

@@ -1,0 +1,128 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from abhm_cli.config import ModelSettings, PriorSettings
+from abhm_cli.model.abhm import ABHM, kl_lognormal_gamma, kl_normal, model_from_arrays, posterior_arrays
+from abhm_cli.model.build import make_model
+from abhm_cli.model.hinges import halton, place_hinges
+from abhm_cli.model.neighbours import CellTable
+from abhm_cli.model.priors import derive_priors
+
+BOUNDS = (-2.0, -1.0, 3.0, 2.0)
+
+
+@pytest.mark.parametrize("method", ["grid", "mc", "halton", "ghalton", "sobol"])
+def test_placements_fill_the_bounds(method: str) -> None:
+    pos = place_hinges(method, BOUNDS, 0.5, seed=3)
+    assert pos.shape == (11 * 7, 2)
+    assert np.all(pos[:, 0] >= BOUNDS[0]) and np.all(pos[:, 0] <= BOUNDS[2])
+    assert np.all(pos[:, 1] >= BOUNDS[1]) and np.all(pos[:, 1] <= BOUNDS[3])
+    # spread over the whole box: every quadrant holds hinges
+    cx, cy = 0.5, 0.5
+    for qx in (pos[:, 0] < cx, pos[:, 0] >= cx):
+        for qy in (pos[:, 1] < cy, pos[:, 1] >= cy):
+            assert np.any(qx & qy)
+    np.testing.assert_array_equal(pos, place_hinges(method, BOUNDS, 0.5, seed=3))
+
+
+def test_halton_matches_the_van_der_corput_digits() -> None:
+    pts = halton(4, (0, 0, 1, 1), skip=1)
+    np.testing.assert_allclose(pts[:, 0], [0.5, 0.25, 0.75, 0.125])
+    np.testing.assert_allclose(pts[:, 1], [1 / 3, 2 / 3, 1 / 9, 4 / 9])
+    scrambled = halton(4, (0, 0, 1, 1), generalised=True, skip=1)
+    np.testing.assert_allclose(scrambled[:, 1], [2 / 3, 1 / 3, 2 / 9, 8 / 9])
+
+
+def test_cell_table_finds_every_hinge_within_the_radius() -> None:
+    rng = np.random.default_rng(0)
+    hinges = torch.as_tensor(rng.uniform(-5, 5, (400, 2)), dtype=torch.float32)
+    table = CellTable(hinges, radius=1.3)
+    xy = torch.as_tensor(rng.uniform(-7, 7, (300, 2)), dtype=torch.float32)
+    idx = table.candidates(xy)
+    dist = torch.cdist(xy, hinges)
+    for i in range(xy.shape[0]):
+        found = set(idx[i][idx[i] < 400].tolist())
+        assert len(found) == int((idx[i] < 400).sum())  # no duplicates
+        assert set(torch.nonzero(dist[i] < 1.3).flatten().tolist()) <= found
+
+
+def small_model(**kwargs) -> ABHM:
+    priors = derive_priors(PriorSettings(), 0.5)
+    return ABHM(place_hinges("grid", BOUNDS, 0.5, 0), priors, radius=1.5, **kwargs)
+
+
+def test_logit_moments_match_a_dense_computation() -> None:
+    model = small_model()
+    with torch.no_grad():
+        model.weight_mean.normal_()
+        model.log_gamma_mean.add_(torch.randn_like(model.log_gamma_mean) * 0.3)
+    xy = torch.rand(64, 2) * torch.tensor([5.0, 3.0]) + torch.tensor([-2.0, -1.0])
+    mean, var = model.logit_moments(xy, model.table().candidates(xy))
+    pos = model.position_mean.detach()
+    gamma = torch.exp(model.log_gamma_mean.detach().clamp(min=model.log_gamma_floor))[:, 0, :]
+    sq = (xy[:, None, :] - pos[None]) ** 2
+    phi = torch.exp(-(sq * gamma[None]).sum(-1)) * (sq.sum(-1) < 1.5**2)
+    expected_mean = phi @ model.weight_mean.detach()[:, 0] + model.bias_mean.detach()
+    expected_var = (phi**2) @ (model.weight_std().detach()[:, 0] ** 2) + torch.nn.functional.softplus(model.bias_rho.detach()) ** 2
+    torch.testing.assert_close(mean, expected_mean, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(var, expected_var, rtol=1e-4, atol=1e-6)
+
+
+def test_kl_terms_match_monte_carlo() -> None:
+    torch.manual_seed(0)
+    mu, sigma = torch.tensor([-1.0, 0.5]), torch.tensor([0.3, 0.8])
+    shape, rate = 2.0, 3.0
+    z = mu + sigma * torch.randn(400_000, 2)
+    log_q = torch.distributions.LogNormal(mu, sigma).log_prob(torch.exp(z))
+    log_p = torch.distributions.Gamma(shape, rate).log_prob(torch.exp(z))
+    mc = (log_q - log_p).mean(0).sum()
+    assert float(kl_lognormal_gamma(mu, sigma, shape, rate)) == pytest.approx(float(mc), abs=0.02)
+    m, s = torch.tensor([0.3]), torch.tensor([0.5])
+    exact = torch.distributions.kl_divergence(torch.distributions.Normal(m, s), torch.distributions.Normal(1.0, 2.0))
+    assert float(kl_normal(m, s, 1.0, 4.0)) == pytest.approx(float(exact.sum()), rel=1e-6)
+
+
+def test_gauss_hermite_predictive_matches_sampling() -> None:
+    model = small_model()
+    with torch.no_grad():
+        model.weight_mean.normal_(0, 2)
+        model.weight_rho.fill_(1.0)
+    xy = torch.rand(16, 2) * 2
+    table = model.table()
+    p, v = model.predict(xy, table)
+    mean, var = model.logit_moments(xy, table.candidates(xy))
+    draws = torch.sigmoid(mean + var.sqrt() * torch.randn(200_000, 16))
+    torch.testing.assert_close(p, draws.mean(0), atol=3e-3, rtol=0)
+    torch.testing.assert_close(v, draws.var(0), atol=3e-3, rtol=0)
+
+
+def test_posterior_round_trips_through_arrays() -> None:
+    model = small_model(fixed_lengthscales=[1.0, 0.3])
+    with torch.no_grad():
+        model.weight_mean.normal_()
+    arrays = posterior_arrays(model)
+    again = model_from_arrays(arrays, model.priors, model.radius, aggregated=True, learn_positions=True,
+                              learn_lengthscales=False)
+    for name, value in posterior_arrays(again).items():
+        np.testing.assert_allclose(value, arrays[name], rtol=1e-5, atol=1e-6)
+    assert again.kernels_per_hinge == 2
+    np.testing.assert_allclose(again.lengthscales()[0, :, 0], [1.0, 0.3], rtol=1e-5)
+
+
+def test_priors_are_derived_from_the_spacing() -> None:
+    p = derive_priors(PriorSettings(), 0.4)
+    assert p.lengthscale == 0.4 and p.position_var == pytest.approx(0.16)
+    assert (p.gamma_shape - 1) / p.gamma_rate == pytest.approx(1 / (2 * 0.4**2))
+
+
+def test_frozen_variants_have_no_trainable_kernel_parameters() -> None:
+    settings = ModelSettings(hinge_spacing=0.5, learn_positions=False, learn_lengthscales=False)
+    model = make_model(BOUNDS, settings, 0.3, 0)
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert trainable == {"weight_mean", "weight_rho", "bias_mean", "bias_rho"}
+    assert model.bias_mean.item() == pytest.approx(math.log(0.3 / 0.7), rel=1e-5)

@@ -1,0 +1,114 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from abhm_cli.config import ModelSettings, TrainSettings
+from abhm_cli.metrics import roc_auc
+from abhm_cli.model.build import make_model
+from abhm_cli.model.abhm import posterior_arrays
+from abhm_cli.scan import LabelledPoints
+from abhm_cli.train import Trainer, TrainingInterrupted
+
+
+def wall_points(n: int = 3000, seed: int = 0) -> LabelledPoints:
+    """Occupied on a wall at x = 1, free elsewhere in [-1, 3] x [-1, 1]."""
+    rng = np.random.default_rng(seed)
+    occ = np.stack([1.0 + rng.normal(0, 0.03, n // 3), rng.uniform(-1, 1, n // 3)], axis=1)
+    free = np.stack([rng.uniform(-1, 0.8, n - n // 3), rng.uniform(-1, 1, n - n // 3)], axis=1)
+    xy = np.concatenate([occ, free])
+    y = np.r_[np.ones(len(occ)), np.zeros(len(free))]
+    return LabelledPoints(np.arange(len(y)) // 100, xy[:, 0], xy[:, 1], y)
+
+
+def trainer(tmp_path, points: LabelledPoints, iterations: int = 60, **model_kwargs) -> Trainer:
+    settings = ModelSettings(hinge_spacing=0.4, **model_kwargs)
+    torch.manual_seed(0)
+    model = make_model((-1.2, -1.2, 1.6, 1.2), settings, float(points.occupied.mean()), 0)
+    train = TrainSettings(iterations=iterations, batch_size=256, checkpoint_every=25, neighbour_refresh=10)
+    return Trainer(model, points, train, tmp_path / "checkpoint.pt")
+
+
+def test_training_separates_the_wall_from_free_space(tmp_path) -> None:
+    points = wall_points()
+    t = trainer(tmp_path, points, iterations=150)
+    result = t.train()
+    assert result.steps == 150 and (tmp_path / "checkpoint.pt").exists()
+    assert result.history[-1]["elbo"] > result.history[0]["elbo"]
+    test = wall_points(seed=1)
+    p, _ = t.model.predict(torch.as_tensor(test.xy, dtype=torch.float32), t.model.table())
+    assert roc_auc(p.numpy(), test.occupied) > 0.95
+
+
+def test_same_seed_same_posterior(tmp_path) -> None:
+    points = wall_points()
+    a = trainer(tmp_path / "a", points)
+    a.train()
+    b = trainer(tmp_path / "b", points)
+    b.train()
+    for name, value in posterior_arrays(a.model).items():
+        np.testing.assert_array_equal(value, posterior_arrays(b.model)[name], err_msg=name)
+
+
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path) -> None:
+    points = wall_points()
+    full = trainer(tmp_path / "full", points, iterations=70)
+    full.train()
+
+    part = trainer(tmp_path / "part", points, iterations=70)
+    original = part.run_step
+
+    def interrupt_at_33() -> dict[str, float]:
+        record = original()
+        if part.step == 33:
+            raise KeyboardInterrupt
+        return record
+
+    part.run_step = interrupt_at_33  # type: ignore[method-assign]
+    with pytest.raises(KeyboardInterrupt):
+        part.train()
+    part.save_checkpoint()  # what the SIGINT path does after the step in flight
+
+    resumed = trainer(tmp_path / "part", points, iterations=70)
+    result = resumed.train(resume=True)
+    assert result.resumed_from == 33 and result.steps == 70
+    for name, value in posterior_arrays(full.model).items():
+        np.testing.assert_array_equal(value, posterior_arrays(resumed.model)[name], err_msg=name)
+
+
+def test_sigint_stops_after_the_step_and_checkpoints(tmp_path) -> None:
+    import os
+    import signal
+
+    points = wall_points()
+    t = trainer(tmp_path, points, iterations=500)
+    original = t.run_step
+
+    def step_then_signal() -> dict[str, float]:
+        record = original()
+        if t.step == 12:
+            os.kill(os.getpid(), signal.SIGINT)
+        return record
+
+    t.run_step = step_then_signal  # type: ignore[method-assign]
+    with pytest.raises(TrainingInterrupted) as info:
+        t.train()
+    assert info.value.step == 12
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert state["step"] == 12
+
+
+@pytest.mark.parametrize("kwargs", [dict(learn_positions=False), dict(learn_lengthscales=False),
+                                    dict(aggregation_lengthscales=[1.0, 0.3, 0.1])])
+def test_stationary_variants_keep_frozen_parameters(tmp_path, kwargs) -> None:
+    points = wall_points()
+    t = trainer(tmp_path, points, iterations=40, **kwargs)
+    before = posterior_arrays(t.model)
+    t.train()
+    after = posterior_arrays(t.model)
+    if not t.model.learn_positions:
+        np.testing.assert_array_equal(before["position_mean"], after["position_mean"])
+    if not t.model.learn_lengthscales:
+        np.testing.assert_array_equal(before["log_gamma_mean"], after["log_gamma_mean"])
+    assert not np.array_equal(before["weight_mean"], after["weight_mean"])
