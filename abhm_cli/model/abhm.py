@@ -128,18 +128,23 @@ class ABHM(nn.Module):
         weights are integrated out analytically (local reparameterisation).
         """
         pos, gamma = self._kernel_params(generator)
-        pad = torch.zeros(1, 2, dtype=pos.dtype)
-        pos = torch.cat([pos, pad])
-        gamma = torch.cat([gamma, torch.zeros(1, *gamma.shape[1:], dtype=gamma.dtype)])
-        w_mean = torch.cat([self.weight_mean, torch.zeros(1, self.kernels_per_hinge)])
-        w_var = torch.cat([self.weight_std() ** 2, torch.zeros(1, self.kernels_per_hinge)])
-        diff = xy[:, None, :] - pos[idx]                                   # (B, K, 2)
-        sq = diff**2
-        inside = (sq.sum(-1) < self.radius**2) & (idx < self.hinges)      # (B, K)
-        quad = (gamma[idx] * sq[:, :, None, :]).sum(-1)                    # (B, K, R)
-        phi = torch.exp(-quad) * inside[:, :, None]
-        mean = (phi * w_mean[idx]).sum((1, 2)) + self.bias_mean
-        var = (phi**2 * w_var[idx]).sum((1, 2)) + softplus(self.bias_rho) ** 2
+        b, k = idx.shape
+        r = self.kernels_per_hinge
+        flat = idx.reshape(-1)
+
+        def gather(values: torch.Tensor) -> torch.Tensor:
+            # Row M is padding: zero weight and variance, so it adds nothing wherever it is gathered.
+            padded = torch.cat([values, torch.zeros(1, *values.shape[1:], dtype=values.dtype)])
+            return padded.index_select(0, flat).view(b, k, *values.shape[1:])
+
+        # x and y kept apart: (B, K) tensors are faster than a trailing axis of 2 (measured).
+        dx2 = (xy[:, 0:1] - gather(pos[:, 0])) ** 2
+        dy2 = (xy[:, 1:2] - gather(pos[:, 1])) ** 2
+        inside = (dx2 + dy2 < self.radius**2).to(dx2.dtype)
+        quad = gather(gamma[:, :, 0]) * dx2[..., None] + gather(gamma[:, :, 1]) * dy2[..., None]  # (B, K, R)
+        phi = torch.exp(-quad) * inside[..., None]
+        mean = (phi * gather(self.weight_mean)).sum((1, 2)) + self.bias_mean
+        var = (phi**2 * gather(self.weight_std() ** 2)).sum((1, 2)) + softplus(self.bias_rho) ** 2
         return mean, var
 
     def kl(self) -> torch.Tensor:

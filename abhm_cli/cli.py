@@ -1,0 +1,257 @@
+"""The ``abhm`` command line: parse options, call the pipeline, map errors to exit codes.
+
+Exit codes: 0 ok, 1 other failure, 2 usage error, 3 bad input, 130 interrupted (checkpoint written).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+from abhm_cli import __version__
+from abhm_cli.errors import EXIT_FAILURE, AbhmError
+
+EXIT_INTERRUPTED = 130
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"Error: {message}", err=True)
+    sys.exit(code)
+
+
+def handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
+    """One place that turns exceptions into a one-line message and a documented exit code."""
+
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from abhm_cli.train import TrainingInterrupted
+
+        try:
+            return command(*args, **kwargs)
+        except AbhmError as exc:
+            _fail(exc.line(), exc.exit_code)
+        except TrainingInterrupted as exc:
+            click.echo(f"Interrupted at step {exc.step}; checkpoint {exc.checkpoint}. Continue with --resume.", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        except KeyboardInterrupt:
+            _fail("interrupted", EXIT_INTERRUPTED)
+        except OSError as exc:
+            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+            _fail(f"{where}{exc.strerror or exc}", EXIT_FAILURE)
+        except Exception as exc:  # noqa: BLE001 - the last line of defence against tracebacks
+            if os.environ.get("ABHM_DEBUG"):
+                raise
+            _fail(f"internal error: {exc.__class__.__name__}: {exc} (set ABHM_DEBUG=1 for a traceback)", EXIT_FAILURE)
+
+    return wrapper
+
+
+def _info(message: str) -> None:
+    click.echo(message, err=True)
+
+
+def _floats(text: str | None) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _bounds(text: str | None) -> tuple[float, float, float, float] | None:
+    values = _floats(text)
+    if values is None:
+        return None
+    if len(values) != 4 or values[0] >= values[2] or values[1] >= values[3]:
+        raise click.BadParameter("expected XMIN,YMIN,XMAX,YMAX with XMIN < XMAX and YMIN < YMAX")
+    return values[0], values[1], values[2], values[3]
+
+
+input_files = click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="abhm")
+def main() -> None:
+    """Continuous occupancy maps from lidar logs with Automorphing Bayesian Hilbert Maps."""
+
+
+def _settings(config: Path | None, flags: dict[str, Any], base: dict[str, Any] | None = None) -> Any:
+    from abhm_cli.config import resolve_settings
+
+    return resolve_settings(config, flags, base=base)
+
+
+def _sample_flags(max_range: float | None, seed: int | None) -> dict[str, Any]:
+    return {"samples.max_range": max_range, "train.seed": seed}
+
+
+@main.command()
+@input_files
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Output directory.")
+@click.option("--config", type=click.Path(path_type=Path), help="YAML settings file (see examples/).")
+@click.option("--hinge-spacing", type=float, help="Metres between hinges at initialisation.")
+@click.option("--iterations", type=int, help="SVI steps.")
+@click.option("--seed", type=int, help="Seed for samples, split, hinges and training.")
+@click.option("--max-range", type=float, help="Beams at or beyond this (m) have no endpoint.")
+@click.option("--holdout", help="none, or blocks:PCT:LEN (e.g. blocks:0.1:40, the Intel protocol).")
+@click.option("--placement", type=click.Choice(["grid", "mc", "halton", "ghalton", "sobol"]), help="Hinge placement.")
+@click.option("--freeze-positions", is_flag=True, default=None, help="Keep hinges where they were placed.")
+@click.option("--freeze-lengthscales", is_flag=True, default=None, help="Keep lengthscales at the prior mode.")
+@click.option("--aggregate", help="Kernel aggregation: fixed lengthscales per hinge, e.g. 5,1,0.1.")
+@click.option("--batch-size", type=int, help="Points per SVI step.")
+@click.option("--threads", type=int, help="Torch CPU threads (0: torch's default).")
+@click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.pt.")
+@click.option("--force", is_flag=True, help="Overwrite an existing output directory.")
+@handle_errors
+def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spacing: float | None,
+          iterations: int | None, seed: int | None, max_range: float | None, holdout: str | None,
+          placement: str | None, freeze_positions: bool | None, freeze_lengthscales: bool | None,
+          aggregate: str | None, batch_size: int | None, threads: int | None, resume: bool, force: bool) -> None:
+    """Train an ABHM map from LOGS into OUT (model.npz, config.yaml, elbo.csv, checkpoint.pt)."""
+    from abhm_cli import pipeline
+    from abhm_cli.progress import Progress
+
+    flags = {
+        **_sample_flags(max_range, seed),
+        "model.hinge_spacing": hinge_spacing,
+        "train.iterations": iterations,
+        "holdout.spec": holdout,
+        "model.placement": placement,
+        "model.learn_positions": False if freeze_positions else None,
+        "model.learn_lengthscales": False if freeze_lengthscales else None,
+        "model.aggregation_lengthscales": _floats(aggregate),
+        "train.batch_size": batch_size,
+        "train.threads": threads,
+    }
+    base = pipeline.stored_settings(out_dir) if resume else None
+    settings = _settings(config, flags, base)
+    result = pipeline.build(list(logs), out_dir, settings, force=force, resume=resume,
+                            progress=Progress(settings.train.iterations))
+    _info(f"input: {result.sample_stats.summary()}")
+    _info(f"held out {result.held_out_scans} scans; trained on {result.train_samples} of {result.samples} samples "
+          f"with {result.hinges} hinges, {result.train.steps} steps in {result.train.seconds:.1f} s"
+          + (f" (resumed from step {result.train.resumed_from})" if result.train.resumed_from is not None else ""))
+    click.echo(str(result.model_path))
+
+
+@main.command()
+@input_files
+@click.option("-o", "--out", required=True, type=click.Path(path_type=Path), help="Output CSV t,x,y,occupied.")
+@click.option("--config", type=click.Path(path_type=Path), help="YAML settings file.")
+@click.option("--max-range", type=float)
+@click.option("--seed", type=int)
+@click.option("--free-per-metre", type=float, help="Free samples per metre of beam.")
+@click.option("--force", is_flag=True)
+@handle_errors
+def samples(logs: tuple[Path, ...], out: Path, config: Path | None, max_range: float | None, seed: int | None,
+            free_per_metre: float | None, force: bool) -> None:
+    """Write the labelled free/occupied samples that build would train on."""
+    from abhm_cli import pipeline
+
+    settings = _settings(config, {**_sample_flags(max_range, seed), "samples.free_per_metre": free_per_metre})
+    stats = pipeline.write_samples(list(logs), out, settings, force=force)
+    _info(f"input: {stats.summary()}")
+    click.echo(str(out))
+
+
+@main.command()
+@click.argument("model_path", metavar="MODEL", type=click.Path(path_type=Path))
+@click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
+              help="Output prefix for rasters, or the output CSV with --points.")
+@click.option("--resolution", type=float, default=0.05, show_default=True, help="Metres per cell.")
+@click.option("--bounds", help="XMIN,YMIN,XMAX,YMAX (default: the extent of the training data).")
+@click.option("--points", "points_file", type=click.Path(path_type=Path), help="CSV x,y of query points.")
+@click.option("--nav2-mode", type=click.Choice(["trinary", "scale", "raw"]), default="trinary", show_default=True)
+@click.option("--force", is_flag=True)
+@handle_errors
+def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, points_file: Path | None,
+            nav2_mode: str, force: bool) -> None:
+    """Occupancy and variance from MODEL: rasters at any resolution, or at the points of a CSV."""
+    from abhm_cli import pipeline
+    from abhm_cli import predict as prediction
+    from abhm_cli.atomic import check_writable
+    from abhm_cli.errors import UsageError
+    from abhm_cli.formats.csv_points import read_query_points, write_predictions
+
+    loaded = pipeline.open_model(model_path)
+    if points_file is not None:
+        check_writable(out, force)
+        xy = read_query_points(points_file)
+        p, v = prediction.predict_points(loaded.model, xy)
+        write_predictions(out, xy, p, v)
+        _info(f"{len(xy)} points")
+        click.echo(str(out))
+        return
+    if resolution <= 0:
+        raise UsageError(None, "--resolution must be positive")
+    box = _bounds(bounds) or tuple(loaded.meta.get("data_bounds", loaded.meta["bounds"]))
+    grid = prediction.RasterGrid(box, resolution)  # type: ignore[arg-type]
+    outputs = prediction.predict_raster(loaded.model, out, grid, nav2_mode=nav2_mode, force=force)
+    _info(f"raster {outputs.shape[1]} x {outputs.shape[0]} cells at {resolution:g} m")
+    for path in outputs.files:
+        click.echo(str(path))
+
+
+@main.command()
+@click.argument("model_path", metavar="MODEL", type=click.Path(path_type=Path))
+@click.argument("logs", nargs=-1, type=click.Path(path_type=Path))
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Report directory.")
+@click.option("--ground-truth", type=click.Path(path_type=Path), help="Simulator ground truth (.npz) to score against.")
+@click.option("--baselines", default="", help="Comma-separated baselines trained on the same scans: ogm.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the test-point sampling.")
+@click.option("--ogm-resolution", type=float, default=0.1, show_default=True)
+@click.option("--force", is_flag=True)
+@handle_errors
+def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_truth: Path | None, baselines: str,
+             seed: int, ogm_resolution: float, force: bool) -> None:
+    """AUC / MNLL / calibration of MODEL on held-out scans, a test log, or a ground truth."""
+    from abhm_cli import evaluate as evaluation
+    from abhm_cli import pipeline
+
+    loaded = pipeline.open_model(model_path)
+    options = evaluation.EvaluateOptions(seed=seed, baselines=[b.strip() for b in baselines.split(",") if b.strip()],
+                                         ogm_resolution=ogm_resolution)
+    report = evaluation.evaluate(loaded, list(logs), out_dir, ground_truth=ground_truth, options=options, force=force)
+    for r in report.data["results"]:
+        _info(f"{r['method']}: AUC {r['auc']:.4f}  MNLL {r['mnll']:.4f}  ECE {r['ece']:.4f}")
+    for path in report.files:
+        click.echo(str(path))
+
+
+@main.command()
+@click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
+              help="Log to write: .log (CARMEN) or .csv (CSV scans); the ground truth goes beside it.")
+@click.option("--format", "log_format", type=click.Choice(["carmen", "csv"]), help="Default: from the suffix.")
+@click.option("--world", type=click.Choice(["rooms", "corridors", "clutter"]), default="rooms", show_default=True)
+@click.option("--width", type=float, default=30.0, show_default=True)
+@click.option("--height", type=float, default=20.0, show_default=True)
+@click.option("--scans", type=int, default=300, show_default=True)
+@click.option("--beams", type=int, default=181, show_default=True)
+@click.option("--max-range", type=float, default=12.0, show_default=True)
+@click.option("--noise", type=float, default=0.01, show_default=True, help="Range noise std dev (m).")
+@click.option("--dropout", type=float, default=0.01, show_default=True, help="Probability of a lost beam.")
+@click.option("--moving-objects", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--force", is_flag=True)
+@handle_errors
+def simulate(out: Path, log_format: str | None, world: str, width: float, height: float, scans: int, beams: int,
+             max_range: float, noise: float, dropout: float, moving_objects: int, seed: int, force: bool) -> None:
+    """A seeded procedural world, a robot path and ray-cast lidar, written as a log plus ground truth."""
+    from abhm_cli import pipeline
+    from abhm_cli.simulate import SimulationSettings
+
+    settings = SimulationSettings(world=world, width=width, height=height, scans=scans, beams=beams,
+                                  max_range=max_range, range_noise=noise, dropout=dropout,
+                                  moving_objects=moving_objects, seed=seed)
+    written = pipeline.simulate_log(out, settings, log_format=log_format, force=force)
+    for path in written:
+        click.echo(str(path))

@@ -1,0 +1,389 @@
+"""Map images and small plots with Pillow only (no matplotlib).
+
+Raster convention: arrays are (H, W) with row 0 at the LOWEST y (world convention, as everywhere in
+abhm); images have their top row at the highest y, so every raster is flipped vertically here.
+Probabilities are of "occupied"; NaN means unknown and is drawn grey.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+from abhm_cli.atomic import atomic_path
+from abhm_cli.errors import UsageError
+
+__all__ = [
+    "grey_image",
+    "colour_image",
+    "variance_image",
+    "hinge_image",
+    "roc_image",
+    "line_plot",
+    "save_image",
+]
+
+UNKNOWN_GREY = 205  # the map_server "unknown" grey
+NAN_RGB = (160, 160, 160)
+# hinge_image keeps the larger side of the map at most this many pixels (lowering pixels_per_metre).
+MAX_SIDE = 8000
+# Marker radius = MARKER_SCALE * lengthscale: the marker's diameter is one lengthscale.
+MARKER_SCALE = 0.5
+
+# Colour maps as evenly spaced anchors, interpolated linearly into 256-entry lookup tables.
+# Occupancy: ColorBrewer RdYlBu reversed (blue free, pale yellow uncertain, red occupied).
+_OCCUPANCY_ANCHORS = (
+    "313695", "4575b4", "74add1", "abd9e9", "e0f3f8", "ffffbf",
+    "fee090", "fdae61", "f46d43", "d73027", "a50026",
+)
+# Variance: viridis (perceptually uniform), sampled at 0, 0.1, ..., 1.
+_VIRIDIS_ANCHORS = (
+    "440154", "482475", "414487", "355f8d", "2a788e", "21918c",
+    "22a884", "44bf70", "7ad151", "bddf26", "fde725",
+)
+# Lengthscales: a jet-like blue -> cyan -> green -> yellow -> red ramp that stays visible on white.
+_LENGTHSCALE_ANCHORS = ("1c1ca0", "0050ff", "00b4f0", "30c060", "f0d000", "ff7800", "c80000")
+_PALETTE = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (255, 127, 14), (148, 103, 189),
+            (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
+
+
+def _lut(anchors: tuple[str, ...]) -> np.ndarray:
+    rgb = np.array([[int(h[i:i + 2], 16) for i in (0, 2, 4)] for h in anchors], dtype=np.float64)
+    at = np.linspace(0.0, 1.0, len(anchors))
+    grid = np.linspace(0.0, 1.0, 256)
+    table = np.stack([np.interp(grid, at, rgb[:, c]) for c in range(3)], axis=1)
+    return np.rint(table).astype(np.uint8)
+
+
+OCCUPANCY_LUT = _lut(_OCCUPANCY_ANCHORS)
+VIRIDIS_LUT = _lut(_VIRIDIS_ANCHORS)
+LENGTHSCALE_LUT = _lut(_LENGTHSCALE_ANCHORS)
+
+
+def _raster(values: np.ndarray, name: str) -> np.ndarray:
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"{name} must be a non-empty (H, W) raster, got shape {arr.shape}")
+    return arr
+
+
+def _apply_lut(unit: np.ndarray, lut: np.ndarray) -> np.ndarray:
+    """(H, W) values in [0, 1] (NaN allowed) -> (H, W, 3) uint8 colours, NaN grey."""
+    nan = np.isnan(unit)
+    index = np.rint(np.clip(np.where(nan, 0.0, unit), 0.0, 1.0) * 255).astype(np.intp)
+    rgb = lut[index]
+    rgb[nan] = NAN_RGB
+    return rgb
+
+
+def grey_image(prob: np.ndarray) -> Image.Image:
+    """Greyscale map: 255 * (1 - p), occupied black, free white, NaN grey 205; top row = highest y."""
+    p = _raster(prob, "prob")
+    nan = np.isnan(p)
+    grey = np.rint(255.0 * (1.0 - np.clip(np.where(nan, 0.0, p), 0.0, 1.0))).astype(np.uint8)
+    grey[nan] = UNKNOWN_GREY
+    return Image.fromarray(np.ascontiguousarray(grey[::-1]))
+
+
+def colour_image(prob: np.ndarray) -> Image.Image:
+    """Occupancy in colour: blue free -> pale yellow uncertain -> red occupied (RGB)."""
+    rgb = _apply_lut(_raster(prob, "prob"), OCCUPANCY_LUT)
+    return Image.fromarray(np.ascontiguousarray(rgb[::-1]))
+
+
+def variance_image(var: np.ndarray, vmax: float | None = None) -> Image.Image:
+    """Variance (or any non-negative field) on viridis from 0 to ``vmax`` (default: 99th percentile)."""
+    v = _raster(var, "var")
+    finite = v[np.isfinite(v)]
+    if vmax is None:
+        vmax = float(np.percentile(finite, 99)) if finite.size else 1.0
+    if not math.isfinite(vmax) or vmax <= 0:
+        positive = finite[finite > 0]
+        vmax = float(positive.max()) if positive.size else 1.0
+    unit = np.where(np.isfinite(v), v / vmax, np.nan)
+    rgb = _apply_lut(unit, VIRIDIS_LUT)
+    return Image.fromarray(np.ascontiguousarray(rgb[::-1]))
+
+
+@functools.lru_cache(maxsize=8)
+def _font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
+    try:
+        return ImageFont.load_default(size=size)
+    except (OSError, ValueError, TypeError):  # a Pillow built without FreeType
+        return ImageFont.load_default()
+
+
+def _text_size(draw: ImageDraw.ImageDraw, text: str, size: int) -> tuple[int, int]:
+    left, top, right, bottom = draw.textbbox((0, 0), text, font=_font(size))
+    return int(right - left), int(bottom - top)
+
+
+def _vertical_text(image: Image.Image, text: str, centre: tuple[int, int], size: int) -> None:
+    """Paste ``text`` rotated 90 degrees (reading upwards) centred at ``centre``."""
+    probe = ImageDraw.Draw(image)
+    w, h = _text_size(probe, text, size)
+    label = Image.new("RGBA", (w + 4, h + 6), (255, 255, 255, 0))
+    ImageDraw.Draw(label).text((2, 0), text, fill=(0, 0, 0, 255), font=_font(size))
+    label = label.rotate(90, expand=True)
+    image.paste(label, (centre[0] - label.width // 2, centre[1] - label.height // 2), label)
+
+
+def _nice_ticks(lo: float, hi: float, count: int = 5) -> np.ndarray:
+    span = hi - lo
+    raw = span / max(count, 1)
+    magnitude = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * magnitude for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * magnitude >= raw * 0.999)
+    first = math.ceil(lo / step - 1e-9) * step
+    ticks = np.arange(first, hi + step * 1e-6, step)
+    return np.round(ticks / step) * step
+
+
+def _tick_label(value: float, ticks: np.ndarray) -> str:
+    """Fixed-point with as many decimals as the tick step needs; scientific for huge or tiny ranges."""
+    step = float(ticks[1] - ticks[0]) if ticks.size > 1 else 1.0
+    largest = float(np.max(np.abs(ticks))) if ticks.size else 1.0
+    if abs(value) < step * 1e-6:
+        value = 0.0
+    if largest >= 1e7 or step < 1e-4:
+        digits = max(2, min(10, int(math.ceil(math.log10(max(largest / step, 1.0)))) + 1))
+        return f"{value:.{digits}g}"
+    decimals = 0
+    while decimals < 6 and abs(round(step, decimals) - step) > 1e-9 * step:
+        decimals += 1
+    return f"{value:.{decimals}f}"
+
+
+def _padded_range(values: np.ndarray, pad: float) -> tuple[float, float]:
+    lo, hi = float(values.min()), float(values.max())
+    if hi - lo <= 1e-12 * max(1.0, abs(lo), abs(hi)):
+        half = max(abs(lo) * 0.1, 0.5)
+        return lo - half, hi + half
+    margin = (hi - lo) * pad
+    return lo - margin, hi + margin
+
+
+class _Axes:
+    """A rectangle of the image with linear data -> pixel maps, a frame and labelled ticks."""
+
+    def __init__(self, image: Image.Image, box: tuple[int, int, int, int],
+                 xrange: tuple[float, float], yrange: tuple[float, float]) -> None:
+        self.image = image
+        self.draw = ImageDraw.Draw(image)
+        self.left, self.top, self.right, self.bottom = box
+        self.xrange, self.yrange = xrange, yrange
+
+    def pixels(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        (x0, x1), (y0, y1) = self.xrange, self.yrange
+        px = self.left + (np.asarray(x, np.float64) - x0) / (x1 - x0) * (self.right - self.left)
+        py = self.bottom - (np.asarray(y, np.float64) - y0) / (y1 - y0) * (self.bottom - self.top)
+        return np.stack([px, py], axis=1)
+
+    def frame(self, xticks: np.ndarray, yticks: np.ndarray, font_size: int = 11) -> None:
+        d = self.draw
+        for t in xticks:
+            (px, _), = self.pixels(np.array([t]), np.array([self.yrange[0]]))
+            d.line([(px, self.top), (px, self.bottom)], fill=(232, 232, 232))
+            d.line([(px, self.bottom), (px, self.bottom + 4)], fill=(0, 0, 0))
+            label = _tick_label(float(t), xticks)
+            w, _ = _text_size(d, label, font_size)
+            d.text((px - w / 2, self.bottom + 6), label, fill=(0, 0, 0), font=_font(font_size))
+        for t in yticks:
+            (_, py), = self.pixels(np.array([self.xrange[0]]), np.array([t]))
+            d.line([(self.left, py), (self.right, py)], fill=(232, 232, 232))
+            d.line([(self.left - 4, py), (self.left, py)], fill=(0, 0, 0))
+            label = _tick_label(float(t), yticks)
+            w, h = _text_size(d, label, font_size)
+            d.text((self.left - 7 - w, py - h / 2 - 2), label, fill=(0, 0, 0), font=_font(font_size))
+        d.rectangle([self.left, self.top, self.right, self.bottom], outline=(0, 0, 0))
+
+    def polyline(self, x: np.ndarray, y: np.ndarray, colour: tuple[int, int, int], width: int = 2) -> None:
+        points = np.rint(self.pixels(x, y)).astype(np.int64)
+        # Consecutive points on the same pixel add nothing: 10^7-point curves shrink to ~W + H points.
+        keep = np.ones(len(points), dtype=bool)
+        keep[1:] = np.any(points[1:] != points[:-1], axis=1)
+        points = points[keep]
+        if len(points) == 1:
+            x0, y0 = points[0]
+            self.draw.ellipse([x0 - width, y0 - width, x0 + width, y0 + width], fill=colour)
+        elif len(points) > 1:
+            self.draw.line([tuple(p) for p in points.tolist()], fill=colour, width=width, joint="curve")
+
+    def dashed(self, start: tuple[float, float], end: tuple[float, float], colour: tuple[int, int, int]) -> None:
+        (ax, ay), (bx, by) = self.pixels(np.array([start[0], end[0]]), np.array([start[1], end[1]]))
+        length = math.hypot(bx - ax, by - ay)
+        dash = 6.0
+        for s in np.arange(0.0, length, 2 * dash):
+            e = min(s + dash, length)
+            self.draw.line([(ax + (bx - ax) * s / length, ay + (by - ay) * s / length),
+                            (ax + (bx - ax) * e / length, ay + (by - ay) * e / length)], fill=colour)
+
+
+def roc_image(curves: dict[str, tuple[np.ndarray, np.ndarray, float]], size: int = 480) -> Image.Image:
+    """ROC curves, one per method: axes, chance diagonal and a legend "name (AUC 0.973)"."""
+    if size < 160:
+        raise ValueError("size must be at least 160 pixels")
+    image = Image.new("RGB", (size, size), "white")
+    axes = _Axes(image, (52, 14, size - 14, size - 44), (0.0, 1.0), (0.0, 1.0))
+    ticks = np.linspace(0.0, 1.0, 6)
+    axes.frame(ticks, ticks)
+    axes.dashed((0.0, 0.0), (1.0, 1.0), (150, 150, 150))
+    entries: list[tuple[str, tuple[int, int, int]]] = []
+    for i, (name, (fpr, tpr, auc)) in enumerate(curves.items()):
+        colour = _PALETTE[i % len(_PALETTE)]
+        fpr, tpr = np.asarray(fpr, np.float64), np.asarray(tpr, np.float64)
+        ok = np.isfinite(fpr) & np.isfinite(tpr)
+        if ok.any():
+            axes.polyline(fpr[ok], tpr[ok], colour)
+        entries.append((f"{name} (AUC {auc:.3f})", colour))
+    draw = axes.draw
+    _label_axes(image, axes, "false positive rate", "true positive rate")
+    _legend(draw, entries, (axes.right - 8, axes.bottom - 8))
+    return image
+
+
+def _label_axes(image: Image.Image, axes: _Axes, xlabel: str, ylabel: str, font_size: int = 12) -> None:
+    draw = axes.draw
+    w, _ = _text_size(draw, xlabel, font_size)
+    draw.text(((axes.left + axes.right - w) / 2, axes.bottom + 22), xlabel, fill=(0, 0, 0), font=_font(font_size))
+    _vertical_text(image, ylabel, (10, (axes.top + axes.bottom) // 2), font_size)
+
+
+def _legend(draw: ImageDraw.ImageDraw, entries: list[tuple[str, tuple[int, int, int]]],
+            bottom_right: tuple[int, int], font_size: int = 11) -> None:
+    if not entries:
+        return
+    line_h = 16
+    width = max(_text_size(draw, text, font_size)[0] for text, _ in entries) + 34
+    height = line_h * len(entries) + 8
+    x1, y1 = bottom_right
+    x0, y0 = x1 - width, y1 - height
+    draw.rectangle([x0, y0, x1, y1], fill=(255, 255, 255), outline=(120, 120, 120))
+    for i, (text, colour) in enumerate(entries):
+        y = y0 + 4 + i * line_h
+        draw.line([(x0 + 6, y + line_h / 2), (x0 + 24, y + line_h / 2)], fill=colour, width=3)
+        draw.text((x0 + 30, y + 1), text, fill=(0, 0, 0), font=_font(font_size))
+
+
+def line_plot(xs: np.ndarray, ys: np.ndarray, title: str, xlabel: str, ylabel: str,
+              size: tuple[int, int] = (640, 400)) -> Image.Image:
+    """A single line with labelled axes (used for the ELBO curve); non-finite points are skipped."""
+    width, height = size
+    if width < 200 or height < 150:
+        raise ValueError("size must be at least 200 x 150 pixels")
+    x = np.asarray(xs, np.float64).ravel()
+    y = np.asarray(ys, np.float64).ravel()
+    if x.shape != y.shape:
+        raise ValueError(f"{x.size} x values for {y.size} y values")
+    ok = np.isfinite(x) & np.isfinite(y)
+    image = Image.new("RGB", (width, height), "white")
+    xr = _padded_range(x[ok], 0.0) if ok.any() else (0.0, 1.0)
+    yr = _padded_range(y[ok], 0.05) if ok.any() else (0.0, 1.0)
+    axes = _Axes(image, (78, 30, width - 18, height - 46), xr, yr)
+    axes.frame(_nice_ticks(*xr), _nice_ticks(*yr))
+    if ok.any():
+        axes.polyline(x[ok], y[ok], _PALETTE[0])
+    else:
+        axes.draw.text((axes.left + 10, axes.top + 10), "no finite values", fill=(200, 0, 0), font=_font(12))
+    tw, _ = _text_size(axes.draw, title, 14)
+    axes.draw.text(((width - tw) / 2, 8), title, fill=(0, 0, 0), font=_font(14))
+    _label_axes(image, axes, xlabel, ylabel)
+    return image
+
+
+def hinge_image(positions: np.ndarray, lengthscales: np.ndarray, bounds: tuple[float, float, float, float],
+                pixels_per_metre: float = 20.0, background: np.ndarray | None = None) -> Image.Image:
+    """Learned hinges (paper Figure 2e): an ellipse per hinge, coloured and sized by its lengthscale.
+
+    ``positions`` (M, 2) in metres; ``lengthscales`` (M, 2) per axis (x, y) or (M,) isotropic;
+    ``bounds`` (xmin, ymin, xmax, ymax). Each marker's per-axis radius is MARKER_SCALE times the
+    lengthscale (clipped to [1 px, 5 % of the larger image side]); colour by the mean of the two
+    lengthscales from blue (smallest) to red (largest). Large markers are drawn first so small ones
+    stay visible. ``background``: an occupancy raster (row 0 lowest y) covering ``bounds``, drawn
+    faintly. A colour bar with tick labels in metres sits on the right.
+    """
+    pos, ls = _hinge_arrays(positions, lengthscales)
+    xmin, ymin, xmax, ymax = (float(b) for b in bounds)
+    if not (xmax > xmin and ymax > ymin) or pixels_per_metre <= 0:
+        raise ValueError("bounds must be (xmin, ymin, xmax, ymax) with xmax > xmin, ymax > ymin")
+    ppm = min(float(pixels_per_metre), MAX_SIDE / max(xmax - xmin, ymax - ymin))
+    width = max(1, math.ceil((xmax - xmin) * ppm))
+    height = max(1, math.ceil((ymax - ymin) * ppm))
+    bar_width = 96
+    image = Image.new("RGB", (width + bar_width, max(height, 160)), "white")
+    image.paste(_faint_background(background, (width, height)), (0, 0))
+
+    mean_ls = ls.mean(axis=1)
+    ok = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(ls), axis=1) & (mean_ls > 0)
+    lo, hi = _value_range(mean_ls[ok])
+    draw = ImageDraw.Draw(image)
+    max_radius = max(2.0, 0.05 * max(width, height))
+    radii = np.clip(ls * ppm * MARKER_SCALE, 1.0, max_radius)
+    centres = np.stack([(pos[:, 0] - xmin) * ppm, (ymax - pos[:, 1]) * ppm], axis=1)
+    colours = LENGTHSCALE_LUT[np.rint(np.clip((mean_ls - lo) / (hi - lo), 0, 1) * 255).astype(np.intp)] \
+        if ok.any() else np.zeros((len(pos), 3), np.uint8)
+    for i in np.flatnonzero(ok)[np.argsort(-mean_ls[ok], kind="stable")]:
+        (cx, cy), (rx, ry) = centres[i], radii[i]
+        fill = tuple(int(c) for c in colours[i])
+        outline = tuple(int(c * 0.6) for c in colours[i]) if min(rx, ry) >= 3 else None
+        draw.ellipse([cx - rx, cy - ry, cx + rx, cy + ry], fill=fill, outline=outline)
+    _colour_bar(image, draw, (width + 14, 10, width + 30, image.height - 10), lo, hi)
+    return image
+
+
+def _hinge_arrays(positions: np.ndarray, lengthscales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pos = np.asarray(positions, np.float64)
+    ls = np.asarray(lengthscales, np.float64)
+    if ls.ndim == 1:
+        ls = np.repeat(ls[:, None], 2, axis=1)
+    if pos.ndim != 2 or pos.shape[1] != 2 or ls.shape != pos.shape:
+        raise ValueError(f"positions {pos.shape} and lengthscales {ls.shape} must both be (M, 2)")
+    return pos, ls
+
+
+def _value_range(values: np.ndarray) -> tuple[float, float]:
+    if values.size == 0:
+        return 0.0, 1.0
+    lo, hi = float(values.min()), float(values.max())
+    if hi - lo <= 1e-9 * max(hi, 1e-12):
+        return lo * 0.9, hi * 1.1
+    return lo, hi
+
+
+def _faint_background(background: np.ndarray | None, size: tuple[int, int]) -> Image.Image:
+    white = Image.new("RGB", size, "white")
+    if background is None:
+        return white
+    grey = grey_image(background).convert("RGB").resize(size, Image.Resampling.NEAREST)
+    return Image.blend(white, grey, 0.35)
+
+
+def _colour_bar(image: Image.Image, draw: ImageDraw.ImageDraw, box: tuple[int, int, int, int],
+                lo: float, hi: float, font_size: int = 11) -> None:
+    x0, y0, x1, y1 = box
+    rows = y1 - y0
+    unit = np.linspace(1.0, 0.0, rows)  # top = largest
+    strip = LENGTHSCALE_LUT[np.rint(unit * 255).astype(np.intp)]
+    image.paste(Image.fromarray(np.repeat(strip[:, None, :], x1 - x0, axis=1)), (x0, y0))
+    draw.rectangle([x0, y0, x1, y1], outline=(0, 0, 0))
+    for value in np.linspace(lo, hi, 5):
+        y = y1 - (value - lo) / (hi - lo) * rows
+        draw.line([(x1, y), (x1 + 4, y)], fill=(0, 0, 0))
+        label = f"{value:.3g} m"
+        _, h = _text_size(draw, label, font_size)
+        draw.text((x1 + 7, y - h / 2 - 2), label, fill=(0, 0, 0), font=_font(font_size))
+
+
+def save_image(image: Image.Image, path: Path) -> None:
+    """Write ``image`` atomically; the format comes from the file's suffix (.png, .jpg, .pgm, ...)."""
+    target = Path(path)
+    fmt = Image.registered_extensions().get(target.suffix.lower())
+    if fmt is None:
+        raise UsageError(target, f"unknown image type {target.suffix or '(no suffix)'}; use .png")
+    if fmt == "JPEG" and image.mode not in ("L", "RGB"):
+        image = image.convert("RGB")
+    with atomic_path(target) as tmp:
+        image.save(tmp, format=fmt)

@@ -1,0 +1,37 @@
+# Every abhm setting with its default. Copy, edit, and pass with --config FILE.yaml.
+# Precedence: defaults < this file < ABHM_* environment < command-line flags.
+# null means 'derived from the hinge spacing' (see the README's priors table).
+input:
+  flaser_angles: auto
+  flaser_fov_deg: 180.0
+samples:
+  max_range: 40.0
+  free_per_metre: 1.0
+  hit_margin: 0.1
+  no_return_free_cap: 10.0
+  min_free_per_beam: 1
+model:
+  hinge_spacing: 0.5
+  placement: grid
+  learn_positions: true
+  learn_lengthscales: true
+  aggregation_lengthscales: []
+  cutoff: 3.0
+  bounds_margin: 1.0
+  priors:
+    weight_mean: 0.0
+    weight_var: 100.0
+    lengthscale: null
+    gamma_shape: 2.0
+    position_var: null
+train:
+  iterations: 3000
+  batch_size: 4096
+  learning_rate: 0.02
+  checkpoint_every: 500
+  warmup_fraction: 0.2
+  neighbour_refresh: 50
+  seed: 0
+  threads: 0
+holdout:
+  spec: none

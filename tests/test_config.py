@@ -1,0 +1,61 @@
+from __future__ import annotations
+
+import pytest
+
+from abhm_cli.config import Settings, dump_yaml, environment_overrides, parse_holdout, resolve_settings
+from abhm_cli.errors import InputError, UsageError
+
+
+def test_defaults_round_trip_through_yaml(tmp_path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text(dump_yaml(Settings()))
+    assert resolve_settings(path) == Settings()
+
+
+def test_environment_names() -> None:
+    env = {"ABHM_TRAIN_SEED": "4", "ABHM_PRIORS_WEIGHT_VAR": "9", "ABHM_MODEL_LEARN_POSITIONS": "false",
+           "ABHM_MODEL_AGGREGATION_LENGTHSCALES": "5,1,0.1", "UNRELATED": "x"}
+    assert environment_overrides(env) == {
+        "train": {"seed": "4"},
+        "model": {"priors": {"weight_var": "9"}, "learn_positions": "false", "aggregation_lengthscales": "5,1,0.1"},
+    }
+    s = resolve_settings(environ=env)
+    assert s.train.seed == 4 and s.model.priors.weight_var == 9.0 and s.model.learn_positions is False
+    assert s.model.aggregation_lengthscales == [5.0, 1.0, 0.1]
+
+
+def test_flags_beat_environment_beat_yaml(tmp_path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("train:\n  seed: 1\n  iterations: 10\n  batch_size: 64\n")
+    s = resolve_settings(path, {"train.seed": 3}, environ={"ABHM_TRAIN_SEED": "2", "ABHM_TRAIN_ITERATIONS": "20"})
+    assert (s.train.seed, s.train.iterations, s.train.batch_size) == (3, 20, 64)
+
+
+@pytest.mark.parametrize("text", ["train:\n  bogus: 1\n", "model:\n  placement: hexagonal\n",
+                                  "train:\n  iterations: lots\n", "model:\n  hinge_spacing: -1\n", "- a list\n"])
+def test_bad_yaml_settings_are_refused(tmp_path, text: str) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    with pytest.raises((UsageError, InputError)) as info:
+        resolve_settings(path)
+    assert str(path) in info.value.line()
+
+
+def test_missing_and_malformed_yaml_are_bad_input(tmp_path) -> None:
+    with pytest.raises(InputError, match="no such file"):
+        resolve_settings(tmp_path / "none.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train: [unclosed\n")
+    with pytest.raises(InputError, match="not valid YAML"):
+        resolve_settings(bad)
+
+
+@pytest.mark.parametrize("spec,expected", [("none", None), ("blocks:0.1:40", (0.1, 40)), ("blocks:10:40", (0.1, 40))])
+def test_holdout_specs(spec: str, expected) -> None:
+    assert parse_holdout(spec) == expected
+
+
+@pytest.mark.parametrize("spec", ["blocks:0.1", "rand:0.1:40", "blocks:0:40", "blocks:0.1:0", "blocks:x:40"])
+def test_bad_holdout_specs(spec: str) -> None:
+    with pytest.raises(UsageError):
+        parse_holdout(spec)
