@@ -57,6 +57,14 @@ def _info(message: str) -> None:
     click.echo(message, err=True)
 
 
+def _report_input(stats: Any) -> None:
+    if stats.reader:
+        _info(f"read: {stats.reader}")
+    for warning in stats.warnings:
+        _info(f"Warning: {warning}")
+    _info(f"input: {stats.summary()}")
+
+
 def _floats(text: str | None) -> list[float] | None:
     if text is None:
         return None
@@ -76,6 +84,31 @@ def _bounds(text: str | None) -> tuple[float, float, float, float] | None:
 
 
 input_files = click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+
+ROS_OPTIONS = [
+    click.option("--scan-topic", help="ROS: the LaserScan / PointCloud2 topic (required when there are several)."),
+    click.option("--pose-source", type=click.Choice(["auto", "tf", "odom", "pose"]), help="ROS: where poses come from."),
+    click.option("--pose-topic", help="ROS: the odometry or pose topic, when several exist."),
+    click.option("--fixed-frame", help="ROS: the map frame (default: root of the tf tree above the scan frame)."),
+    click.option("--typestore", help="ROS: message definitions for bags that store none (default ros2_humble)."),
+    click.option("--deskew", is_flag=True, default=None, help="ROS: per-beam poses from time_increment."),
+    click.option("--cloud-z-min", type=float, help="PointCloud2: lowest height kept in the 2D slice (m)."),
+    click.option("--cloud-z-max", type=float, help="PointCloud2: highest height kept (m)."),
+    click.option("--cloud-frame", help="PointCloud2: frame the height band is applied in."),
+]
+ROS_KEYS = ("scan_topic", "pose_source", "pose_topic", "fixed_frame", "typestore", "deskew", "cloud_z_min",
+            "cloud_z_max", "cloud_frame")
+
+
+def ros_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    for option in reversed(ROS_OPTIONS):
+        command = option(command)
+    return command
+
+
+def _ros_flags(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Pop the ROS options out of a command's keyword arguments as dotted settings."""
+    return {f"ros.{key}": kwargs.pop(key) for key in ROS_KEYS}
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -111,11 +144,13 @@ def _sample_flags(max_range: float | None, seed: int | None) -> dict[str, Any]:
 @click.option("--threads", type=int, help="Torch CPU threads (0: torch's default).")
 @click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.pt.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output directory.")
+@ros_options
 @handle_errors
 def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spacing: float | None,
           iterations: int | None, seed: int | None, max_range: float | None, holdout: str | None,
           placement: str | None, freeze_positions: bool | None, freeze_lengthscales: bool | None,
-          aggregate: str | None, batch_size: int | None, threads: int | None, resume: bool, force: bool) -> None:
+          aggregate: str | None, batch_size: int | None, threads: int | None, resume: bool, force: bool,
+          **ros: Any) -> None:
     """Train an ABHM map from LOGS into OUT (model.npz, config.yaml, elbo.csv, checkpoint.pt)."""
     from abhm_cli import pipeline
     from abhm_cli.progress import Progress
@@ -131,12 +166,13 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
         "model.aggregation_lengthscales": _floats(aggregate),
         "train.batch_size": batch_size,
         "train.threads": threads,
+        **_ros_flags(ros),
     }
     base = pipeline.stored_settings(out_dir) if resume else None
     settings = _settings(config, flags, base)
     result = pipeline.build(list(logs), out_dir, settings, force=force, resume=resume,
                             progress=Progress(settings.train.iterations))
-    _info(f"input: {result.sample_stats.summary()}")
+    _report_input(result.sample_stats)
     _info(f"held out {result.held_out_scans} scans; trained on {result.train_samples} of {result.samples} samples "
           f"with {result.hinges} hinges, {result.train.steps} steps in {result.train.seconds:.1f} s"
           + (f" (resumed from step {result.train.resumed_from})" if result.train.resumed_from is not None else ""))
@@ -151,15 +187,17 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
 @click.option("--seed", type=int)
 @click.option("--free-per-metre", type=float, help="Free samples per metre of beam.")
 @click.option("--force", is_flag=True)
+@ros_options
 @handle_errors
 def samples(logs: tuple[Path, ...], out: Path, config: Path | None, max_range: float | None, seed: int | None,
-            free_per_metre: float | None, force: bool) -> None:
+            free_per_metre: float | None, force: bool, **ros: Any) -> None:
     """Write the labelled free/occupied samples that build would train on."""
     from abhm_cli import pipeline
 
-    settings = _settings(config, {**_sample_flags(max_range, seed), "samples.free_per_metre": free_per_metre})
+    settings = _settings(config, {**_sample_flags(max_range, seed), "samples.free_per_metre": free_per_metre,
+                                  **_ros_flags(ros)})
     stats = pipeline.write_samples(list(logs), out, settings, force=force)
-    _info(f"input: {stats.summary()}")
+    _report_input(stats)
     click.echo(str(out))
 
 
@@ -229,8 +267,12 @@ def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_tru
 
 @main.command()
 @click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
-              help="Log to write: .log (CARMEN) or .csv (CSV scans); the ground truth goes beside it.")
-@click.option("--format", "log_format", type=click.Choice(["carmen", "csv"]), help="Default: from the suffix.")
+              help="Log to write: .log (CARMEN), .csv (CSV scans), .bag (ROS1), .mcap (bare ROS2 MCAP) or a "
+                   "name without suffix (rosbag2 directory, MCAP storage); the ground truth goes beside it.")
+@click.option("--format", "log_format", type=click.Choice(["carmen", "csv", "ros1", "ros2-sqlite3", "ros2-mcap",
+                                                           "mcap", "mcap-ros1"]), help="Default: from the suffix.")
+@click.option("--message", type=click.Choice(["laserscan", "pointcloud2"]), default="laserscan", show_default=True,
+              help="ROS formats: the scan message type.")
 @click.option("--world", type=click.Choice(["rooms", "corridors", "clutter"]), default="rooms", show_default=True)
 @click.option("--width", type=float, default=30.0, show_default=True)
 @click.option("--height", type=float, default=20.0, show_default=True)
@@ -243,7 +285,7 @@ def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_tru
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--force", is_flag=True)
 @handle_errors
-def simulate(out: Path, log_format: str | None, world: str, width: float, height: float, scans: int, beams: int,
+def simulate(out: Path, log_format: str | None, message: str, world: str, width: float, height: float, scans: int, beams: int,
              max_range: float, noise: float, dropout: float, moving_objects: int, seed: int, force: bool) -> None:
     """A seeded procedural world, a robot path and ray-cast lidar, written as a log plus ground truth."""
     from abhm_cli import pipeline
@@ -252,6 +294,20 @@ def simulate(out: Path, log_format: str | None, world: str, width: float, height
     settings = SimulationSettings(world=world, width=width, height=height, scans=scans, beams=beams,
                                   max_range=max_range, range_noise=noise, dropout=dropout,
                                   moving_objects=moving_objects, seed=seed)
-    written = pipeline.simulate_log(out, settings, log_format=log_format, force=force)
+    written = pipeline.simulate_log(out, settings, log_format=log_format, message=message, force=force)
     for path in written:
         click.echo(str(path))
+
+
+@main.command()
+@input_files
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable report on stdout.")
+@click.option("--config", type=click.Path(path_type=Path), help="YAML settings file.")
+@ros_options
+@handle_errors
+def inspect(logs: tuple[Path, ...], as_json: bool, config: Path | None, **ros: Any) -> None:
+    """What is in LOGS for mapping: topics, scan geometry, frames, the poses build would use, warnings."""
+    from abhm_cli import pipeline
+
+    report = pipeline.inspect(list(logs), _settings(config, _ros_flags(ros)))
+    click.echo(json.dumps(report, indent=2, default=str) if as_json else pipeline.format_inspection(report), )

@@ -32,6 +32,21 @@ class InputSettings:
 
 
 @dataclass
+class RosSettings:
+    """How ROS logs become scans (formats/ros.md)."""
+
+    scan_topic: str | None = None      # required when a log holds several scan topics
+    pose_source: str = "auto"          # auto | tf | odom | pose
+    pose_topic: str | None = None      # odometry / pose topic when several exist
+    fixed_frame: str | None = None     # default: the root of the tf tree the scan frame hangs from
+    typestore: str = "ros2_humble"     # message definitions for bags that store none (Humble-era sqlite3)
+    deskew: bool = False               # per-beam poses from time_increment
+    cloud_z_min: float = -0.1          # PointCloud2: the height band kept as the 2D slice (m)
+    cloud_z_max: float = 0.1
+    cloud_frame: str | None = None     # frame the band is applied in (default: the cloud's own)
+
+
+@dataclass
 class SampleSettings:
     max_range: float = 40.0          # beams at or beyond this are no-return: free points only
     free_per_metre: float = 1.0      # free samples per metre of beam, drawn uniformly at random
@@ -85,6 +100,7 @@ class HoldoutSettings:
 @dataclass
 class Settings:
     input: InputSettings = field(default_factory=InputSettings)
+    ros: RosSettings = field(default_factory=RosSettings)
     samples: SampleSettings = field(default_factory=SampleSettings)
     model: ModelSettings = field(default_factory=ModelSettings)
     train: TrainSettings = field(default_factory=TrainSettings)
@@ -126,6 +142,10 @@ class Settings:
         if (p.lengthscale is not None and p.lengthscale <= 0) or (p.position_var is not None and p.position_var <= 0):
             bad("model.priors.lengthscale and position_var must be positive")
         parse_holdout(self.holdout.spec, source)
+        if self.ros.pose_source not in ("auto", "tf", "odom", "pose"):
+            bad("ros.pose_source must be auto, tf, odom or pose")
+        if self.ros.cloud_z_min > self.ros.cloud_z_max:
+            bad("ros.cloud_z_min must not exceed ros.cloud_z_max")
 
 
 def parse_holdout(spec: str, source: str = "--holdout") -> tuple[float, int] | None:

@@ -6,8 +6,10 @@ anything a user must fix. Nothing here prints; progress goes through ``Progress`
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -26,6 +28,7 @@ from abhm_cli.formats.csv_points import read_points, write_points
 from abhm_cli.formats.csv_scans import read_csv_scans
 from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.model_npz import load_model, save_model
+from abhm_cli.formats.ros import RosOptions, RosStats, is_ros_log, read_ros_scans
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model
 from abhm_cli.model.priors import Priors
@@ -67,32 +70,48 @@ def sha256_of(path: Path) -> str:
 def describe_inputs(paths: list[Path]) -> list[InputFile]:
     files = []
     for path in paths:
-        fmt = detect_format(path)
+        if not path.exists():
+            raise InputError(path, "no such file")
+        fmt = "ros" if is_ros_log(path) else detect_format(path)
         files.append(InputFile(path, fmt, sha256_of(path)))
     return files
 
 
-def iter_scans(inputs: list[InputFile], settings: Settings) -> Iterator[Scan]:
-    """Scans of every scan log in order, re-indexed 0.. across files."""
-    index = 0
-    for item in inputs:
-        if item.format == "carmen":
-            scans = read_carmen(item.path, settings.input)
-        elif item.format == "csv-scans":
-            scans = read_csv_scans(item.path)
-        else:
-            continue
-        for scan in scans:
-            scan.index = index
-            index += 1
-            yield scan
+def ros_options(settings: Settings) -> RosOptions:
+    options = RosOptions(**dataclasses.asdict(settings.ros))
+    options.validate()
+    return options
+
+
+def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats | None = None) -> Iterator[Scan]:
+    """Scans of every log, re-indexed 0.. across files: CARMEN / CSV logs in the order given, then
+    all ROS logs merged in time."""
+    def sources() -> Iterator[Scan]:
+        for item in inputs:
+            if item.format == "carmen":
+                yield from read_carmen(item.path, settings.input)
+            elif item.format == "csv-scans":
+                yield from read_csv_scans(item.path)
+        ros = [i.path for i in inputs if i.format == "ros"]
+        if ros:
+            yield from read_ros_scans(ros, ros_options(settings), ros_stats)
+
+    for index, scan in enumerate(sources()):
+        scan.index = index
+        yield scan
 
 
 def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats) -> LabelledPoints:
     """Labelled samples from every input: scans are sampled, labelled-point files taken as they are."""
     parts = []
     if any(i.format != "csv-points" for i in inputs):
-        parts.append(build_samples(iter_scans(inputs, settings), settings.samples, settings.train.seed, stats))
+        ros_stats = RosStats()
+        scans = iter_scans(inputs, settings, ros_stats)
+        parts.append(build_samples(scans, settings.samples, settings.train.seed, stats))
+        if ros_stats.scan_topic:
+            stats.reader = ros_stats.summary()
+            stats.scans_skipped = dict(ros_stats.skipped)
+            stats.warnings = list(ros_stats.warnings)
     offset = stats.scans_read
     for item in inputs:
         if item.format == "csv-points":
@@ -272,7 +291,9 @@ def open_model(path: Path) -> LoadedModel:
 
 
 # -- simulate ----------------------------------------------------------------------------------
-SIMULATED_FORMATS = {".log": "carmen", ".clf": "carmen", ".carmen": "carmen", ".csv": "csv"}
+LOG_FORMATS = ("carmen", "csv", "ros1", "ros2-sqlite3", "ros2-mcap", "mcap", "mcap-ros1")
+SUFFIX_FORMATS = {".log": "carmen", ".clf": "carmen", ".carmen": "carmen", ".csv": "csv", ".bag": "ros1",
+                  ".mcap": "mcap"}
 
 
 def truth_path_for(log: Path) -> Path:
@@ -280,25 +301,96 @@ def truth_path_for(log: Path) -> Path:
 
 
 def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str | None = None,
-                 force: bool = False) -> list[Path]:
+                 message: str = "laserscan", force: bool = False) -> list[Path]:
+    """Simulate and write the log as ``log_format`` (default from the suffix; a name without one is a
+    rosbag2 directory with MCAP storage) plus the ground truth beside it."""
     from abhm_cli.formats.carmen import write_carmen
     from abhm_cli.formats.csv_scans import write_csv_scans
     from abhm_cli.formats.ground_truth import save_ground_truth
+    from abhm_cli.formats.ros_write import write_ros_log
     from abhm_cli.simulate import simulate
 
-    fmt = log_format or SIMULATED_FORMATS.get(out.suffix.lower())
+    fmt = log_format or SUFFIX_FORMATS.get(out.suffix.lower()) or ("ros2-mcap" if not out.suffix else None)
     if fmt is None:
-        raise UsageError(out, f"cannot tell the log format from {out.suffix!r}; use --format or a .log/.csv name")
+        raise UsageError(out, f"cannot tell the log format from {out.suffix!r}; use --format")
+    if message != "laserscan" and fmt in ("carmen", "csv"):
+        raise UsageError(out, f"--message {message} needs a ROS format, not {fmt}")
     truth_file = truth_path_for(out)
     truth_image = truth_file.with_suffix(".png")
     for path in (out, truth_file, truth_image):
         check_writable(path, force)
     settings.validate()
     sim = simulate(settings)
+    if out.is_dir() and force:
+        shutil.rmtree(out)
     if fmt == "carmen":
         write_carmen(out, sim.scans, kind="ROBOTLASER1")
-    else:
+    elif fmt == "csv":
         write_csv_scans(out, sim.scans)
+    else:
+        write_ros_log(out, sim.scans, container=fmt, message=message)
     save_ground_truth(truth_file, sim.truth)
     render.save_image(render.grey_image(sim.truth.occupied.astype(np.float64)), truth_image)
     return [out, truth_file, truth_image]
+
+
+# -- inspect -----------------------------------------------------------------------------------
+def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
+    """What ``build`` would read: the ROS report of abhm_cli.inspect for ROS logs, a scan summary
+    for CARMEN / CSV logs and the point counts of labelled-point files."""
+    from abhm_cli.inspect import inspect_logs
+
+    inputs = describe_inputs(paths)
+    report: dict[str, Any] = {"files": []}
+    ros = [i.path for i in inputs if i.format == "ros"]
+    if ros:
+        report["ros"] = inspect_logs(ros, ros_options(settings))
+    for item in inputs:
+        if item.format == "ros":
+            continue
+        entry: dict[str, Any] = {"path": str(item.path), "format": item.format}
+        if item.format == "csv-points":
+            points = read_points(item.path)
+            entry.update(points=len(points), occupied=int(points.occupied.sum()), groups=int(np.unique(points.t).size))
+        else:
+            entry.update(_scan_summary(iter_scans([item], settings)))
+        report["files"].append(entry)
+    return report
+
+
+def _scan_summary(scans: Iterator[Scan]) -> dict[str, Any]:
+    count, beams, t, finite = 0, set(), [np.inf, -np.inf], [np.inf, -np.inf]
+    angles = [np.inf, -np.inf]
+    for scan in scans:
+        count += 1
+        beams.add(int(scan.ranges.shape[0]))
+        t = [min(t[0], scan.t), max(t[1], scan.t)]
+        ok = scan.ranges[np.isfinite(scan.ranges) & (scan.ranges > 0)]
+        if ok.size:
+            finite = [min(finite[0], float(ok.min())), max(finite[1], float(ok.max()))]
+        if scan.angles.size:
+            angles = [min(angles[0], float(scan.angles.min())), max(angles[1], float(scan.angles.max()))]
+    warnings = [] if count else ["no scans: build would have nothing to map"]
+    return {
+        "scans": count, "beams_per_scan": sorted(beams), "time_span": t if count else None,
+        "range_min_max": finite if np.isfinite(finite[0]) else None,
+        "angle_min_max_deg": [float(np.degrees(a)) for a in angles] if count and np.isfinite(angles[0]) else None,
+        "warnings": warnings,
+    }
+
+
+def format_inspection(report: dict[str, Any]) -> str:
+    from abhm_cli.inspect import format_inspect
+
+    lines: list[str] = []
+    for entry in report["files"]:
+        lines.append(f"{entry['path']} ({entry['format']})")
+        for key, value in entry.items():
+            if key not in ("path", "format", "warnings"):
+                lines.append(f"  {key}: {value}")
+        for warning in entry.get("warnings", []):
+            lines.append(f"  warning: {warning}")
+        lines.append("")
+    if "ros" in report:
+        lines.append(format_inspect(report["ros"]))
+    return "\n".join(lines).rstrip() + "\n"

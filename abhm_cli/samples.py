@@ -34,15 +34,21 @@ class SampleStats:
     occupied_points: int = 0
     free_points: int = 0
     sources: dict[str, int] = field(default_factory=dict)
+    reader: str = ""                                              # what a ROS read used (topic, poses)
+    scans_skipped: dict[str, int] = field(default_factory=dict)   # scans the reader could not use, by reason
+    warnings: list[str] = field(default_factory=list)             # recoverable damage in the inputs
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
 
     def summary(self) -> str:
         dropped = self.beams_dropped_nan + self.beams_dropped_inf + self.beams_dropped_nonpositive
+        skipped = ""
+        if self.scans_skipped:
+            skipped = " (skipped before sampling: " + ", ".join(f"{k} {v}" for k, v in sorted(self.scans_skipped.items())) + ")"
         return (
             f"scans read {self.scans_read}, used {self.scans_used}, without valid beams "
-            f"{self.scans_without_valid_beams}; beams read {self.beams_read}, used {self.beams_used}, "
+            f"{self.scans_without_valid_beams}{skipped}; beams read {self.beams_read}, used {self.beams_used}, "
             f"dropped {dropped} (NaN {self.beams_dropped_nan}, inf {self.beams_dropped_inf}, "
             f"zero/negative {self.beams_dropped_nonpositive}), no return {self.beams_no_return}; "
             f"samples {self.occupied_points} occupied + {self.free_points} free"

@@ -45,6 +45,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--iterations", type=int)
     parser.add_argument("--hinge-spacing", type=float)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="any setting by its dotted name, e.g. samples.free_per_metre=0.5")
     parser.add_argument("--name", default="intel_quality")
     args = parser.parse_args()
     if not INTEL.exists():
@@ -52,6 +54,7 @@ def main() -> int:
         return 0
     flags = {"holdout.spec": "blocks:0.1:40", "train.seed": 0, "train.iterations": args.iterations,
              "model.hinge_spacing": args.hinge_spacing}
+    flags.update(dict(item.split("=", 1) for item in args.set))
     settings = resolve_settings(None, flags, environ={})
     with tempfile.TemporaryDirectory() as tmp:
         started = time.monotonic()

@@ -1,0 +1,287 @@
+"""``abhm inspect``: what a ROS log holds for mapping, and whether ``build`` can make a map from it.
+
+Like ``ros2 bag info``, plus: the geometry of every scan topic, the tf tree, the pose source and
+fixed frame ``build`` would use (the same decisions, made by the same code), how many scans get a
+pose, and warnings that predict an empty map. The report is plain JSON-able data.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from abhm_cli.errors import InputError
+from abhm_cli.formats import ros
+from abhm_cli.formats.ros import RosLog, RosOptions, RosPlan, RosStats
+from abhm_cli.poses import TransformBuffer, normalize_frame
+
+
+def inspect_logs(paths: list[Path], options: RosOptions) -> dict:
+    """The report behind ``abhm inspect`` (see the module docstring). Unreadable logs raise InputError."""
+    options.validate()
+    stats = RosStats()
+    warnings: list[str] = []
+    with ros.open_ros_logs([Path(p) for p in paths], options.typestore) as logs:
+        report: dict[str, Any] = {"logs": [_log_entry(log) for log in logs]}
+        report["scan_topics"] = [_scan_entry(logs, topic, msgtype)
+                                 for topic, msgtype in sorted(ros.topics_of(logs, ros.SCAN_TYPES).items())]
+        tf = ros.read_tf(logs, stats)
+        report["tf"] = _tf_entry(tf)
+        plan = _plan(logs, options, stats, tf, warnings)
+        report["scan_topic"] = plan.scan_topic if plan else _chosen_scan_topic(logs, options)
+        report["poses"] = _poses_entry(logs, plan)
+        report["coverage"] = _coverage(logs, plan, warnings) if plan else None
+        for log in logs:
+            warnings.extend(f"{log.path}: {w}" for w in log.warnings)
+    warnings.extend(w for w in stats.warnings if w not in warnings)
+    report["build"] = {"ok": bool(plan and report["coverage"] and report["coverage"]["with_pose"])}
+    report["warnings"] = warnings
+    return report
+
+
+def _plan(logs: Sequence[RosLog], options: RosOptions, stats: RosStats, tf: TransformBuffer,
+          warnings: list[str]) -> RosPlan | None:
+    try:
+        return ros.plan_ros_read(logs, options, stats, tf=tf)
+    except InputError as exc:
+        warnings.append(f"build would fail: {exc.message}")
+        return None
+
+
+def _chosen_scan_topic(logs: Sequence[RosLog], options: RosOptions) -> str | None:
+    try:
+        return ros.choose_scan_topic(logs, options)[0]
+    except InputError:
+        return None
+
+
+def _seconds(ns: int | None) -> float | None:
+    return None if ns is None else ns * 1e-9
+
+
+def _log_entry(log: RosLog) -> dict[str, Any]:
+    start, end = _seconds(log.start_ns), _seconds(log.end_ns)
+    return {
+        "path": str(log.path),
+        "container": log.container,
+        "serialization": "ros1" if log.ros1 else "cdr",
+        "start": start,
+        "end": end,
+        "duration": None if start is None or end is None else end - start,
+        "messages": log.message_count,
+        "topics": [{"name": t.name, "type": t.msgtype, "count": t.count}
+                   for t in sorted(log.topics.values(), key=lambda t: t.name)],
+    }
+
+
+def _first_message(logs: Sequence[RosLog], topic: str) -> tuple[RosLog, Any] | None:
+    for log in logs:
+        if topic in log.topics:
+            decode = log.decoder(topic)
+            for _, _, raw in log.messages([topic]):
+                try:
+                    return log, decode(raw)
+                except Exception:  # noqa: BLE001 - a broken first message: try the next one
+                    continue
+    return None
+
+
+def _scan_entry(logs: Sequence[RosLog], topic: str, msgtype: str) -> dict[str, Any]:
+    count = sum(log.topics[topic].count for log in logs if topic in log.topics)
+    entry: dict[str, Any] = {"topic": topic, "type": msgtype, "count": count}
+    first = _first_message(logs, topic)
+    if first is None:
+        entry["error"] = "no message could be decoded"
+        return entry
+    _, msg = first
+    if msgtype == ros.LASERSCAN:
+        stamp, frame, amin, inc, tinc, rmin, rmax, ranges = msg
+        n = int(ranges.shape[0])
+        entry.update(frame=normalize_frame(frame), beams=n, angle_min=float(amin),
+                     angle_max=float(amin + inc * (n - 1)) if n else float(amin), angle_increment=float(inc),
+                     time_increment=float(tinc), range_min=float(rmin), range_max=float(rmax))
+    else:
+        stamp, frame, points = ros.cloud_points(msg)
+        entry.update(frame=normalize_frame(frame), height=int(msg.height), width=int(msg.width),
+                     fields=[f.name for f in msg.fields], finite_points=int(points.shape[0]),
+                     z_min=float(points[:, 2].min()) if points.shape[0] else None,
+                     z_max=float(points[:, 2].max()) if points.shape[0] else None)
+    return entry
+
+
+def _tf_entry(tf: TransformBuffer) -> dict[str, Any]:
+    return {
+        "frames": sorted(tf.frames()),
+        "tree": dict(sorted(tf.tree().items())),
+        "roots": sorted({tf.root_of(f) for f in tf.frames()} - {None}),  # type: ignore[arg-type]
+        "transforms": [
+            {"parent": e.parent, "child": e.child, "static": e.static, "count": e.count,
+             "start": None if e.static else e.start, "end": None if e.static else e.end}
+            for e in tf.edges()
+        ],
+    }
+
+
+def _poses_entry(logs: Sequence[RosLog], plan: RosPlan | None) -> dict[str, Any]:
+    return {
+        "source": plan.pose_source if plan else None,
+        "topic": (plan.pose_topic or None) if plan else None,
+        "fixed_frame": plan.fixed_frame if plan else None,
+        "scan_frame": plan.scan_frame if plan else None,
+        "odometry_topics": sorted(ros.topics_of(logs, ros.ODOM_TYPES)),
+        "pose_topics": sorted(ros.topics_of(logs, ros.POSE_TYPES)),
+        "tf_topics": sorted(ros.topics_of(logs, ros.TF_TYPES)),
+    }
+
+
+def _scan_stamps(logs: Sequence[RosLog], topic: str) -> tuple[np.ndarray, list[str]]:
+    stamps: list[float] = []
+    frames: list[str] = []
+    for log in logs:
+        for _, _, raw in log.messages([topic]):
+            try:
+                stamp, frame = ros.header_of(raw, log.ros1)
+            except Exception:  # noqa: BLE001 - counted as scans without a pose
+                continue
+            stamps.append(stamp)
+            frames.append(frame)
+    return np.array(stamps, dtype=np.float64), frames
+
+
+def _coverage(logs: Sequence[RosLog], plan: RosPlan, warnings: list[str]) -> dict[str, Any]:
+    stamps, frames = _scan_stamps(logs, plan.scan_topic)
+    valid = np.zeros(stamps.shape[0], dtype=bool)
+    for frame in set(frames):
+        idx = np.array([i for i, f in enumerate(frames) if f == frame], dtype=np.int64)
+        valid[idx] = plan.buffer.lookup(plan.fixed_frame, frame, stamps[idx])[2]
+        if not plan.buffer.can_transform(plan.fixed_frame, frame):
+            warnings.append(f"scans in frame {frame!r} are not connected to the fixed frame {plan.fixed_frame!r}")
+    span = plan.buffer.coverage(plan.fixed_frame, plan.scan_frame)
+    n, k = int(stamps.shape[0]), int(valid.sum())
+    out = {
+        "scans": n,
+        "with_pose": k,
+        "scan_start": float(stamps.min()) if n else None,
+        "scan_end": float(stamps.max()) if n else None,
+        "pose_start": _finite(span[0]) if span else None,
+        "pose_end": _finite(span[1]) if span else None,
+    }
+    if n and k == 0:
+        warnings.append(f"none of the {n} scans on {plan.scan_topic} has a pose in {plan.fixed_frame}: the map "
+                        f"would be empty ({_span_text(out)})")
+    elif k < n:
+        warnings.append(f"poses cover only {k} of the {n} scans on {plan.scan_topic}: {n - k} would be skipped "
+                        f"({_span_text(out)})")
+    return out
+
+
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def _span_text(cov: dict[str, Any]) -> str:
+    def fmt(v: float | None) -> str:
+        return "-" if v is None else f"{v:.3f}"
+
+    return (f"scans {fmt(cov['scan_start'])}..{fmt(cov['scan_end'])} s, "
+            f"poses {fmt(cov['pose_start'])}..{fmt(cov['pose_end'])} s")
+
+
+# -- text --------------------------------------------------------------------------------------
+
+
+def format_inspect(report: dict) -> str:
+    """The report as text for a terminal."""
+    lines: list[str] = []
+    for log in report["logs"]:
+        lines += _format_log(log)
+        lines.append("")
+    lines += _format_scans(report)
+    lines.append("")
+    lines += _format_tf(report["tf"])
+    lines.append("")
+    lines += _format_build(report)
+    if report["warnings"]:
+        lines.append("")
+        lines.append("Warnings:")
+        lines += [f"  - {w}" for w in report["warnings"]]
+    return "\n".join(lines) + "\n"
+
+
+def _num(value: float | None, fmt: str = ".3f") -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def _format_log(log: dict[str, Any]) -> list[str]:
+    lines = [
+        f"Log:        {log['path']}",
+        f"Container:  {log['container']}, {log['serialization']} serialisation",
+        f"Duration:   {_num(log['duration'])} s  ({_num(log['start'])} .. {_num(log['end'])})",
+        f"Messages:   {log['messages']}",
+        "Topics:",
+    ]
+    width = max((len(t["name"]) for t in log["topics"]), default=0)
+    type_width = max((len(t["type"]) for t in log["topics"]), default=0)
+    lines += [f"  {t['name']:<{width}}  {t['type']:<{type_width}}  {t['count']:>8}" for t in log["topics"]]
+    return lines
+
+
+def _format_scans(report: dict[str, Any]) -> list[str]:
+    if not report["scan_topics"]:
+        return ["Scan topics: none"]
+    lines = ["Scan topics:"]
+    for s in report["scan_topics"]:
+        head = f"  {s['topic']} ({s['type'].split('/')[-1]}, {s['count']} messages)"
+        if "error" in s:
+            lines.append(f"{head}: {s['error']}")
+        elif "beams" in s:
+            lines.append(
+                f"{head}: frame {s['frame']}, {s['beams']} beams, angles {math.degrees(s['angle_min']):.2f} .. "
+                f"{math.degrees(s['angle_max']):.2f} deg (step {math.degrees(s['angle_increment']):.3f}), "
+                f"ranges {s['range_min']:.2f} .. {s['range_max']:.2f} m, time increment {s['time_increment']:.2e} s")
+        else:
+            lines.append(
+                f"{head}: frame {s['frame']}, {s['height']} x {s['width']} points ({s['finite_points']} finite), "
+                f"fields {', '.join(s['fields'])}, z {_num(s['z_min'], '.2f')} .. {_num(s['z_max'], '.2f')} m")
+    return lines
+
+
+def _format_tf(tf: dict[str, Any]) -> list[str]:
+    if not tf["transforms"]:
+        return ["TF tree: no transforms"]
+    children: dict[str, list[dict[str, Any]]] = {}
+    for edge in tf["transforms"]:
+        children.setdefault(edge["parent"], []).append(edge)
+    lines = ["TF tree:"]
+
+    def walk(frame: str, depth: int) -> None:
+        for edge in sorted(children.get(frame, []), key=lambda e: e["child"]):
+            kind = "static" if edge["static"] else (
+                f"{edge['count']} samples, {_num(edge['start'])} .. {_num(edge['end'])} s")
+            lines.append(f"  {'  ' * depth}{edge['child']}  ({kind})")
+            walk(edge["child"], depth + 1)
+
+    for root in tf["roots"]:
+        lines.append(f"  {root}")
+        walk(root, 1)
+    return lines
+
+
+def _format_build(report: dict[str, Any]) -> list[str]:
+    poses, cov = report["poses"], report["coverage"]
+    if poses["source"] is None:
+        return ["Build would use: nothing (see the warnings)"]
+    source = poses["source"] + (f" {poses['topic']}" if poses["topic"] else "")
+    lines = [
+        "Build would use:",
+        f"  scans        {report['scan_topic']} (frame {poses['scan_frame']})",
+        f"  poses        {source}",
+        f"  fixed frame  {poses['fixed_frame']}",
+    ]
+    if cov:
+        lines.append(f"  coverage     {cov['with_pose']} of {cov['scans']} scans have a pose")
+    return lines

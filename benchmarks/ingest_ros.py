@@ -1,0 +1,128 @@
+"""Decode speed of the ROS readers: LaserScans -> Scan objects per second, per container.
+
+Writes N LaserScans of B beams (with /tf, /tf_static and /odom, as `abhm simulate` does) to every
+container in a temporary folder, then times ``read_ros_scans`` over each: the whole read, i.e. the
+pose pass (tf) plus streaming and decoding the scans with their poses. With ``--samples`` it also
+times decode + ``samples.build_samples`` (the ingest the README states). Each read runs in a fresh
+process whose peak resident memory is reported: it does not grow with the log's length.
+
+    .venv/bin/python benchmarks/ingest_ros.py                 # 20,000 scans x 1081 beams
+    .venv/bin/python benchmarks/ingest_ros.py --scans 2000 --containers ros1,mcap --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from abhm_cli.formats.ros import RosOptions, RosStats, read_ros_scans  # noqa: E402
+from abhm_cli.formats.ros_write import CONTAINERS, write_ros_log  # noqa: E402
+from abhm_cli.scan import Scan  # noqa: E402
+
+NAMES = {"ros1": "log.bag", "ros2-sqlite3": "log_db3", "ros2-mcap": "log_mcap", "mcap": "log.mcap",
+         "mcap-ros1": "log_ros1.mcap"}
+
+
+def simulated(n: int, beams: int, seed: int = 0) -> list[Scan]:
+    """A robot driving a circle at 40 Hz; smooth ranges with sensor noise, different in every scan
+    (so that compressed containers compress like real data, not like repeated rows)."""
+    rng = np.random.default_rng(seed)
+    angles = np.linspace(-3 * math.pi / 4, 3 * math.pi / 4, beams)
+    scans = []
+    for i in range(n):
+        ranges = 6.0 + 3.0 * np.sin(3 * angles + 0.002 * i) + rng.normal(0.0, 0.01, beams)
+        ranges[rng.random(beams) < 0.02] = 30.0  # a few no-returns
+        scans.append(Scan(i, 1000.0 + 0.025 * i, 5 * math.cos(0.001 * i), 5 * math.sin(0.001 * i),
+                          0.001 * i + math.pi / 2, angles, ranges.astype(np.float32), 30.0))
+    return scans
+
+
+def peak_rss_mb() -> float:
+    """VmHWM of this process (ru_maxrss would carry over the forking parent's peak on Linux)."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def time_read(path: Path, samples: bool) -> dict[str, float]:
+    """One read in this (fresh) process: scans/s and the peak resident memory."""
+    stats = RosStats()
+    start = time.perf_counter()
+    scans = read_ros_scans([path], RosOptions(), stats)
+    points = 0
+    if samples:
+        from abhm_cli.config import SampleSettings
+        from abhm_cli.samples import build_samples
+
+        points = len(build_samples(scans, SampleSettings(), seed=0))
+    else:
+        for _ in scans:
+            pass
+    seconds = time.perf_counter() - start
+    return {"scans": float(stats.scans), "seconds": seconds, "scans_per_s": stats.scans / seconds,
+            "peak_rss_mb": peak_rss_mb(), "points": float(points)}
+
+
+def read_in_subprocess(path: Path, samples: bool) -> dict[str, float]:
+    command = [sys.executable, __file__, "--read", str(path)] + (["--samples"] if samples else [])
+    done = subprocess.run(command, capture_output=True, text=True, check=True)
+    return json.loads(done.stdout)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scans", type=int, default=20_000)
+    parser.add_argument("--beams", type=int, default=1081)
+    parser.add_argument("--containers", default=",".join(CONTAINERS))
+    parser.add_argument("--samples", action="store_true", help="also time decode + build_samples")
+    parser.add_argument("--repeat", type=int, default=1, help="reads per container (the best is kept)")
+    parser.add_argument("--json", type=Path, help="write the figures here as JSON")
+    parser.add_argument("--read", type=Path, help=argparse.SUPPRESS)  # internal: one timed read
+    args = parser.parse_args()
+    if args.read:
+        print(json.dumps(time_read(args.read, args.samples)))
+        return
+    containers = [c for c in args.containers.split(",") if c]
+    scans = simulated(args.scans, args.beams)
+    results: dict[str, dict[str, float]] = {}
+    print(f"{args.scans} LaserScans x {args.beams} beams, each read in a fresh process (best of {args.repeat})")
+    with tempfile.TemporaryDirectory(prefix="abhm-bench-") as tmp:
+        for container in containers:
+            path = Path(tmp) / NAMES[container]
+            start = time.perf_counter()
+            write_ros_log(path, scans, container=container)
+            written = time.perf_counter() - start
+            size = sum(p.stat().st_size for p in ([path] if path.is_file() else path.iterdir()))
+            runs = [read_in_subprocess(path, samples=False) for _ in range(args.repeat)]
+            row = {**min(runs, key=lambda r: r["seconds"]), "write_seconds": written, "size_mb": size / 2**20}
+            if args.samples:
+                row["ingest_scans_per_s"] = read_in_subprocess(path, samples=True)["scans_per_s"]
+            results[container] = row
+            line = (f"{container:13s} {row['scans']:7.0f} scans  decode {row['scans_per_s']:8.0f} scans/s "
+                    f"({row['seconds']:.2f} s)  peak RSS {row['peak_rss_mb']:.0f} MB  file {row['size_mb']:.0f} MB")
+            if args.samples:
+                line += f"  decode+samples {row['ingest_scans_per_s']:.0f} scans/s"
+            print(line, flush=True)
+    if args.json:
+        meta = {"scans": args.scans, "beams": args.beams, "python": platform.python_version(),
+                "machine": platform.machine(), "processor": platform.processor()}
+        args.json.write_text(json.dumps({"settings": meta, "results": results}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
