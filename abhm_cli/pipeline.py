@@ -34,7 +34,7 @@ from abhm_cli.model.build import hinge_bounds, make_model
 from abhm_cli.model.priors import Priors
 from abhm_cli.progress import Progress
 from abhm_cli.samples import SampleStats, build_samples, holdout_blocks
-from abhm_cli.scan import LabelledPoints, Scan
+from abhm_cli.scan import FreeSegments, Samples, Scan
 from abhm_cli.train import Trainer, TrainResult, history_array
 
 if TYPE_CHECKING:
@@ -101,13 +101,13 @@ def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats 
         yield scan
 
 
-def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats) -> LabelledPoints:
+def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats) -> Samples:
     """Labelled samples from every input: scans are sampled, labelled-point files taken as they are."""
     parts = []
     if any(i.format != "csv-points" for i in inputs):
         ros_stats = RosStats()
         scans = iter_scans(inputs, settings, ros_stats)
-        parts.append(build_samples(scans, settings.samples, settings.train.seed, stats))
+        parts.append(build_samples(scans, settings.samples, stats))
         if ros_stats.scan_topic:
             stats.reader = ros_stats.summary()
             stats.scans_skipped = dict(ros_stats.skipped)
@@ -118,15 +118,15 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
             points = read_points(item.path)
             points.scan = points.scan + offset
             offset = int(points.scan.max()) + 1 if len(points) else offset
-            parts.append(points)
             stats.occupied_points += int(points.occupied.sum())
             stats.free_points += int(len(points) - points.occupied.sum())
             stats.sources[item.path.name] = len(points)
-    points = LabelledPoints.concatenate(parts)
-    if len(points) == 0:
+            parts.append(Samples(points, FreeSegments.empty()))
+    samples = Samples.concatenate(parts)
+    if len(samples) == 0:
         names = ", ".join(i.path.name for i in inputs)
         raise InputError(inputs[0].path if len(inputs) == 1 else names, f"no usable scans ({stats.summary()})")
-    return points
+    return samples
 
 
 # -- build -------------------------------------------------------------------------------------
@@ -170,13 +170,13 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     if resume:
         _check_same_inputs(out_dir, inputs)
     stats = SampleStats()
-    points = load_samples(inputs, settings, stats)
+    samples = load_samples(inputs, settings, stats)
 
     holdout = parse_holdout(settings.holdout.spec)
     held = np.zeros(0, dtype=np.int64)
     if holdout is not None:
-        held = holdout_blocks(points.scan, holdout[0], holdout[1], settings.train.seed)
-    train_points = points.select(~np.isin(points.scan, held))
+        held = holdout_blocks(samples.scan_indices(), holdout[0], holdout[1], settings.train.seed)
+    train = samples.without_scans(held)
 
     if force and not resume and out_dir.exists():
         for name in (MODEL_FILE, CHECKPOINT_FILE, ELBO_FILE, ELBO_IMAGE, STATE_FILE):
@@ -187,10 +187,11 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     with atomic_open(out_dir / STATE_FILE) as handle:
         json.dump({"inputs": [i.to_dict() for i in inputs]}, handle, indent=2)
 
-    bounds = hinge_bounds(train_points.xy, settings.model.bounds_margin)
+    extent = train.extent_points()
+    bounds = hinge_bounds(extent, settings.model.bounds_margin)
     torch.manual_seed(settings.train.seed)
-    model = make_model(bounds, settings.model, float(train_points.occupied.mean()), settings.train.seed)
-    trainer = Trainer(model, train_points, settings.train, checkpoint)
+    model = make_model(bounds, settings.model, train.occupied_fraction, settings.train.seed)
+    trainer = Trainer(model, train, settings.train, checkpoint)
     if progress:
         progress.total = settings.train.iterations
     result = trainer.train(progress, resume=resume)
@@ -203,7 +204,7 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     if len(elbo) > 1:
         render.save_image(render.line_plot(elbo[:, 0], elbo[:, 1], "ELBO per training point", "step", "ELBO / N"),
                           out_dir / ELBO_IMAGE)
-    data_bounds = hinge_bounds(train_points.xy, 0.0)
+    data_bounds = hinge_bounds(extent, 0.0)
     meta = {
         "abhm_version": __version__,
         "settings": settings.to_dict(),
@@ -225,10 +226,10 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
             "steps": result.steps,
             "seconds": round(result.seconds, 3),
             "resumed_from": result.resumed_from,
-            "samples": len(points),
-            "train_samples": len(train_points),
-            "occupied": int(train_points.occupied.sum()),
-            "free": int(len(train_points) - train_points.occupied.sum()),
+            "samples": len(samples),
+            "train_samples": len(train),
+            "occupied": train.occupied,
+            "free": len(train) - train.occupied,
             "final_elbo_per_point": float(elbo[-1, 1]) if len(elbo) else None,
             "sample_stats": stats.to_dict(),
         },
@@ -238,7 +239,7 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     arrays["elbo"] = elbo
     save_model(model_path, arrays, meta)
     files = [model_path, out_dir / CONFIG_FILE, out_dir / ELBO_FILE, checkpoint]
-    return BuildResult(out_dir, model_path, len(points), len(train_points), int(held.shape[0]), model.hinges,
+    return BuildResult(out_dir, model_path, len(samples), len(train), int(held.shape[0]), model.hinges,
                        result, time.monotonic() - started, stats, files)
 
 
@@ -255,8 +256,8 @@ def _check_same_inputs(out_dir: Path, inputs: list[InputFile]) -> None:
 def write_samples(paths: list[Path], out: Path, settings: Settings, *, force: bool = False) -> SampleStats:
     check_writable(out, force)
     stats = SampleStats()
-    points = load_samples(describe_inputs(paths), settings, stats)
-    write_points(out, points)
+    samples = load_samples(describe_inputs(paths), settings, stats)
+    write_points(out, samples.materialise(settings.train.seed))
     return stats
 
 

@@ -1,10 +1,12 @@
 """Scans -> labelled free/occupied points, the hold-out split and the evaluation test points.
 
 Training samples: the endpoint of every valid beam shorter than the max range is occupied; free
-points are drawn uniformly at random along the beam (``free_per_metre``, at least
-``min_free_per_beam``) up to ``hit_margin`` before the hit. A beam at or beyond the max range has no
-endpoint and gives free points up to ``no_return_free_cap``. NaN, inf, zero and negative ranges are
-dropped and counted. Beams are processed in batches of scans so the cost per scan stays small.
+points lie uniformly at random along the beam (``free_per_metre``, at least ``min_free_per_beam``)
+up to ``hit_margin`` before the hit. A beam at or beyond the max range has no endpoint and gives
+free points up to ``no_return_free_cap``. NaN, inf, zero and negative ranges are dropped and counted.
+The free points are kept as segments (``FreeSegments``, with their counts): training draws fresh
+points from them every epoch, and ``Samples.materialise`` draws one seeded set. Beams are processed
+in batches of scans, with the beam directions' trigonometry shared by scans of one geometry.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from abhm_cli.config import SampleSettings
-from abhm_cli.scan import LabelledPoints, Scan
+from abhm_cli.scan import FreeSegments, LabelledPoints, Samples, Scan
 
 BATCH_SCANS = 512
 
@@ -66,6 +68,7 @@ class _Beams:
     r: np.ndarray
     t: np.ndarray
     scan: np.ndarray
+    max_range: np.ndarray
 
 
 def _batches(scans: Iterable[Scan], size: int) -> Iterator[list[Scan]]:
@@ -79,43 +82,58 @@ def _batches(scans: Iterable[Scan], size: int) -> Iterator[list[Scan]]:
         yield batch
 
 
-def _valid_beams(batch: list[Scan], stats: SampleStats | None) -> tuple[_Beams, np.ndarray]:
-    """Concatenate a batch's beams, drop invalid ranges; returns beams and each beam's max range."""
+def _directions(batch: list[Scan]) -> tuple[np.ndarray, np.ndarray]:
+    """cos / sin of every beam's direction in the fixed frame. Scans sharing one angle array (readers
+    share them between scans of one geometry) are rotated together: cos(a + theta) by the sum formula."""
+    theta = np.array([s.theta for s in batch])
+    first = batch[0].angles
+    if all(s.angles is first for s in batch):
+        c, sn = np.cos(first), np.sin(first)
+        ct, st = np.cos(theta)[:, None], np.sin(theta)[:, None]
+        return (c * ct - sn * st).ravel(), (sn * ct + c * st).ravel()
+    a = np.concatenate([s.angles + s.theta for s in batch])
+    return np.cos(a), np.sin(a)
+
+
+def _valid_beams(batch: list[Scan], stats: SampleStats | None) -> _Beams:
+    """Concatenate a batch's beams, drop invalid ranges, rotate beam directions into the fixed frame."""
     counts = np.array([s.ranges.shape[0] for s in batch])
-    ranges = np.concatenate([s.ranges for s in batch]) if batch else np.zeros(0)
-    angles = np.concatenate([s.angles + s.theta for s in batch]) if batch else np.zeros(0)
+    ranges = np.concatenate([s.ranges for s in batch]).astype(np.float64, copy=False)
+    dx, dy = _directions(batch)
     owner = np.repeat(np.arange(len(batch)), counts)
-    nan = np.isnan(ranges)
-    inf = np.isinf(ranges)
-    nonpos = ~nan & ~inf & (ranges <= 0)
-    valid = ~(nan | inf | nonpos)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(ranges) & (ranges > 0)
+    n_valid = int(valid.sum())
     if stats is not None:
         stats.scans_read += len(batch)
         stats.beams_read += int(ranges.shape[0])
-        stats.beams_dropped_nan += int(nan.sum())
-        stats.beams_dropped_inf += int(inf.sum())
-        stats.beams_dropped_nonpositive += int(nonpos.sum())
-        per_scan_valid = np.bincount(owner[valid], minlength=len(batch))
-        stats.scans_used += int((per_scan_valid > 0).sum())
-        stats.scans_without_valid_beams += int((per_scan_valid == 0).sum())
-        stats.beams_used += int(valid.sum())
+        stats.beams_used += n_valid
+        if n_valid < ranges.shape[0]:
+            nan = int(np.isnan(ranges).sum())
+            inf = int(np.isinf(ranges).sum())
+            stats.beams_dropped_nan += nan
+            stats.beams_dropped_inf += inf
+            stats.beams_dropped_nonpositive += int(ranges.shape[0]) - n_valid - nan - inf
+            per_scan_valid = np.bincount(owner[valid], minlength=len(batch))
+            without = int((per_scan_valid == 0).sum())
+        else:
+            without = 0
+        stats.scans_used += len(batch) - without
+        stats.scans_without_valid_beams += without
         for s in batch:
             stats.sources[s.source] = stats.sources.get(s.source, 0) + 1
-    owner = owner[valid]
-    ox = np.array([s.x for s in batch])[owner]
-    oy = np.array([s.y for s in batch])[owner]
-    a = angles[valid]
-    beams = _Beams(
-        ox=ox,
-        oy=oy,
-        dx=np.cos(a),
-        dy=np.sin(a),
-        r=ranges[valid],
+    if n_valid < ranges.shape[0]:
+        owner, ranges, dx, dy = owner[valid], ranges[valid], dx[valid], dy[valid]
+    return _Beams(
+        ox=np.array([s.x for s in batch])[owner],
+        oy=np.array([s.y for s in batch])[owner],
+        dx=dx,
+        dy=dy,
+        r=ranges,
         t=np.array([s.t for s in batch])[owner],
         scan=np.array([s.index for s in batch], dtype=np.int64)[owner],
+        max_range=np.array([s.max_range for s in batch])[owner],
     )
-    max_ranges = np.array([s.max_range for s in batch])[owner]
-    return beams, max_ranges
 
 
 def _points_along(beams: _Beams, select: np.ndarray, lengths: np.ndarray, counts: np.ndarray, rng: np.random.Generator) -> LabelledPoints:
@@ -127,33 +145,106 @@ def _points_along(beams: _Beams, select: np.ndarray, lengths: np.ndarray, counts
     )
 
 
-def build_samples(
-    scans: Iterable[Scan], settings: SampleSettings, seed: int, stats: SampleStats | None = None
-) -> LabelledPoints:
-    rng = np.random.default_rng(seed)
-    parts: list[LabelledPoints] = []
+def build_samples(scans: Iterable[Scan], settings: SampleSettings, stats: SampleStats | None = None) -> Samples:
+    """Hits as labelled points and the free space before them as segments (drawn from in training).
+
+    Scan indices must count 0, 1, 2, ... in the order given (``pipeline.iter_scans`` does this).
+    """
+    hits: list[tuple[np.ndarray, ...]] = []
+    segments: list[tuple[np.ndarray, ...]] = []
+    per_scan: list[tuple[np.ndarray, ...]] = []
+    seen = 0
     for batch in _batches(scans, BATCH_SCANS):
-        beams, sensor_max = _valid_beams(batch, stats)
-        limit = np.minimum(sensor_max, settings.max_range)
-        hit = beams.r < limit
-        if stats is not None:
-            stats.beams_no_return += int((~hit).sum())
-        parts.append(
-            LabelledPoints(
-                beams.t[hit], beams.ox[hit] + beams.r[hit] * beams.dx[hit], beams.oy[hit] + beams.r[hit] * beams.dy[hit],
-                np.ones(int(hit.sum()), np.uint8), beams.scan[hit],
-            )
-        )
-        free_len = np.where(hit, beams.r - settings.hit_margin, np.minimum(beams.r, settings.no_return_free_cap))
-        free_len = np.maximum(free_len, 0.0)
-        counts = np.maximum(np.rint(free_len * settings.free_per_metre).astype(np.int64), settings.min_free_per_beam)
-        counts[free_len <= 0] = 0
-        parts.append(_points_along(beams, counts > 0, free_len[counts > 0], counts[counts > 0], rng))
-    points = LabelledPoints.concatenate(parts)
+        if batch[0].index != seen or batch[-1].index != seen + len(batch) - 1:
+            raise ValueError("scan indices must count 0, 1, 2, ... in order")
+        seen += len(batch)
+        t = np.array([s.t for s in batch])
+        x = np.array([s.x for s in batch])
+        y = np.array([s.y for s in batch])
+        per_scan.append((t, x, y))
+        index = np.arange(batch[0].index, batch[0].index + len(batch), dtype=np.int32)
+        first = batch[0].angles
+        if all(s.angles is first for s in batch):
+            grid = _uniform_batch(batch, first, settings, t, x, y, index, stats)
+        else:
+            grid = _mixed_batch(batch, settings, index, stats)
+        hits.append(grid[0])
+        segments.append(grid[1])
+    columns = [np.concatenate([h[i] for h in hits]) if hits else np.zeros(0) for i in range(3)]
+    scan_t, scan_x, scan_y = ([np.concatenate([p[i] for p in per_scan]) if per_scan else np.zeros(0)] for i in range(3))
+    scan = columns[2].astype(np.int64)
+    points = LabelledPoints(scan_t[0][scan], columns[0], columns[1], np.ones(scan.shape[0], np.uint8), scan)
+    free = FreeSegments.from_chunks(segments, scan_t[0], scan_x[0], scan_y[0])
+    samples = Samples(points, free)
     if stats is not None:
-        stats.occupied_points += int(points.occupied.sum())
-        stats.free_points += int(len(points) - points.occupied.sum())
-    return points
+        stats.occupied_points += samples.occupied
+        stats.free_points += free.points
+    return samples
+
+
+def _uniform_batch(batch: list[Scan], angles: np.ndarray, settings: SampleSettings, t: np.ndarray, x: np.ndarray,
+                   y: np.ndarray, index: np.ndarray, stats: SampleStats | None):
+    """Scans sharing one angle array, as (scans, beams) grids: no per-beam gathers."""
+    r = np.stack([s.ranges for s in batch]).astype(np.float32, copy=False)
+    theta = np.array([s.theta for s in batch])
+    c, sn = np.cos(angles).astype(np.float32), np.sin(angles).astype(np.float32)
+    ct, st = np.cos(theta).astype(np.float32)[:, None], np.sin(theta).astype(np.float32)[:, None]
+    dx = c * ct - sn * st
+    dy = sn * ct + c * st
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(r) & (r > 0)
+        limit = np.minimum(np.array([s.max_range for s in batch]), settings.max_range)[:, None]
+        hit = valid & (r < limit)
+        free_len = np.where(hit, r - np.float32(settings.hit_margin), np.minimum(r, np.float32(settings.no_return_free_cap)))
+        keep = valid & (free_len > 0)
+    rows = np.broadcast_to(index[:, None], r.shape)
+    hit_rows = rows[hit]
+    local = hit_rows - index[0]
+    # Select first, then widen: the hit coordinates are float64, the beam geometry float32.
+    hx = x[local] + (r * dx)[hit]
+    hy = y[local] + (r * dy)[hit]
+    length = free_len[keep]
+    counts = np.rint(length * np.float32(settings.free_per_metre)).astype(np.int32)
+    np.maximum(counts, settings.min_free_per_beam, out=counts)
+    if stats is not None:
+        _count(stats, batch, r, valid, int(hit_rows.shape[0]))
+    return (hx, hy, hit_rows), (rows[keep], dx[keep], dy[keep], length, counts)
+
+
+def _mixed_batch(batch: list[Scan], settings: SampleSettings, index: np.ndarray, stats: SampleStats | None):
+    """Scans of differing geometry: beams concatenated, per-beam gathers of the scan values."""
+    beams = _valid_beams(batch, stats)
+    hit = beams.r < np.minimum(beams.max_range, settings.max_range)
+    r = beams.r[hit]
+    if stats is not None:
+        stats.beams_no_return += int(hit.shape[0] - r.shape[0])
+    free_len = np.where(hit, beams.r - settings.hit_margin, np.minimum(beams.r, settings.no_return_free_cap))
+    keep = free_len > 0
+    length = free_len[keep].astype(np.float32)
+    counts = np.maximum(np.rint(length * settings.free_per_metre), settings.min_free_per_beam).astype(np.int32)
+    return ((beams.ox[hit] + r * beams.dx[hit], beams.oy[hit] + r * beams.dy[hit], beams.scan[hit]),
+            (beams.scan[keep].astype(np.int32), beams.dx[keep].astype(np.float32), beams.dy[keep].astype(np.float32),
+             length, counts))
+
+
+def _count(stats: SampleStats, batch: list[Scan], r: np.ndarray, valid: np.ndarray, hits: int) -> None:
+    n_valid = int(valid.sum())
+    stats.scans_read += len(batch)
+    stats.beams_read += int(r.size)
+    stats.beams_used += n_valid
+    stats.beams_no_return += n_valid - hits
+    without = 0
+    if n_valid < r.size:
+        nan = int(np.isnan(r).sum())
+        inf = int(np.isinf(r).sum())
+        stats.beams_dropped_nan += nan
+        stats.beams_dropped_inf += inf
+        stats.beams_dropped_nonpositive += int(r.size) - n_valid - nan - inf
+        without = int((~valid.any(axis=1)).sum())
+    stats.scans_used += len(batch) - without
+    stats.scans_without_valid_beams += without
+    for s in batch:
+        stats.sources[s.source] = stats.sources.get(s.source, 0) + 1
 
 
 def evaluation_points(scans: Iterable[Scan], seed: int, max_range: float = 40.0, margin: float = 0.1) -> LabelledPoints:
@@ -165,7 +256,7 @@ def evaluation_points(scans: Iterable[Scan], seed: int, max_range: float = 40.0,
     rng = np.random.default_rng(seed)
     parts: list[LabelledPoints] = []
     for batch in _batches(scans, BATCH_SCANS):
-        beams, _ = _valid_beams(batch, None)
+        beams = _valid_beams(batch, None)
         keep = beams.r < max_range
         r = beams.r[keep]
         sel = np.flatnonzero(keep)

@@ -24,7 +24,7 @@ from abhm_cli.config import TrainSettings
 from abhm_cli.model.abhm import ABHM
 from abhm_cli.model.neighbours import CellTable
 from abhm_cli.progress import Progress
-from abhm_cli.scan import LabelledPoints
+from abhm_cli.scan import Samples
 
 HISTORY_EVERY = 10
 _EPOCH_STREAM = 0x5EED0001
@@ -69,15 +69,23 @@ def learning_rate(settings: TrainSettings, step: int) -> float:
 
 
 class Trainer:
-    def __init__(self, model: ABHM, points: LabelledPoints, settings: TrainSettings, checkpoint: Path) -> None:
-        if len(points) == 0:
+    def __init__(self, model: ABHM, samples: Samples, settings: TrainSettings, checkpoint: Path) -> None:
+        if len(samples) == 0:
             raise ValueError("no training points")
         self.model = model
         self.settings = settings
         self.checkpoint = checkpoint
-        self.xy = torch.as_tensor(points.xy, dtype=torch.float32)
-        self.y = torch.as_tensor(points.occupied, dtype=torch.float32)
-        self.n = int(self.xy.shape[0])
+        # Index space: [0, P) are the explicit points, [P, N) the free points the segments stand for.
+        self.xy = torch.as_tensor(samples.points.xy, dtype=torch.float32)
+        self.y = torch.as_tensor(samples.points.occupied, dtype=torch.float32)
+        free = samples.free
+        self.free_scan = torch.as_tensor(free.scan, dtype=torch.int64)
+        self.scan_origin = torch.as_tensor(np.stack([free.scan_x, free.scan_y], axis=1), dtype=torch.float32)
+        self.free_direction = torch.as_tensor(np.stack([free.dx, free.dy], axis=1), dtype=torch.float32)
+        self.free_length = torch.as_tensor(free.length, dtype=torch.float32)
+        self.free_ends = torch.cumsum(torch.as_tensor(free.count, dtype=torch.int64), 0)
+        self.explicit = int(self.xy.shape[0])
+        self.n = len(samples)
         self.batch = min(settings.batch_size, self.n)
         self.steps_per_epoch = math.ceil(self.n / self.batch)
         self.optimizer = torch.optim.Adam(_param_groups(model, settings.learning_rate), lr=settings.learning_rate)
@@ -120,6 +128,20 @@ class Trainer:
             self._epoch = epoch
         return self._perm[offset * self.batch : (offset + 1) * self.batch]
 
+    def _points(self, idx: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Coordinates and labels of a minibatch; free points are drawn afresh along their segments."""
+        explicit = idx < self.explicit
+        if bool(explicit.all()):
+            return self.xy[idx], self.y[idx]
+        xy = torch.empty(idx.shape[0], 2)
+        y = torch.zeros(idx.shape[0])
+        xy[explicit] = self.xy[idx[explicit]]
+        y[explicit] = self.y[idx[explicit]]
+        segment = torch.searchsorted(self.free_ends, idx[~explicit] - self.explicit, right=True)
+        d = torch.rand(segment.shape[0], generator=generator) * self.free_length[segment]
+        xy[~explicit] = self.scan_origin[self.free_scan[segment]] + d[:, None] * self.free_direction[segment]
+        return xy, y
+
     def _set_learning_rates(self, step: int) -> None:
         warm = step < int(self.settings.warmup_fraction * self.settings.iterations)
         lr = learning_rate(self.settings, step)
@@ -132,8 +154,8 @@ class Trainer:
             self.table_positions = self.model.position_mean.detach().clone()
             self.table = CellTable(self.table_positions, self.model.radius)
         idx = self._batch_indices(step)
-        xy, y = self.xy[idx], self.y[idx]
         noise = _generator(_NOISE_STREAM, self.settings.seed, step)
+        xy, y = self._points(idx, noise)
         mean, var = self.model.logit_moments(xy, self.table.candidates(xy), noise)
         logits = mean + var.sqrt() * torch.randn(mean.shape, generator=noise)
         nll = torch.nn.functional.binary_cross_entropy_with_logits(logits, y, reduction="mean")

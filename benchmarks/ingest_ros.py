@@ -69,7 +69,7 @@ def time_read(path: Path, samples: bool) -> dict[str, float]:
         from abhm_cli.config import SampleSettings
         from abhm_cli.samples import build_samples
 
-        points = len(build_samples(scans, SampleSettings(), seed=0))
+        points = len(build_samples(scans, SampleSettings()))
     else:
         for _ in scans:
             pass

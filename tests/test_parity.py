@@ -18,7 +18,7 @@ INTEL_CONTAINERS = ["intel_gfs.bag", "intel_gfs_db3", "intel_gfs_mcap", "intel_g
 def occupied(path: Path, max_range: float) -> np.ndarray:
     settings = Settings()
     settings.samples.max_range = max_range
-    points = load_samples(describe_inputs([path]), settings, SampleStats())
+    points = load_samples(describe_inputs([path]), settings, SampleStats()).points
     return points.select(points.occupied == 1).xy
 
 

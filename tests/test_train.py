@@ -8,7 +8,7 @@ from abhm_cli.config import ModelSettings, TrainSettings
 from abhm_cli.metrics import roc_auc
 from abhm_cli.model.build import make_model
 from abhm_cli.model.abhm import posterior_arrays
-from abhm_cli.scan import LabelledPoints
+from abhm_cli.scan import FreeSegments, LabelledPoints, Samples
 from abhm_cli.train import Trainer, TrainingInterrupted
 
 
@@ -22,12 +22,25 @@ def wall_points(n: int = 3000, seed: int = 0) -> LabelledPoints:
     return LabelledPoints(np.arange(len(y)) // 100, xy[:, 0], xy[:, 1], y)
 
 
-def trainer(tmp_path, points: LabelledPoints, iterations: int = 60, **model_kwargs) -> Trainer:
+def wall_samples(seed: int = 0) -> Samples:
+    """Hits on the wall as points; free space as segments from x = -1 towards the wall."""
+    rng = np.random.default_rng(seed)
+    points = wall_points(seed=seed)
+    hits = points.select(points.occupied == 1)
+    n = 300
+    oy = rng.uniform(-1, 1, n)
+    free = FreeSegments(np.arange(n, dtype=np.int32), np.ones(n, np.float32), np.zeros(n, np.float32),
+                        np.full(n, 1.8, np.float32), np.full(n, 6, np.int32), np.zeros(n), np.full(n, -1.0), oy)
+    return Samples(hits, free)
+
+
+def trainer(tmp_path, points: LabelledPoints | Samples, iterations: int = 60, **model_kwargs) -> Trainer:
+    samples = points if isinstance(points, Samples) else Samples(points, FreeSegments.empty())
     settings = ModelSettings(hinge_spacing=0.4, **model_kwargs)
     torch.manual_seed(0)
-    model = make_model((-1.2, -1.2, 1.6, 1.2), settings, float(points.occupied.mean()), 0)
+    model = make_model((-1.2, -1.2, 1.6, 1.2), settings, samples.occupied_fraction, 0)
     train = TrainSettings(iterations=iterations, batch_size=256, checkpoint_every=25, neighbour_refresh=10)
-    return Trainer(model, points, train, tmp_path / "checkpoint.pt")
+    return Trainer(model, samples, train, tmp_path / "checkpoint.pt")
 
 
 def test_training_separates_the_wall_from_free_space(tmp_path) -> None:
@@ -41,8 +54,21 @@ def test_training_separates_the_wall_from_free_space(tmp_path) -> None:
     assert roc_auc(p.numpy(), test.occupied) > 0.95
 
 
+def test_free_segments_train_like_materialised_points(tmp_path) -> None:
+    t = trainer(tmp_path, wall_samples(), iterations=150)
+    assert t.n == 1000 + 1800
+    xy, y = t._points(torch.arange(t.n), torch.Generator().manual_seed(0))
+    free = xy[t.explicit:]
+    assert float(y[t.explicit:].sum()) == 0 and float(y[: t.explicit].mean()) == 1
+    assert float(free[:, 0].min()) >= -1.0 and float(free[:, 0].max()) <= 0.8 + 1e-6
+    t.train()
+    test = wall_points(seed=1)
+    p, _ = t.model.predict(torch.as_tensor(test.xy, dtype=torch.float32), t.model.table())
+    assert roc_auc(p.numpy(), test.occupied) > 0.95
+
+
 def test_same_seed_same_posterior(tmp_path) -> None:
-    points = wall_points()
+    points = wall_samples()
     a = trainer(tmp_path / "a", points)
     a.train()
     b = trainer(tmp_path / "b", points)
@@ -52,7 +78,7 @@ def test_same_seed_same_posterior(tmp_path) -> None:
 
 
 def test_interrupted_and_resumed_equals_uninterrupted(tmp_path) -> None:
-    points = wall_points()
+    points = wall_samples()
     full = trainer(tmp_path / "full", points, iterations=70)
     full.train()
 
