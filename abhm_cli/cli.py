@@ -248,16 +248,17 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the test-point sampling.")
 @click.option("--ogm-resolution", type=float, default=0.1, show_default=True)
 @click.option("--force", is_flag=True)
+@ros_options
 @handle_errors
 def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_truth: Path | None, baselines: str,
-             seed: int, ogm_resolution: float, force: bool) -> None:
+             seed: int, ogm_resolution: float, force: bool, **ros: Any) -> None:
     """AUC / MNLL / calibration of MODEL on held-out scans, a test log, or a ground truth."""
     from abhm_cli import evaluate as evaluation
     from abhm_cli import pipeline
 
     loaded = pipeline.open_model(model_path)
     options = evaluation.EvaluateOptions(seed=seed, baselines=[b.strip() for b in baselines.split(",") if b.strip()],
-                                         ogm_resolution=ogm_resolution)
+                                         ogm_resolution=ogm_resolution, ros_overrides=_ros_flags(ros))
     report = evaluation.evaluate(loaded, list(logs), out_dir, ground_truth=ground_truth, options=options, force=force)
     for r in report.data["results"]:
         _info(f"{r['method']}: AUC {r['auc']:.4f}  MNLL {r['mnll']:.4f}  ECE {r['ece']:.4f}")

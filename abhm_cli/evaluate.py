@@ -21,6 +21,7 @@ import numpy as np
 from abhm_cli import metrics, render
 from abhm_cli.atomic import atomic_open, check_writable
 from abhm_cli.baselines.ogm import OccupancyGrid, OccupancyGridSettings
+from abhm_cli.config import Settings, resolve_settings
 from abhm_cli.errors import InputError, UsageError
 from abhm_cli.formats.csv_points import read_points
 from abhm_cli.formats.ground_truth import load_ground_truth
@@ -40,6 +41,15 @@ class EvaluateOptions:
     ground_truth_points: int = 200_000
     ogm_resolution: float = 0.1
     reliability_bins: int = 10
+    # ROS reading options for the test logs (dotted "ros.*" settings); default: the build's.
+    ros_overrides: dict[str, Any] = field(default_factory=dict)
+
+
+def reading_settings(loaded: LoadedModel, options: EvaluateOptions) -> Settings:
+    """The build's settings, with the evaluation's ROS options on top."""
+    base = loaded.settings
+    overrides = {k: v for k, v in options.ros_overrides.items() if v is not None}
+    return resolve_settings(None, overrides, environ={}, base=base.to_dict()) if overrides else base
 
 
 @dataclass
@@ -82,7 +92,7 @@ def _test_set(loaded: LoadedModel, logs: list[Path], ground_truth: Path | None,
     if not logs:
         raise UsageError(None, "give the logs to evaluate on, or --ground-truth FILE")
     inputs = describe_inputs(logs)
-    settings = loaded.settings
+    settings = reading_settings(loaded, options)
     if [i.sha256 for i in inputs] == [i.sha256 for i in training]:
         if held.size == 0:
             raise UsageError(loaded.path, "the model held no scans out (build with --holdout), so its own logs "
