@@ -33,8 +33,8 @@ from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model
 from abhm_cli.model.priors import Priors
 from abhm_cli.progress import Progress
-from abhm_cli.samples import SampleStats, build_samples, holdout_blocks
-from abhm_cli.scan import FreeSegments, Samples, Scan
+from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks
+from abhm_cli.scan import Samples, Scan
 from abhm_cli.train import Trainer, TrainResult, history_array
 
 if TYPE_CHECKING:
@@ -107,7 +107,9 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
     if any(i.format != "csv-points" for i in inputs):
         ros_stats = RosStats()
         scans = iter_scans(inputs, settings, ros_stats)
-        parts.append(build_samples(scans, settings.samples, stats))
+        built = build_samples(scans, settings.samples, stats)
+        count_free(built, stats)
+        parts.append(built)
         if ros_stats.scan_topic:
             stats.reader = ros_stats.summary()
             stats.scans_skipped = dict(ros_stats.skipped)
@@ -121,7 +123,7 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
             stats.occupied_points += int(points.occupied.sum())
             stats.free_points += int(len(points) - points.occupied.sum())
             stats.sources[item.path.name] = len(points)
-            parts.append(Samples(points, FreeSegments.empty()))
+            parts.append(Samples(points))
     samples = Samples.concatenate(parts)
     if len(samples) == 0:
         names = ", ".join(i.path.name for i in inputs)

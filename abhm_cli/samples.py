@@ -4,20 +4,23 @@ Training samples: the endpoint of every valid beam shorter than the max range is
 points lie uniformly at random along the beam (``free_per_metre``, at least ``min_free_per_beam``)
 up to ``hit_margin`` before the hit. A beam at or beyond the max range has no endpoint and gives
 free points up to ``no_return_free_cap``. NaN, inf, zero and negative ranges are dropped and counted.
-The free points are kept as segments (``FreeSegments``, with their counts): training draws fresh
-points from them every epoch, and ``Samples.materialise`` draws one seeded set. Beams are processed
+The samples are kept compactly as the valid beams (``scan.Beams``): hits and free segments
+(``FreeSegments``, with their counts) derive from them, training draws fresh free points from the
+segments every epoch, and ``Samples.materialise`` draws one seeded set. Beams are processed
 in batches of scans, with the beam directions' trigonometry shared by scans of one geometry.
 """
 
 from __future__ import annotations
 
+import queue
+import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from abhm_cli.config import SampleSettings
-from abhm_cli.scan import FreeSegments, LabelledPoints, Samples, Scan
+from abhm_cli.scan import Beams, LabelledPoints, Samples, Scan
 
 BATCH_SCANS = 512
 
@@ -80,6 +83,51 @@ def _batches(scans: Iterable[Scan], size: int) -> Iterator[list[Scan]]:
             batch = []
     if batch:
         yield batch
+
+
+_END = object()
+
+
+def _prefetched_batches(scans: Iterable[Scan], size: int, depth: int = 4) -> Iterator[list[Scan]]:
+    """``_batches`` with the reader running in a background thread.
+
+    Decoding is mostly Python (it holds the GIL) while the sampler's large numpy operations release
+    it, so the two overlap on a second core. Order is kept; a reader's exception is re-raised here.
+    """
+    out: queue.Queue[object] = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(item: object) -> bool:
+        while not stop.is_set():
+            try:
+                out.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for batch in _batches(scans, size):
+                if not put(batch):
+                    return
+            put(_END)
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer
+            put(exc)
+
+    worker = threading.Thread(target=produce, name="abhm-reader", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = out.get()
+            if item is _END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item  # type: ignore[misc]
+    finally:
+        stop.set()
+        worker.join(timeout=5)
 
 
 def _directions(batch: list[Scan]) -> tuple[np.ndarray, np.ndarray]:
@@ -146,97 +194,82 @@ def _points_along(beams: _Beams, select: np.ndarray, lengths: np.ndarray, counts
 
 
 def build_samples(scans: Iterable[Scan], settings: SampleSettings, stats: SampleStats | None = None) -> Samples:
-    """Hits as labelled points and the free space before them as segments (drawn from in training).
+    """The labelled samples of the scans, as valid beams (hits and free segments derive from them).
 
     Scan indices must count 0, 1, 2, ... in the order given (``pipeline.iter_scans`` does this).
+    ``stats.free_points`` is left to the caller (``count_free``): it needs the joined beams.
     """
-    hits: list[tuple[np.ndarray, ...]] = []
-    segments: list[tuple[np.ndarray, ...]] = []
+    columns: list[tuple[np.ndarray, ...]] = []
     per_scan: list[tuple[np.ndarray, ...]] = []
     seen = 0
-    for batch in _batches(scans, BATCH_SCANS):
+    for batch in _prefetched_batches(scans, BATCH_SCANS):
         if batch[0].index != seen or batch[-1].index != seen + len(batch) - 1:
             raise ValueError("scan indices must count 0, 1, 2, ... in order")
         seen += len(batch)
-        t = np.array([s.t for s in batch])
-        x = np.array([s.x for s in batch])
-        y = np.array([s.y for s in batch])
-        per_scan.append((t, x, y))
-        index = np.arange(batch[0].index, batch[0].index + len(batch), dtype=np.int32)
+        per_scan.append((np.array([s.t for s in batch]), np.array([s.x for s in batch]), np.array([s.y for s in batch])))
         first = batch[0].angles
-        if all(s.angles is first for s in batch):
-            grid = _uniform_batch(batch, first, settings, t, x, y, index, stats)
-        else:
-            grid = _mixed_batch(batch, settings, index, stats)
-        hits.append(grid[0])
-        segments.append(grid[1])
-    columns = [np.concatenate([h[i] for h in hits]) if hits else np.zeros(0) for i in range(3)]
-    scan_t, scan_x, scan_y = ([np.concatenate([p[i] for p in per_scan]) if per_scan else np.zeros(0)] for i in range(3))
-    scan = columns[2].astype(np.int64)
-    points = LabelledPoints(scan_t[0][scan], columns[0], columns[1], np.ones(scan.shape[0], np.uint8), scan)
-    free = FreeSegments.from_chunks(segments, scan_t[0], scan_x[0], scan_y[0])
-    samples = Samples(points, free)
-    if stats is not None:
-        stats.occupied_points += samples.occupied
-        stats.free_points += free.points
-    return samples
+        uniform = all(s.angles is first for s in batch)
+        columns.append(_uniform_batch(batch, first, settings, stats) if uniform else _mixed_batch(batch, settings, stats))
+        if stats is not None:
+            stats.occupied_points += int(columns[-1][4].sum())
+
+    def join(parts: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    beams = Beams(
+        *([c[i] for c in columns] for i in range(5)),  # chunk lists: joined on first use, not here
+        *(join([p[i] for p in per_scan]) for i in range(3)),
+        hit_margin=settings.hit_margin, no_return_free_cap=settings.no_return_free_cap,
+        free_per_metre=settings.free_per_metre, min_free_per_beam=settings.min_free_per_beam,
+    )
+    return Samples(beams=beams)
 
 
-def _uniform_batch(batch: list[Scan], angles: np.ndarray, settings: SampleSettings, t: np.ndarray, x: np.ndarray,
-                   y: np.ndarray, index: np.ndarray, stats: SampleStats | None):
+def _uniform_batch(batch: list[Scan], angles: np.ndarray, settings: SampleSettings,
+                   stats: SampleStats | None) -> tuple[np.ndarray, ...]:
     """Scans sharing one angle array, as (scans, beams) grids: no per-beam gathers."""
+    n = len(batch)
     r = np.stack([s.ranges for s in batch]).astype(np.float32, copy=False)
     theta = np.array([s.theta for s in batch])
-    c, sn = np.cos(angles).astype(np.float32), np.sin(angles).astype(np.float32)
-    ct, st = np.cos(theta).astype(np.float32)[:, None], np.sin(theta).astype(np.float32)[:, None]
-    dx = c * ct - sn * st
-    dy = sn * ct + c * st
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(r) & (r > 0)
-        limit = np.minimum(np.array([s.max_range for s in batch]), settings.max_range)[:, None]
-        hit = valid & (r < limit)
-        free_len = np.where(hit, r - np.float32(settings.hit_margin), np.minimum(r, np.float32(settings.no_return_free_cap)))
-        keep = valid & (free_len > 0)
-    rows = np.broadcast_to(index[:, None], r.shape)
-    hit_rows = rows[hit]
-    local = hit_rows - index[0]
-    # Select first, then widen: the hit coordinates are float64, the beam geometry float32.
-    hx = x[local] + (r * dx)[hit]
-    hy = y[local] + (r * dy)[hit]
-    length = free_len[keep]
-    counts = np.rint(length * np.float32(settings.free_per_metre)).astype(np.int32)
-    np.maximum(counts, settings.min_free_per_beam, out=counts)
+        limit = np.minimum(np.array([s.max_range for s in batch]), settings.max_range).astype(np.float32)[:, None]
+        hit = r < limit
+    all_valid = int(np.count_nonzero(valid)) == r.size
     if stats is not None:
-        _count(stats, batch, r, valid, int(hit_rows.shape[0]))
-    return (hx, hy, hit_rows), (rows[keep], dx[keep], dy[keep], length, counts)
+        _count(stats, batch, r, valid, int(np.count_nonzero(hit if all_valid else hit & valid)))
+    # cos(a + theta), sin(a + theta) for all (scan, beam) pairs as one (2n x 2) @ (2 x beams) product:
+    # several times faster than the broadcast sum formula
+    ct, st = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    rotation = np.concatenate([np.hstack([ct, -st]), np.hstack([st, ct])]).astype(np.float32)
+    directions = rotation @ np.stack([np.cos(angles), np.sin(angles)]).astype(np.float32)
+    dx, dy = directions[:n], directions[n:]
+    rows = np.broadcast_to(np.arange(batch[0].index, batch[0].index + n, dtype=np.int32)[:, None], r.shape)
+    if all_valid:
+        return rows.ravel(), dx.ravel(), dy.ravel(), r.ravel(), hit.ravel()
+    return rows[valid], dx[valid], dy[valid], r[valid], hit[valid]
 
 
-def _mixed_batch(batch: list[Scan], settings: SampleSettings, index: np.ndarray, stats: SampleStats | None):
+def _mixed_batch(batch: list[Scan], settings: SampleSettings, stats: SampleStats | None) -> tuple[np.ndarray, ...]:
     """Scans of differing geometry: beams concatenated, per-beam gathers of the scan values."""
     beams = _valid_beams(batch, stats)
     hit = beams.r < np.minimum(beams.max_range, settings.max_range)
-    r = beams.r[hit]
     if stats is not None:
-        stats.beams_no_return += int(hit.shape[0] - r.shape[0])
-    free_len = np.where(hit, beams.r - settings.hit_margin, np.minimum(beams.r, settings.no_return_free_cap))
-    keep = free_len > 0
-    length = free_len[keep].astype(np.float32)
-    counts = np.maximum(np.rint(length * settings.free_per_metre), settings.min_free_per_beam).astype(np.int32)
-    return ((beams.ox[hit] + r * beams.dx[hit], beams.oy[hit] + r * beams.dy[hit], beams.scan[hit]),
-            (beams.scan[keep].astype(np.int32), beams.dx[keep].astype(np.float32), beams.dy[keep].astype(np.float32),
-             length, counts))
+        stats.beams_no_return += int(hit.shape[0] - hit.sum())
+    return (beams.scan.astype(np.int32), beams.dx.astype(np.float32), beams.dy.astype(np.float32),
+            beams.r.astype(np.float32), hit)
 
 
 def _count(stats: SampleStats, batch: list[Scan], r: np.ndarray, valid: np.ndarray, hits: int) -> None:
-    n_valid = int(valid.sum())
+    n_valid = int(np.count_nonzero(valid))
     stats.scans_read += len(batch)
     stats.beams_read += int(r.size)
     stats.beams_used += n_valid
     stats.beams_no_return += n_valid - hits
     without = 0
     if n_valid < r.size:
-        nan = int(np.isnan(r).sum())
-        inf = int(np.isinf(r).sum())
+        nan = int(np.count_nonzero(np.isnan(r)))
+        inf = int(np.count_nonzero(np.isinf(r)))
         stats.beams_dropped_nan += nan
         stats.beams_dropped_inf += inf
         stats.beams_dropped_nonpositive += int(r.size) - n_valid - nan - inf
@@ -283,3 +316,8 @@ def holdout_blocks(scan_indices: np.ndarray, fraction: float, length: int, seed:
     k = min(max(k, 1), max(n_blocks - 1, 1))
     chosen = np.sort(np.random.default_rng(seed).choice(n_blocks, size=k, replace=False))
     return np.concatenate([unique[b * length : (b + 1) * length] for b in chosen]).astype(np.int64)
+
+
+def count_free(samples: Samples, stats: SampleStats) -> None:
+    """Add the free samples the beams stand for to ``stats`` (derives the free segments)."""
+    stats.free_points += samples.free.points

@@ -14,7 +14,8 @@ class Scan:
 
     ``angles`` are beam directions relative to the laser heading ``theta`` (radians);
     ``ranges`` are raw (may hold NaN, inf, zero or negative values: samples.py drops and counts
-    them). A range at or beyond ``max_range`` is a no-return beam.
+    them). A range at or beyond ``max_range`` is a no-return beam. Ranges stay float32 when given
+    as float32 (ROS stores them so; the sampler works in float32), otherwise they become float64.
     """
 
     index: int
@@ -29,7 +30,8 @@ class Scan:
 
     def __post_init__(self) -> None:
         self.angles = np.asarray(self.angles, dtype=np.float64)
-        self.ranges = np.asarray(self.ranges, dtype=np.float64)
+        ranges = np.asarray(self.ranges)
+        self.ranges = ranges if ranges.dtype == np.float32 else ranges.astype(np.float64, copy=False)
         if self.angles.shape != self.ranges.shape:
             raise ValueError(f"{self.angles.shape[0]} angles for {self.ranges.shape[0]} ranges")
 
@@ -144,15 +146,111 @@ class FreeSegments:
         return np.stack([self.ox + self.length * self.dx, self.oy + self.length * self.dy], axis=1)
 
 
-@dataclass
-class Samples:
-    """Training data: explicit labelled points (beam endpoints, labelled-point inputs) plus free segments."""
+class Beams:
+    """Valid beams in the fixed frame, the compact form of the labelled samples they give.
 
-    points: LabelledPoints
-    free: FreeSegments
+    Beam i of scan ``scan[i]`` leaves the laser at (``scan_x``, ``scan_y``)[scan] in direction
+    (dx, dy) with range r; ``hit`` beams end in an occupied sample. Free space runs to
+    ``r - hit_margin`` for a hit, to ``min(r, no_return_free_cap)`` otherwise, standing for
+    ``max(rint(length * free_per_metre), min_free_per_beam)`` samples. 13 bytes a beam.
+    The per-beam columns may be given as lists of chunks: they are joined on first use, so reading
+    a log never copies them.
+    """
+
+    COLUMNS = ("scan", "dx", "dy", "r", "hit")
+
+    def __init__(self, scan: np.ndarray | list[np.ndarray], dx: np.ndarray | list[np.ndarray],
+                 dy: np.ndarray | list[np.ndarray], r: np.ndarray | list[np.ndarray],
+                 hit: np.ndarray | list[np.ndarray], scan_t: np.ndarray, scan_x: np.ndarray, scan_y: np.ndarray,
+                 *, hit_margin: float, no_return_free_cap: float, free_per_metre: float,
+                 min_free_per_beam: int) -> None:
+        self._columns: dict[str, np.ndarray | list[np.ndarray]] = dict(zip(self.COLUMNS, (scan, dx, dy, r, hit)))
+        self.scan_t, self.scan_x, self.scan_y = scan_t, scan_x, scan_y
+        self.hit_margin = hit_margin
+        self.no_return_free_cap = no_return_free_cap
+        self.free_per_metre = free_per_metre
+        self.min_free_per_beam = min_free_per_beam
+
+    def _column(self, name: str) -> np.ndarray:
+        value = self._columns[name]
+        if isinstance(value, list):
+            dtype = {"scan": np.int32, "hit": bool}.get(name, np.float32)
+            value = np.concatenate(value) if value else np.zeros(0, dtype)
+            self._columns[name] = value
+        return value
+
+    scan = property(lambda self: self._column("scan"))
+    dx = property(lambda self: self._column("dx"))
+    dy = property(lambda self: self._column("dy"))
+    r = property(lambda self: self._column("r"))
+    hit = property(lambda self: self._column("hit"))
 
     def __len__(self) -> int:
-        return len(self.points) + self.free.points
+        return int(self.scan.shape[0])
+
+    def select(self, mask: np.ndarray) -> "Beams":
+        return Beams(self.scan[mask], self.dx[mask], self.dy[mask], self.r[mask], self.hit[mask], self.scan_t,
+                     self.scan_x, self.scan_y, hit_margin=self.hit_margin, no_return_free_cap=self.no_return_free_cap,
+                     free_per_metre=self.free_per_metre, min_free_per_beam=self.min_free_per_beam)
+
+    def free_lengths(self) -> tuple[np.ndarray, np.ndarray]:
+        """(length, count) of every beam's free segment, float32 and int32."""
+        length = np.where(self.hit, self.r - np.float32(self.hit_margin),
+                          np.minimum(self.r, np.float32(self.no_return_free_cap)))
+        np.maximum(length, 0, out=length)
+        count = np.rint(length * np.float32(self.free_per_metre)).astype(np.int32)
+        np.maximum(count, self.min_free_per_beam, out=count)
+        count[length <= 0] = 0
+        return length.astype(np.float32, copy=False), count
+
+    @property
+    def free_points(self) -> int:
+        return int(self.free_lengths()[1].sum(dtype=np.int64))
+
+    def hits(self) -> LabelledPoints:
+        scan = self.scan[self.hit]
+        r = self.r[self.hit]
+        x = self.scan_x[scan] + r * self.dx[self.hit]
+        y = self.scan_y[scan] + r * self.dy[self.hit]
+        return LabelledPoints(self.scan_t[scan], x, y, np.ones(scan.shape[0], np.uint8), scan.astype(np.int64))
+
+    def free(self) -> FreeSegments:
+        length, count = self.free_lengths()
+        keep = count > 0
+        return FreeSegments(self.scan[keep], self.dx[keep], self.dy[keep], length[keep], count[keep],
+                            self.scan_t, self.scan_x, self.scan_y)
+
+
+class Samples:
+    """Training data: labelled points (given, plus the hits of ``beams``) and free segments (given,
+    or those of ``beams``). Built from beams, the points and segments are derived on first use."""
+
+    def __init__(self, points: LabelledPoints | None = None, free: FreeSegments | None = None,
+                 beams: Beams | None = None) -> None:
+        if beams is not None and free is not None and len(free):
+            raise ValueError("free segments come either from beams or given, not both")
+        self._given = points if points is not None else LabelledPoints.concatenate([])
+        self._given_free = free
+        self.beams = beams
+        self._points: LabelledPoints | None = None
+        self._free: FreeSegments | None = None
+
+    @property
+    def points(self) -> LabelledPoints:
+        if self._points is None:
+            self._points = (LabelledPoints.concatenate([self._given, self.beams.hits()]) if self.beams is not None
+                            else self._given)
+        return self._points
+
+    @property
+    def free(self) -> FreeSegments:
+        if self._free is None:
+            self._free = (self.beams.free() if self.beams is not None
+                          else self._given_free if self._given_free is not None else FreeSegments.empty())
+        return self._free
+
+    def __len__(self) -> int:
+        return self.occupied + int((self.points.occupied == 0).sum()) + self.free.points
 
     @property
     def occupied(self) -> int:
@@ -163,26 +261,33 @@ class Samples:
         return self.occupied / max(len(self), 1)
 
     def scan_indices(self) -> np.ndarray:
-        return np.concatenate([self.points.scan, self.free.scan])
+        return np.concatenate([self._given.scan, self.beams.scan.astype(np.int64) if self.beams is not None
+                               else self.free.scan.astype(np.int64)])
 
     def without_scans(self, scans: np.ndarray) -> "Samples":
-        return Samples(self.points.select(~np.isin(self.points.scan, scans)),
-                       self.free.select(~np.isin(self.free.scan, scans)))
+        given = self._given.select(~np.isin(self._given.scan, scans))
+        if self.beams is not None:
+            return Samples(given, beams=self.beams.select(~np.isin(self.beams.scan, scans)))
+        return Samples(given, self.free.select(~np.isin(self.free.scan, scans)))
 
     def extent_points(self) -> np.ndarray:
-        """Every point the samples reach: explicit points, laser positions and the free segments' far ends."""
-        used = np.unique(self.free.scan)
-        origins = np.stack([self.free.scan_x[used], self.free.scan_y[used]], axis=1)
-        return np.concatenate([self.points.xy, origins, self.free.far_ends()])
+        """Every point the samples reach: labelled points, laser positions and the free segments' far ends."""
+        free = self.free
+        used = np.unique(free.scan)
+        origins = np.stack([free.scan_x[used], free.scan_y[used]], axis=1)
+        return np.concatenate([self.points.xy, origins, free.far_ends()])
 
     def materialise(self, seed: int) -> LabelledPoints:
         return LabelledPoints.concatenate([self.points, self.free.draw(np.random.default_rng(seed))])
 
     @staticmethod
     def concatenate(parts: list["Samples"]) -> "Samples":
-        """Join samples; at most one part may carry free segments (they index its own scans)."""
-        with_free = [p.free for p in parts if len(p.free)]
-        if len(with_free) > 1:
-            raise ValueError("only one part may carry free segments")
-        return Samples(LabelledPoints.concatenate([p.points for p in parts]),
-                       with_free[0] if with_free else FreeSegments.empty())
+        """Join samples; at most one part may carry beams or free segments (they index its own scans)."""
+        with_beams = [p for p in parts if p.beams is not None or len(p.free)]
+        if len(with_beams) > 1:
+            raise ValueError("only one part may carry beams or free segments")
+        given = LabelledPoints.concatenate([p._given for p in parts])
+        if not with_beams:
+            return Samples(given)
+        only = with_beams[0]
+        return Samples(given, beams=only.beams) if only.beams is not None else Samples(given, only.free)

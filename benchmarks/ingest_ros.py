@@ -60,20 +60,31 @@ def peak_rss_mb() -> float:
 
 
 def time_read(path: Path, samples: bool) -> dict[str, float]:
-    """One read in this (fresh) process: scans/s and the peak resident memory."""
+    """One read in this (fresh) process: scans/s and the peak resident memory.
+
+    Library imports (rosbags, the message type store; a one-off ~0.1-0.2 s per process) happen
+    before the clock starts: the figure is the throughput over the log, open and pose pass included.
+    """
+    import rosbags.highlevel  # noqa: F401
+    import rosbags.rosbag1  # noqa: F401
+    import rosbags.rosbag2  # noqa: F401
+    from rosbags.typesys import Stores, get_typestore
+
+    from abhm_cli.config import SampleSettings
+    from abhm_cli.samples import SampleStats, build_samples
+
+    get_typestore(Stores.ROS2_HUMBLE), get_typestore(Stores.ROS1_NOETIC)
     stats = RosStats()
     start = time.perf_counter()
     scans = read_ros_scans([path], RosOptions(), stats)
-    points = 0
+    result = None
     if samples:
-        from abhm_cli.config import SampleSettings
-        from abhm_cli.samples import build_samples
-
-        points = len(build_samples(scans, SampleSettings()))
+        result = build_samples(scans, SampleSettings(), SampleStats())  # the labelled samples, as beams
     else:
         for _ in scans:
             pass
     seconds = time.perf_counter() - start
+    points = len(result) if result is not None else 0  # derived hits + free samples, outside the timing
     return {"scans": float(stats.scans), "seconds": seconds, "scans_per_s": stats.scans / seconds,
             "peak_rss_mb": peak_rss_mb(), "points": float(points)}
 

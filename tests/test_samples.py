@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from abhm_cli.config import SampleSettings
-from abhm_cli.samples import SampleStats, build_samples, evaluation_points, holdout_blocks
+from abhm_cli.samples import SampleStats, build_samples, count_free, evaluation_points, holdout_blocks
 from abhm_cli.scan import Scan
 
 
@@ -36,7 +36,9 @@ def test_endpoints_are_occupied_and_free_points_lie_before_the_hit() -> None:
 def test_invalid_ranges_are_dropped_and_counted() -> None:
     s = scan([np.nan, np.inf, 0.0, -1.0, 2.0, 50.0])
     stats = SampleStats()
-    points = build_samples([s], SampleSettings(max_range=40, no_return_free_cap=5, free_per_metre=1), stats).materialise(0)
+    samples = build_samples([s], SampleSettings(max_range=40, no_return_free_cap=5, free_per_metre=1), stats)
+    count_free(samples, stats)
+    points = samples.materialise(0)
     assert (stats.beams_dropped_nan, stats.beams_dropped_inf, stats.beams_dropped_nonpositive) == (1, 1, 2)
     assert stats.beams_read == 6 and stats.beams_used == 2 and stats.beams_no_return == 1
     assert int(points.occupied.sum()) == 1

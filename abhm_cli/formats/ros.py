@@ -1537,16 +1537,20 @@ def _decoded_scans(log: RosLog, topic: str, msgtype: str, stats: RosStats) -> It
 
 def _ros_ranges(r32: np.ndarray, range_min: float, range_max: float) -> np.ndarray:
     """REP 117: +Inf is "no return" (-> range_max, abhm's no-return value); readings below
-    range_min are not measurements (-> NaN, which samples drop). Other values pass unchanged."""
-    r = r32.astype(np.float64)
+    range_min are not measurements (-> NaN, which samples drop). Other values pass unchanged.
+    Stays float32, copied out of the message buffer (a view would pin the whole decoded chunk)."""
+    r = r32.copy()
     if r.shape[0] == 0:
         return r
-    low, high = r.min(), r.max()  # NaN when the scan holds NaN: then look closer
+    low, high = _MIN(r), _MAX(r)  # NaN when the scan holds NaN: then look closer
     if range_min > 0 and not low >= range_min:
         r[r < range_min] = np.nan
     if not high < np.inf and math.isfinite(range_max) and range_max > 0:
         r[r == np.inf] = range_max
     return r
+
+
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
 
 
 def _in_stamp_order(records: Iterator[_Raw], stats: RosStats, where: str) -> Iterator[_Raw]:
