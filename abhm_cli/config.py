@@ -74,7 +74,7 @@ class ModelSettings:
     # Kernel aggregation (paper section 3.1): fixed lengthscales hinged on every hinge. Empty: one
     # learned SE kernel per hinge (ABHM).
     aggregation_lengthscales: list[float] = field(default_factory=list)
-    cutoff: float = 3.0               # kernels are truncated beyond cutoff * hinge_spacing
+    cutoff: float = 3.0               # kernels are truncated beyond cutoff * max(prior lengthscale, aggregation ones) per axis
     bounds_margin: float = 1.0        # metres added around the samples' extent when placing hinges
     priors: PriorSettings = field(default_factory=PriorSettings)
 

@@ -43,13 +43,16 @@ class RasterGrid:
     def origin(self) -> tuple[float, float]:
         return self.bounds[0], self.bounds[1]
 
-    def row_centres(self, rows: slice) -> np.ndarray:
-        """(n_rows * W, 2) cell centres of the given rows, row-major."""
+    def axis_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cell-centre x of every column and y of every row."""
         h, w = self.shape
         xmin, ymin = self.origin
-        xs = xmin + (np.arange(w) + 0.5) * self.resolution
-        ys = ymin + (np.arange(h)[rows] + 0.5) * self.resolution
-        gx, gy = np.meshgrid(xs, ys)
+        return xmin + (np.arange(w) + 0.5) * self.resolution, ymin + (np.arange(h) + 0.5) * self.resolution
+
+    def row_centres(self, rows: slice) -> np.ndarray:
+        """(n_rows * W, 2) cell centres of the given rows, row-major."""
+        xs, ys = self.axis_centres()
+        gx, gy = np.meshgrid(xs, ys[rows])
         return np.stack([gx.ravel(), gy.ravel()], axis=1)
 
 
@@ -60,14 +63,15 @@ def predict_points(model: ABHM, xy: np.ndarray, table: CellTable | None = None) 
 
 
 def raster_tiles(model: ABHM, grid: RasterGrid) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
+    """(rows, occupancy, variance) tiles of about TILE_CELLS cells, lowest rows first. The raster is
+    a grid, so each tile is computed by ``ABHM.predict_grid`` (separable features, matrix products)."""
     h, w = grid.shape
     rows_per_tile = max(1, TILE_CELLS // w)
-    table = model.table()
+    xs, ys = (torch.as_tensor(a, dtype=torch.float32) for a in grid.axis_centres())
     for r0 in range(0, h, rows_per_tile):
         rows = slice(r0, min(h, r0 + rows_per_tile))
-        p, v = predict_points(model, grid.row_centres(rows), table)
-        n = rows.stop - rows.start
-        yield rows, p.reshape(n, w).astype(np.float32), v.reshape(n, w).astype(np.float32)
+        p, v = model.predict_grid(xs, ys[rows])
+        yield rows, p.numpy().astype(np.float32, copy=False), v.numpy().astype(np.float32, copy=False)
 
 
 @dataclass

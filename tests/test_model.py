@@ -66,7 +66,7 @@ def test_logit_moments_match_a_dense_computation() -> None:
     pos = model.position_mean.detach()
     gamma = torch.exp(model.log_gamma_mean.detach().clamp(min=model.log_gamma_floor))[:, 0, :]
     sq = (xy[:, None, :] - pos[None]) ** 2
-    phi = torch.exp(-(sq * gamma[None]).sum(-1)) * (sq.sum(-1) < 1.5**2)
+    phi = torch.exp(-(sq * gamma[None]).sum(-1)) * (sq < 1.5**2).all(-1)  # square truncation window
     expected_mean = phi @ model.weight_mean.detach()[:, 0] + model.bias_mean.detach()
     expected_var = (phi**2) @ (model.weight_std().detach()[:, 0] ** 2) + torch.nn.functional.softplus(model.bias_rho.detach()) ** 2
     torch.testing.assert_close(mean, expected_mean, rtol=1e-4, atol=1e-5)

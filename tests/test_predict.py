@@ -35,8 +35,11 @@ def test_raster_tiles_equal_point_queries(model: ABHM, monkeypatch) -> None:
     tiles = list(predict.raster_tiles(model, grid))
     assert len(tiles) > 3
     occupancy = np.concatenate([p for _, p, _ in tiles])
+    variance = np.concatenate([v for _, _, v in tiles])
     p, v = predict.predict_points(model, grid.row_centres(slice(None)))
-    np.testing.assert_allclose(occupancy.ravel(), p, rtol=1e-6)
+    # the raster path sums by matrix products, the point path over neighbour lists: float32 rounding
+    np.testing.assert_allclose(occupancy.ravel(), p, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(variance.ravel(), v, rtol=1e-4, atol=5e-7)  # E[s^2] - p^2 cancels
 
 
 def test_raster_outputs_are_oriented_and_complete(model: ABHM, tmp_path, monkeypatch) -> None:

@@ -3,7 +3,9 @@
 Mean-field variational posterior (paper Table 1):
     q(w_{m,r}) = N(mu, sigma^2),  q(log gamma_{m,r,d}) = N(mu, sigma^2) (gamma LogNormal),
     q(x_m) = N(mu, diag sigma^2),  softplus keeps every sigma positive.
-Feature phi_{m,r}(x) = exp(-sum_d gamma_{m,r,d} (x_d - x_{m,d})^2), truncated beyond ``radius``;
+Feature phi_{m,r}(x) = exp(-sum_d gamma_{m,r,d} (x_d - x_{m,d})^2), truncated where
+|x_d - x_{m,d}| >= ``radius`` on either axis (a square window: the feature stays a product of one
+factor per axis, so a raster is two matrix products, see ``grid_moments``);
 logit f(x) = b + sum_{m,r} w_{m,r} phi_{m,r}(x).  R > 1 is kernel aggregation (section 3.1) with
 fixed lengthscales. Torch only, no I/O.
 """
@@ -140,7 +142,8 @@ class ABHM(nn.Module):
         # x and y kept apart: (B, K) tensors are faster than a trailing axis of 2 (measured).
         dx2 = (xy[:, 0:1] - gather(pos[:, 0])) ** 2
         dy2 = (xy[:, 1:2] - gather(pos[:, 1])) ** 2
-        inside = (dx2 + dy2 < self.radius**2).to(dx2.dtype)
+        r2 = self.radius**2
+        inside = ((dx2 < r2) & (dy2 < r2)).to(dx2.dtype)
         quad = gather(gamma[:, :, 0]) * dx2[..., None] + gather(gamma[:, :, 1]) * dy2[..., None]  # (B, K, R)
         phi = torch.exp(-quad) * inside[..., None]
         mean = (phi * gather(self.weight_mean)).sum((1, 2)) + self.bias_mean
@@ -160,19 +163,56 @@ class ABHM(nn.Module):
     @torch.no_grad()
     def predict(self, xy: torch.Tensor, table: CellTable, chunk: int = 65536) -> tuple[torch.Tensor, torch.Tensor]:
         """Predictive occupancy E[sigmoid(f)] and its variance, integrating q(w) by Gauss-Hermite."""
-        nodes = torch.as_tensor(_GH_X, dtype=torch.float32)
-        weights = torch.as_tensor(_GH_W, dtype=torch.float32)
         probs, variances = [], []
         for start in range(0, xy.shape[0], chunk):
             part = xy[start : start + chunk]
-            mean, var = self.logit_moments(part, table.candidates(part))
-            s = torch.sigmoid(mean[:, None] + var.sqrt()[:, None] * nodes[None, :])
-            p = (s * weights).sum(1)
+            p, v = gauss_hermite_sigmoid(*self.logit_moments(part, table.candidates(part)))
             probs.append(p)
-            variances.append(((s**2) * weights).sum(1) - p**2)
+            variances.append(v)
         if not probs:
             return torch.zeros(0), torch.zeros(0)
-        return torch.cat(probs), torch.cat(variances).clamp(min=0.0)
+        return torch.cat(probs), torch.cat(variances)
+
+    @torch.no_grad()
+    def grid_moments(self, xs: torch.Tensor, ys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Logit mean and variance (posterior means of positions and lengthscales) at every (y, x)
+        of the grid ``ys`` x ``xs``, as (len(ys), len(xs)) arrays; equal to ``logit_moments`` there.
+
+        Features are separable, phi(x, y) = kx(x) ky(y) with the truncation per axis, so the sums over
+        hinges are matrix products Ky^T diag(w) Kx over the hinges near the block only.
+        """
+        pos, gamma = self._kernel_params(None)
+        r = self.radius
+        near = ((pos[:, 0] > xs.min() - r) & (pos[:, 0] < xs.max() + r)
+                & (pos[:, 1] > ys.min() - r) & (pos[:, 1] < ys.max() + r)).nonzero().squeeze(1)
+        bias_var = softplus(self.bias_rho) ** 2
+        if near.numel() == 0:
+            shape = (ys.shape[0], xs.shape[0])
+            return torch.full(shape, float(self.bias_mean)), torch.full(shape, float(bias_var))
+        p, g = pos[near], gamma[near]                                        # (m, 2), (m, R, 2)
+
+        def factor(coords: torch.Tensor, axis: int) -> torch.Tensor:      # (m * R, len(coords))
+            d2 = (coords[None, :] - p[:, axis : axis + 1]) ** 2
+            inside = (d2 < r * r).to(d2.dtype)
+            return (torch.exp(-g[:, :, axis, None] * d2[:, None, :]) * inside[:, None, :]).reshape(-1, coords.shape[0])
+
+        kx, ky = factor(xs, 0), factor(ys, 1)
+        w = self.weight_mean[near].reshape(-1, 1)
+        s2 = (self.weight_std()[near] ** 2).reshape(-1, 1)
+        mean = ky.T @ (w * kx) + self.bias_mean
+        var = (ky * ky).T @ (s2 * (kx * kx)) + bias_var
+        return mean, var
+
+    @torch.no_grad()
+    def predict_grid(self, xs: torch.Tensor, ys: torch.Tensor, block: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+        """``predict`` at every (y, x) of the grid ``ys`` x ``xs``, computed in blocks of columns so
+        that only the hinges near each block enter its matrix products."""
+        probs, variances = [], []
+        for start in range(0, xs.shape[0], block):
+            p, v = gauss_hermite_sigmoid(*self.grid_moments(xs[start : start + block], ys))
+            probs.append(p)
+            variances.append(v)
+        return torch.cat(probs, dim=1), torch.cat(variances, dim=1)
 
     def lengthscales(self) -> np.ndarray:
         """(M, R, 2) lengthscales at the posterior mean of log gamma: l = 1/sqrt(2 gamma)."""
@@ -180,6 +220,15 @@ class ABHM(nn.Module):
         if self.learn_lengthscales:
             lg = torch.clamp(lg, min=self.log_gamma_floor)
         return (1.0 / torch.sqrt(2.0 * torch.exp(lg))).numpy()
+
+
+def gauss_hermite_sigmoid(mean: torch.Tensor, var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """E[sigmoid(f)] and Var[sigmoid(f)] for f ~ N(mean, var), elementwise, by 24-point Gauss-Hermite."""
+    nodes = torch.as_tensor(_GH_X, dtype=mean.dtype)
+    weights = torch.as_tensor(_GH_W, dtype=mean.dtype)
+    s = torch.sigmoid(mean[..., None] + var.clamp(min=0.0).sqrt()[..., None] * nodes)
+    p = s @ weights
+    return p, ((s * s) @ weights - p * p).clamp(min=0.0)
 
 
 POSTERIOR_ARRAYS = (
