@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo test bench bench-paper bench-scale clean
 
 venv: $(STAMP)
 
@@ -22,6 +22,18 @@ test: venv
 
 bench: venv
 	$(BIN)/python benchmarks/intel_quality.py
+
+# Long: see benchmarks/README.md for what each measures and how long it takes.
+# Options for every script: make bench-paper BENCH_ARGS="--threads 1" (or "--quick").
+BENCH_ARGS ?=
+
+bench-paper: venv
+	$(BIN)/python benchmarks/paper_exp1_aggregation.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/paper_exp2_placement.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/paper_fig8_hinges.py $(BENCH_ARGS)
+
+bench-scale: venv
+	$(BIN)/python benchmarks/scaling.py $(BENCH_ARGS)
 
 clean:
 	rm -rf build .pytest_cache

@@ -244,24 +244,32 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
 @click.argument("logs", nargs=-1, type=click.Path(path_type=Path))
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Report directory.")
 @click.option("--ground-truth", type=click.Path(path_type=Path), help="Simulator ground truth (.npz) to score against.")
-@click.option("--baselines", default="", help="Comma-separated baselines trained on the same scans: ogm.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the test-point sampling.")
+@click.option("--baselines", default="",
+              help="Comma-separated baselines trained on the model's training scans and scored on the same points: "
+                   "ogm (occupancy grid), hm (Hilbert map), bhm (Bayesian Hilbert map).")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the test-point sampling and of the HM / BHM training points.")
 @click.option("--ogm-resolution", type=float, default=0.1, show_default=True)
+@click.option("--baseline-lengthscale", type=float, default=None,
+              help="Fixed kernel lengthscale (m) of hm and bhm. Default: chosen among 0.5, 0.7 and 1 hinge "
+                   "spacings by MNLL on held-out blocks of the training scans.")
 @click.option("--force", is_flag=True)
 @ros_options
 @handle_errors
 def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_truth: Path | None, baselines: str,
-             seed: int, ogm_resolution: float, force: bool, **ros: Any) -> None:
+             seed: int, ogm_resolution: float, baseline_lengthscale: float | None, force: bool, **ros: Any) -> None:
     """AUC / MNLL / calibration of MODEL on held-out scans, a test log, or a ground truth."""
     from abhm_cli import evaluate as evaluation
     from abhm_cli import pipeline
 
     loaded = pipeline.open_model(model_path)
     options = evaluation.EvaluateOptions(seed=seed, baselines=[b.strip() for b in baselines.split(",") if b.strip()],
-                                         ogm_resolution=ogm_resolution, ros_overrides=_ros_flags(ros))
+                                         ogm_resolution=ogm_resolution, baseline_lengthscale=baseline_lengthscale,
+                                         ros_overrides=_ros_flags(ros))
     report = evaluation.evaluate(loaded, list(logs), out_dir, ground_truth=ground_truth, options=options, force=force)
     for r in report.data["results"]:
-        _info(f"{r['method']}: AUC {r['auc']:.4f}  MNLL {r['mnll']:.4f}  ECE {r['ece']:.4f}")
+        secs = "" if r["build_seconds"] is None else f"  build {r['build_seconds']:.1f} s"
+        _info(f"{r['method']}: AUC {r['auc']:.4f}  MNLL {r['mnll']:.4f}  ECE {r['ece']:.4f}{secs}")
     for path in report.files:
         click.echo(str(path))
 

@@ -10,6 +10,7 @@ Protocols (written into every report):
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -20,14 +21,17 @@ import numpy as np
 
 from abhm_cli import metrics, render
 from abhm_cli.atomic import atomic_open, check_writable
+from abhm_cli.baselines.bhm import BayesianHilbertMap, BayesianHilbertMapSettings
+from abhm_cli.baselines.hm import HilbertMap, HilbertMapSettings
 from abhm_cli.baselines.ogm import OccupancyGrid, OccupancyGridSettings
+from abhm_cli.baselines.validation import SPACING_MULTIPLES, LengthscaleChoice, choose_lengthscale, validation_mask
 from abhm_cli.config import Settings, resolve_settings
 from abhm_cli.errors import InputError, UsageError
 from abhm_cli.formats.csv_points import read_points
 from abhm_cli.formats.ground_truth import load_ground_truth
-from abhm_cli.pipeline import InputFile, LoadedModel, describe_inputs, iter_scans
+from abhm_cli.pipeline import InputFile, LoadedModel, describe_inputs, iter_scans, load_samples
 from abhm_cli.predict import predict_points
-from abhm_cli.samples import evaluation_points
+from abhm_cli.samples import SampleStats, evaluation_points
 from abhm_cli.scan import LabelledPoints, Scan
 
 TEST_MAX_RANGE = 40.0
@@ -43,6 +47,13 @@ class EvaluateOptions:
     reliability_bins: int = 10
     # ROS reading options for the test logs (dotted "ros.*" settings); default: the build's.
     ros_overrides: dict[str, Any] = field(default_factory=dict)
+    # HM / BHM: hinges on the model's grid (spacing, bounds, cutoff); one fixed kernel lengthscale (m).
+    # None: chosen among 0.5, 0.7, 1 hinge spacings by MNLL on held-out blocks of training scans.
+    baseline_lengthscale: float | None = None
+    hm_l2: float | None = None          # None: 1 / the model's weight prior variance (MAP under that prior)
+    hm_iterations: int = 100            # L-BFGS iterations
+    bhm_iterations: int = 40            # EM iterations
+    bhm_cg_iterations: int = 5          # conjugate-gradient steps per BHM mean update
 
 
 def reading_settings(loaded: LoadedModel, options: EvaluateOptions) -> Settings:
@@ -52,29 +63,123 @@ def reading_settings(loaded: LoadedModel, options: EvaluateOptions) -> Settings:
     return resolve_settings(None, overrides, environ={}, base=base.to_dict()) if overrides else base
 
 
-@dataclass
-class MethodResult:
-    name: str
-    probabilities: np.ndarray
-    build_seconds: float | None
-    details: dict[str, Any] = field(default_factory=dict)
+class TrainingData:
+    """What the baselines train on: the model's training scans (its held-out scans removed), and the
+    labelled points those give under the build's sample settings, drawn once with the evaluation seed."""
+
+    def __init__(self, inputs: list[InputFile], loaded: LoadedModel, held: np.ndarray, seed: int) -> None:
+        for item in inputs:
+            if not item.path.exists():
+                raise InputError(item.path, "training log of this model not found (baselines train on it)")
+        self.inputs = inputs
+        self.loaded = loaded
+        self.held = held
+        self.seed = seed
+        self.bounds: tuple[float, float, float, float] = tuple(loaded.meta["bounds"])  # type: ignore[assignment]
+        self._points: LabelledPoints | None = None
+        self.points_seconds: float | None = None
+
+    def scans(self) -> Iterator[Scan]:
+        held = set(self.held.tolist())
+        return (s for s in iter_scans(self.inputs, self.loaded.settings) if s.index not in held)
+
+    def points(self) -> LabelledPoints:
+        """The training points, as the build sampled them (same inputs, settings and held-out scans)."""
+        if self._points is None:
+            started = time.monotonic()
+            samples = load_samples(self.inputs, self.loaded.settings, SampleStats())
+            self._points = samples.without_scans(self.held).materialise(self.seed)
+            self.points_seconds = time.monotonic() - started
+        return self._points
 
 
-# A baseline is trained on the training scans and returns a probability function over points.
-Baseline = Callable[[Callable[[], Iterator[Scan]], tuple[float, float, float, float], LoadedModel, EvaluateOptions],
-                    Callable[[np.ndarray], np.ndarray]]
+Predictor = Callable[[np.ndarray], np.ndarray]
 
 
-def _ogm(train_scans: Callable[[], Iterator[Scan]], bounds: tuple[float, float, float, float], loaded: LoadedModel,
-         options: EvaluateOptions) -> Callable[[np.ndarray], np.ndarray]:
+@dataclass(frozen=True)
+class Baseline:
+    """``fit`` trains on the training data and returns (probability function over points, details)."""
+
+    fit: Callable[[TrainingData, LoadedModel, "EvaluateOptions"], tuple[Predictor, dict[str, Any]]]
+    needs_points: bool  # trains on the labelled points (prepared before its build time is measured)
+    description: str
+
+
+def _ogm(data: TrainingData, loaded: LoadedModel, options: EvaluateOptions) -> tuple[Predictor, dict[str, Any]]:
     s = loaded.settings.samples
-    grid = OccupancyGrid(OccupancyGridSettings(resolution=options.ogm_resolution, max_range=s.max_range,
-                                               no_return_free_cap=s.no_return_free_cap), bounds)
-    grid.integrate(train_scans())
-    return grid.probability
+    settings = OccupancyGridSettings(resolution=options.ogm_resolution, max_range=s.max_range,
+                                     no_return_free_cap=s.no_return_free_cap)
+    grid = OccupancyGrid(settings, data.bounds)
+    grid.integrate(data.scans())
+    return grid.probability, {"resolution": settings.resolution, "cells": grid.width * grid.height,
+                              "scans_used": grid.scans_used, "beams_used": grid.beams_used}
 
 
-BASELINES: dict[str, Baseline] = {"ogm": _ogm}
+def _check_baseline_options(options: EvaluateOptions) -> None:
+    """Fail before any work on settings the HM / BHM baselines would refuse."""
+    if "hm" in options.baselines or "bhm" in options.baselines:
+        fixed = options.baseline_lengthscale
+        if fixed is not None and not (math.isfinite(fixed) and fixed > 0):
+            raise UsageError(None, "--baseline-lengthscale must be positive and finite")
+        HilbertMapSettings(l2=options.hm_l2 if options.hm_l2 is not None else 0.0,
+                           iterations=options.hm_iterations).validate()
+        BayesianHilbertMapSettings(iterations=options.bhm_iterations,
+                                   cg_iterations=options.bhm_cg_iterations).validate()
+
+
+def _lengthscale(data: TrainingData, loaded: LoadedModel, options: EvaluateOptions,
+                 fit: Callable[[float, np.ndarray, np.ndarray], Predictor]) -> LengthscaleChoice:
+    """``--baseline-lengthscale``, else the candidate (0.5, 0.7, 1 hinge spacings) with the lowest MNLL
+    on held-out blocks of the training scans, fitted on the rest (the ABHM paper cross-validated it)."""
+    if options.baseline_lengthscale is not None:
+        return LengthscaleChoice(float(options.baseline_lengthscale), "--baseline-lengthscale")
+    points = data.points()
+    spacing = loaded.settings.model.hinge_spacing
+    candidates = [round(k * spacing, 6) for k in SPACING_MULTIPLES]
+    mask = validation_mask(points.scan, data.seed)
+    if not mask.any() or mask.all():
+        return LengthscaleChoice(float(spacing), "the hinge spacing (too few training points to validate)")
+    return choose_lengthscale(fit, points.xy, points.occupied, mask, candidates)
+
+
+def _hm(data: TrainingData, loaded: LoadedModel, options: EvaluateOptions) -> tuple[Predictor, dict[str, Any]]:
+    model = loaded.settings.model
+    l2 = options.hm_l2 if options.hm_l2 is not None else 1.0 / float(loaded.meta["priors"]["weight_var"])
+
+    def fit(lengthscale: float, xy: np.ndarray, occupied: np.ndarray) -> HilbertMap:
+        settings = HilbertMapSettings(spacing=model.hinge_spacing, lengthscale=lengthscale, cutoff=model.cutoff,
+                                      l2=l2, iterations=options.hm_iterations)
+        return HilbertMap(settings, data.bounds).fit(xy, occupied)
+
+    choice = _lengthscale(data, loaded, options, lambda *a: fit(*a).probability)
+    points = data.points()
+    hm = fit(choice.lengthscale, points.xy, points.occupied)
+    return hm.probability, {**hm.details(), **choice.to_dict()}
+
+
+def _bhm(data: TrainingData, loaded: LoadedModel, options: EvaluateOptions) -> tuple[Predictor, dict[str, Any]]:
+    model = loaded.settings.model
+    priors = loaded.meta["priors"]
+
+    def fit(lengthscale: float, xy: np.ndarray, occupied: np.ndarray) -> BayesianHilbertMap:
+        settings = BayesianHilbertMapSettings(
+            spacing=model.hinge_spacing, lengthscale=lengthscale, cutoff=model.cutoff,
+            prior_mean=float(priors["weight_mean"]), prior_var=float(priors["weight_var"]),
+            iterations=options.bhm_iterations, cg_iterations=options.bhm_cg_iterations)
+        return BayesianHilbertMap(settings, data.bounds).fit(xy, occupied)
+
+    choice = _lengthscale(data, loaded, options, lambda *a: fit(*a).probability)
+    points = data.points()
+    bhm = fit(choice.lengthscale, points.xy, points.occupied)
+    return bhm.probability, {**bhm.details(), **choice.to_dict()}
+
+
+BASELINES: dict[str, Baseline] = {
+    "ogm": Baseline(_ogm, False, "occupancy grid, log-odds inverse sensor model, exact ray traversal"),
+    "hm": Baseline(_hm, True, "Hilbert map (Ramos & Ott 2015): fixed RBF hinges, L2 logistic regression, L-BFGS"),
+    "bhm": Baseline(_bhm, True, "Bayesian Hilbert map (Senanayake & Ramos 2017): fixed RBF hinges, mean-field "
+                                "Gaussian weights, Jaakkola-Jordan EM"),
+}
 
 
 def _test_set(loaded: LoadedModel, logs: list[Path], ground_truth: Path | None,
@@ -119,16 +224,8 @@ def _with_point_inputs(points: LabelledPoints, inputs: list[InputFile], held: se
     return LabelledPoints.concatenate(parts)
 
 
-def _training_scans(inputs: list[InputFile], loaded: LoadedModel, held: np.ndarray) -> Callable[[], Iterator[Scan]]:
-    for item in inputs:
-        if not item.path.exists():
-            raise InputError(item.path, "training log of this model not found (baselines train on it)")
-    held_set = set(held.tolist())
-    settings = loaded.settings
-    return lambda: (s for s in iter_scans(inputs, settings) if s.index not in held_set)
-
-
-def score(name: str, p: np.ndarray, y: np.ndarray, seconds: float | None, bins: int) -> dict[str, Any]:
+def score(name: str, p: np.ndarray, y: np.ndarray, seconds: float | None, bins: int,
+          details: dict[str, Any] | None = None) -> dict[str, Any]:
     return {
         "method": name,
         "auc": metrics.roc_auc(p, y),
@@ -138,6 +235,7 @@ def score(name: str, p: np.ndarray, y: np.ndarray, seconds: float | None, bins: 
         "ece": metrics.expected_calibration_error(p, y, bins),
         "reliability": metrics.reliability(p, y, bins),
         "build_seconds": seconds,
+        "details": details or {},
     }
 
 
@@ -153,6 +251,7 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
     unknown = [b for b in options.baselines if b not in BASELINES]
     if unknown:
         raise UsageError(None, f"unknown baseline {unknown[0]!r}; choose from {', '.join(BASELINES)}")
+    _check_baseline_options(options)
     files = [out_dir / "report.json", out_dir / "report.md", out_dir / "roc.png"]
     for path in files:
         check_writable(path, force)
@@ -161,17 +260,25 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
         raise InputError(logs[0] if logs else ground_truth, "no test points (no valid beams shorter than 40 m)")
     y = test.occupied.astype(np.int64)
     p, _ = predict_points(loaded.model, test.xy)
-    results = [score("ABHM", p, y, loaded.meta["training"].get("seconds"), options.reliability_bins)]
+    info = loaded.meta.get("model", {})
+    abhm_details = {"hinges": info.get("hinges"), "kernels_per_hinge": info.get("kernels_per_hinge"),
+                    "learn_positions": info.get("learn_positions"), "learn_lengthscales": info.get("learn_lengthscales"),
+                    "steps": loaded.meta["training"].get("steps"),
+                    "training_points": loaded.meta["training"].get("train_samples")}
+    results = [score("ABHM", p, y, loaded.meta["training"].get("seconds"), options.reliability_bins, abhm_details)]
     curves = {"ABHM": (*metrics.roc_curve(p, y)[:2], results[0]["auc"])}
+    data_for_baselines: TrainingData | None = None
     if options.baselines:
-        train_scans = _training_scans(training, loaded, held)
-        bounds = tuple(loaded.meta["bounds"])
+        data_for_baselines = TrainingData(training, loaded, held, options.seed)
         for name in options.baselines:
+            baseline = BASELINES[name]
+            if baseline.needs_points:
+                data_for_baselines.points()  # shared by the baselines, outside their build times
             started = time.monotonic()
-            predictor = BASELINES[name](train_scans, bounds, loaded, options)  # type: ignore[arg-type]
+            predictor, details = baseline.fit(data_for_baselines, loaded, options)
             seconds = time.monotonic() - started
             q = np.asarray(predictor(test.xy), dtype=np.float64)
-            results.append(score(name.upper(), q, y, seconds, options.reliability_bins))
+            results.append(score(name.upper(), q, y, seconds, options.reliability_bins, details))
             curves[name.upper()] = (*metrics.roc_curve(q, y)[:2], results[-1]["auc"])
     data = {
         "model": str(loaded.path),
@@ -187,6 +294,8 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
         },
         "results": results,
     }
+    if data_for_baselines is not None:
+        data["baselines"] = _baselines_description(options, data_for_baselines)
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_open(files[0]) as handle:
         json.dump(data, handle, indent=2, default=_json_default)
@@ -220,6 +329,23 @@ def _sampling_description(protocol: str, options: EvaluateOptions, held: np.ndar
     }
 
 
+def _baselines_description(options: EvaluateOptions, training: TrainingData) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "methods": {name: BASELINES[name].description for name in options.baselines},
+        "training_scans": "the model's training inputs without its held-out scans",
+        "build_seconds": "ABHM: the model's training time (from the model file); OGM: reading the training "
+                         "scans and integrating them; HM, BHM: fitting on the prepared training points",
+    }
+    if training.points_seconds is not None:
+        points = training.points()
+        out["training_points"] = {
+            "count": len(points), "occupied": int(points.occupied.sum()), "seed": training.seed,
+            "seconds": round(training.points_seconds, 3),
+            "rule": "the build's sample settings on its training scans; free points drawn once with the seed",
+        }
+    return out
+
+
 def markdown_report(data: dict[str, Any]) -> str:
     lines = [
         "# abhm evaluation report", "",
@@ -228,13 +354,26 @@ def markdown_report(data: dict[str, Any]) -> str:
         f"- test points: {data['test_points']['count']} ({data['test_points']['occupied']} occupied, "
         f"{data['test_points']['free']} free)",
         f"- sampling: {json.dumps(data['sampling'])}", "",
-        "| method | AUC | MNLL | accuracy | Brier | ECE | build s |",
+        "| method | AUC | MNLL | ECE | build s | accuracy | Brier |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in data["results"]:
         secs = "" if r["build_seconds"] is None else f"{r['build_seconds']:.1f}"
-        lines.append(f"| {r['method']} | {r['auc']:.4f} | {r['mnll']:.4f} | {r['accuracy']:.4f} | "
-                     f"{r['brier']:.4f} | {r['ece']:.4f} | {secs} |")
+        lines.append(f"| {r['method']} | {r['auc']:.4f} | {r['mnll']:.4f} | {r['ece']:.4f} | {secs} | "
+                     f"{r['accuracy']:.4f} | {r['brier']:.4f} |")
+    lines += ["", "## Methods", ""]
+    for r in data["results"]:
+        settings = ", ".join(f"{k} {_brief(v)}" for k, v in r.get("details", {}).items())
+        lines.append(f"- {r['method']}: {settings}" if settings else f"- {r['method']}")
+    baselines = data.get("baselines")
+    if baselines:
+        lines.append("")
+        lines += [f"- {name.upper()}: {text}" for name, text in baselines["methods"].items()]
+        lines.append(f"- build s: {baselines['build_seconds']}")
+        if "training_points" in baselines:
+            tp = baselines["training_points"]
+            lines.append(f"- HM / BHM training points: {tp['count']} ({tp['occupied']} occupied), seed {tp['seed']}, "
+                         f"prepared in {tp['seconds']:.1f} s")
     lines += ["", "## Reliability (predicted vs observed occupancy)", ""]
     for r in data["results"]:
         lines += [f"### {r['method']} (ECE {r['ece']:.4f})", "", "| bin | count | mean predicted | observed |",
@@ -246,3 +385,11 @@ def markdown_report(data: dict[str, Any]) -> str:
         lines.append("")
     lines += ["## Definitions", ""] + [f"- {k}: {v}" for k, v in data["metrics_definition"].items()] + [""]
     return "\n".join(lines)
+
+
+def _brief(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, list) and len(value) > 8:
+        return f"[{', '.join(_brief(v) for v in value[:8])}, ...]"
+    return str(value)

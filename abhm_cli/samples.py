@@ -229,7 +229,8 @@ def _uniform_batch(batch: list[Scan], angles: np.ndarray, settings: SampleSettin
                    stats: SampleStats | None) -> tuple[np.ndarray, ...]:
     """Scans sharing one angle array, as (scans, beams) grids: no per-beam gathers."""
     n = len(batch)
-    r = np.stack([s.ranges for s in batch]).astype(np.float32, copy=False)
+    # one C-level concatenate (np.stack loops in Python, holding the GIL the reader thread needs)
+    r = np.concatenate([s.ranges for s in batch]).astype(np.float32, copy=False).reshape(n, -1)
     theta = np.array([s.theta for s in batch])
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(r) & (r > 0)

@@ -122,7 +122,8 @@ def main() -> None:
             runs = [read_in_subprocess(path, samples=False) for _ in range(args.repeat)]
             row = {**min(runs, key=lambda r: r["seconds"]), "write_seconds": written, "size_mb": size / 2**20}
             if args.samples:
-                row["ingest_scans_per_s"] = read_in_subprocess(path, samples=True)["scans_per_s"]
+                row["ingest_scans_per_s"] = max(read_in_subprocess(path, samples=True)["scans_per_s"]
+                                                for _ in range(args.repeat))
             results[container] = row
             line = (f"{container:13s} {row['scans']:7.0f} scans  decode {row['scans_per_s']:8.0f} scans/s "
                     f"({row['seconds']:.2f} s)  peak RSS {row['peak_rss_mb']:.0f} MB  file {row['size_mb']:.0f} MB")

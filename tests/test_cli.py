@@ -119,6 +119,29 @@ def test_evaluate_held_out_and_ground_truth(built: Path, world: Path, tmp_path: 
     assert json.loads((tmp_path / "gt" / "report.json").read_text())["protocol"] == "ground-truth"
 
 
+def test_evaluate_with_every_baseline(built: Path, world: Path, tmp_path: Path) -> None:
+    result = invoke("evaluate", built / "model.npz", world, "-o", tmp_path / "all", "--baselines", "ogm,hm,bhm")
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "all" / "report.json").read_text())
+    assert [r["method"] for r in report["results"]] == ["ABHM", "OGM", "HM", "BHM"]
+    for r in report["results"]:
+        assert 0.5 < r["auc"] <= 1.0 and np.isfinite(r["mnll"]) and r["build_seconds"] is not None
+    hm, bhm = report["results"][2]["details"], report["results"][3]["details"]
+    assert hm["spacing"] == bhm["spacing"] == 0.8 and hm["hinges"] == bhm["hinges"]
+    assert hm["lengthscale"] in (0.4, 0.56, 0.8) and set(bhm["validation_mnll"]) == {"0.4", "0.56", "0.8"}
+    assert hm["training_points"] == report["baselines"]["training_points"]["count"]
+    text = (tmp_path / "all" / "report.md").read_text()
+    assert "| HM |" in text and "| BHM |" in text and "| method | AUC | MNLL | ECE | build s |" in text
+    fixed = invoke("evaluate", built / "model.npz", world, "-o", tmp_path / "fixed", "--baselines", "bhm",
+                   "--baseline-lengthscale", "0.6")
+    assert fixed.exit_code == 0, fixed.output
+    details = json.loads((tmp_path / "fixed" / "report.json").read_text())["results"][1]["details"]
+    assert details["lengthscale"] == 0.6 and details["lengthscale_rule"] == "--baseline-lengthscale"
+    bad = invoke("evaluate", built / "model.npz", world, "-o", tmp_path / "bad", "--baselines", "hm",
+                 "--baseline-lengthscale", "-1")
+    assert bad.exit_code == 2 and "lengthscale" in bad.output and not (tmp_path / "bad").exists()
+
+
 def test_samples_command(world: Path, tmp_path: Path) -> None:
     out = tmp_path / "s.csv"
     result = invoke("samples", world, "-o", out, "--free-per-metre", "0.5")

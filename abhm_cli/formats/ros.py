@@ -1538,14 +1538,21 @@ def _decoded_scans(log: RosLog, topic: str, msgtype: str, stats: RosStats) -> It
 def _ros_ranges(r32: np.ndarray, range_min: float, range_max: float) -> np.ndarray:
     """REP 117: +Inf is "no return" (-> range_max, abhm's no-return value); readings below
     range_min are not measurements (-> NaN, which samples drop). Other values pass unchanged.
-    Stays float32, copied out of the message buffer (a view would pin the whole decoded chunk)."""
+
+    Float32. When nothing changes this is the read-only view into the message bytes (no copy: the
+    sampler stacks the ranges anyway); a Scan kept beyond the stream then holds its decoded chunk.
+    """
+    if r32.shape[0] == 0:
+        return r32
+    low, high = _MIN(r32), _MAX(r32)  # NaN when the scan holds NaN: then look closer
+    fix_low = range_min > 0 and not low >= range_min
+    fix_inf = not high < np.inf and math.isfinite(range_max) and range_max > 0
+    if not (fix_low or fix_inf):
+        return r32
     r = r32.copy()
-    if r.shape[0] == 0:
-        return r
-    low, high = _MIN(r), _MAX(r)  # NaN when the scan holds NaN: then look closer
-    if range_min > 0 and not low >= range_min:
+    if fix_low:
         r[r < range_min] = np.nan
-    if not high < np.inf and math.isfinite(range_max) and range_max > 0:
+    if fix_inf:
         r[r == np.inf] = range_max
     return r
 
