@@ -49,7 +49,7 @@ class RosSettings:
 @dataclass
 class SampleSettings:
     max_range: float = 40.0          # beams at or beyond this are no-return: free points only
-    free_per_metre: float = 1.0      # free samples per metre of beam, drawn uniformly at random
+    free_per_metre: float = 0.5      # free samples per metre of beam, drawn uniformly at random
     hit_margin: float = 0.1          # free samples stop this far before the hit
     no_return_free_cap: float = 10.0  # a no-return beam gives free points up to this distance
     min_free_per_beam: int = 1
@@ -60,14 +60,14 @@ class PriorSettings:
     # None means "derived from the hinge spacing s" (see model/priors.py and the README):
     weight_mean: float = 0.0
     weight_var: float = 100.0
-    lengthscale: float | None = None   # prior mode of the lengthscale; default: s
+    lengthscale: float | None = None   # prior mode of the lengthscale; default: 0.7 s
     gamma_shape: float = 2.0           # alpha of Gamma(alpha, beta) on gamma = 1/(2 l^2)
     position_var: float | None = None  # variance of the hinge position prior; default: s^2
 
 
 @dataclass
 class ModelSettings:
-    hinge_spacing: float = 0.5
+    hinge_spacing: float = 0.35
     placement: str = "grid"
     learn_positions: bool = True
     learn_lengthscales: bool = True
@@ -83,7 +83,7 @@ class ModelSettings:
 class TrainSettings:
     iterations: int = 3000
     batch_size: int = 4096
-    learning_rate: float = 0.02
+    learning_rate: float = 0.05
     checkpoint_every: int = 500
     warmup_fraction: float = 0.2       # first steps fit weights only (kernels fixed), then everything
     neighbour_refresh: int = 50        # steps between rebuilds of the hinge spatial hash

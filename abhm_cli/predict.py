@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,10 +128,14 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
         for r0 in range(0, h, rows_per_tile):
             r1 = min(h, r0 + rows_per_tile)
             variance.paste(render.variance_image(np.asarray(var[r0:r1]), vmax=vmax), (0, h - r1))
-        render.save_image(grey, paths["grey"])
-        render.save_image(colour, paths["colour"])
-        render.save_image(variance, paths["variance_image"])
-        write_nav2_map(paths["nav2_yaml"], occ, grid.resolution, grid.origin, mode=nav2_mode)
+        # Pillow's encoders release the GIL: the images are compressed side by side.
+        with ThreadPoolExecutor(max_workers=4) as pool:
+            jobs = [pool.submit(render.save_image, grey, paths["grey"]),
+                    pool.submit(render.save_image, colour, paths["colour"]),
+                    pool.submit(render.save_image, variance, paths["variance_image"]),
+                    pool.submit(write_nav2_map, paths["nav2_yaml"], occ, grid.resolution, grid.origin, mode=nav2_mode)]
+            for job in jobs:
+                job.result()
         del occ, var
     with torch.no_grad():
         positions = model.position_mean.numpy().copy()

@@ -377,6 +377,9 @@ def _colour_bar(image: Image.Image, draw: ImageDraw.ImageDraw, box: tuple[int, i
         draw.text((x1 + 7, y - h / 2 - 2), label, fill=(0, 0, 0), font=_font(font_size))
 
 
+PNG_COMPRESS_LEVEL = 3  # zlib level: 6 (Pillow's default) took 2.5x as long on a 4 Mpixel map for 20 % smaller files
+
+
 def save_image(image: Image.Image, path: Path) -> None:
     """Write ``image`` atomically; the format comes from the file's suffix (.png, .jpg, .pgm, ...)."""
     target = Path(path)
@@ -386,4 +389,4 @@ def save_image(image: Image.Image, path: Path) -> None:
     if fmt == "JPEG" and image.mode not in ("L", "RGB"):
         image = image.convert("RGB")
     with atomic_path(target) as tmp:
-        image.save(tmp, format=fmt)
+        image.save(tmp, format=fmt, **({"compress_level": PNG_COMPRESS_LEVEL} if fmt == "PNG" else {}))

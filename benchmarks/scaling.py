@@ -308,7 +308,7 @@ def main() -> int:
     parser.add_argument("--hinges", action="store_true", help="part (a): hinge scaling on Intel")
     parser.add_argument("--samples", action="store_true", help="part (b): samples scaling, simulated logs")
     parser.add_argument("--predict", action="store_true", help="part (c): predict speed")
-    parser.add_argument("--spacing", type=float, default=0.5, help="(a) the coarser hinge spacing S (m)")
+    parser.add_argument("--spacing", type=float, help="(a) the coarser hinge spacing S (m); default: the default")
     parser.add_argument("--iterations", type=int,
                         help="SVI steps of (a), of the (c) model and of (b) with --schedule iterations (default: project's)")
     parser.add_argument("--sizes", default="1e5,1e6,1e7", help="(b) sample counts")
@@ -332,8 +332,12 @@ def main() -> int:
             args.sizes = "1e4,2e4,5e4"
         if args.cells == parser.get_default("cells"):
             args.cells = 300
-        if args.spacing == parser.get_default("spacing"):
+        if args.spacing is None:
             args.spacing = 1.0
+    if args.spacing is None:
+        from abhm_cli.config import ModelSettings
+
+        args.spacing = ModelSettings().hinge_spacing
     prefix = args.name or ("scaling_quick" if args.quick else "scaling")
     machine = c.machine()
     header = (f"Machine: {machine['cpu']} ({machine['cores']} cores), torch {machine['torch']}."

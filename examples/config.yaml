@@ -6,12 +6,12 @@ input:
   flaser_fov_deg: 180.0
 samples:
   max_range: 40.0
-  free_per_metre: 1.0
+  free_per_metre: 0.5
   hit_margin: 0.1
   no_return_free_cap: 10.0
   min_free_per_beam: 1
 model:
-  hinge_spacing: 0.5
+  hinge_spacing: 0.35
   placement: grid
   learn_positions: true
   learn_lengthscales: true
@@ -27,7 +27,7 @@ model:
 train:
   iterations: 3000
   batch_size: 4096
-  learning_rate: 0.02
+  learning_rate: 0.05
   checkpoint_every: 500
   warmup_fraction: 0.2
   neighbour_refresh: 50

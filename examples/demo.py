@@ -37,7 +37,7 @@ def main() -> int:
     run("evaluate", str(out / "model.npz"), "--ground-truth", str(out / "world_truth.npz"), "-o", str(out),
         "--baselines", "ogm", "--force")
     # The same map scored the way the Intel benchmark is: on the scans the build held out.
-    run("evaluate", str(out / "model.npz"), str(log), "-o", str(out / "heldout"), "--baselines", "ogm", "--force")
+    run("evaluate", str(out / "model.npz"), str(log), "-o", str(out / "heldout"), "--baselines", "ogm,hm,bhm", "--force")
     print(f"\nDemo finished in {time.monotonic() - started:.0f} s. Everything is in {out}/:")
     for name in ("map.png", "map_colour.png", "map_nav2.yaml", "map_nav2.pgm", "map_variance.png",
                  "map_hinges.png", "model.npz", "report.json", "report.md", "roc.png", "heldout/report.md"):

@@ -116,8 +116,10 @@ def test_posterior_round_trips_through_arrays() -> None:
 
 def test_priors_are_derived_from_the_spacing() -> None:
     p = derive_priors(PriorSettings(), 0.4)
-    assert p.lengthscale == 0.4 and p.position_var == pytest.approx(0.16)
-    assert (p.gamma_shape - 1) / p.gamma_rate == pytest.approx(1 / (2 * 0.4**2))
+    assert p.lengthscale == pytest.approx(0.7 * 0.4) and p.position_var == pytest.approx(0.16)
+    assert (p.gamma_shape - 1) / p.gamma_rate == pytest.approx(1 / (2 * 0.28**2))  # the mode at l = 0.7 s
+    q = derive_priors(PriorSettings(lengthscale=0.5), 0.4)
+    assert q.lengthscale == 0.5
 
 
 def test_frozen_variants_have_no_trainable_kernel_parameters() -> None:

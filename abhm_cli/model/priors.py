@@ -2,7 +2,10 @@
 
 - weights: w_m ~ N(weight_mean, weight_var)
 - inverse squared lengthscales: gamma_{m,d} ~ Gamma(alpha, beta) (beta a rate), with gamma = 1/(2 l^2).
-  The default places the prior's mode at l = s: mode = (alpha - 1) / beta = 1/(2 s^2).
+  The default places the prior's mode at l = 0.7 s (LENGTHSCALE_PER_SPACING): mode = (alpha - 1) / beta
+  = 1/(2 l^2). Neighbouring kernels then cross at exp(-1/(2 * 0.49)) = 0.36 of their peak: enough
+  overlap for a smooth map, short enough for thin walls (on Intel, 0.7 s beat 1.0 s: AUC 0.985 vs
+  0.979, MNLL 0.143 vs 0.181; benchmarks/results/defaults_selection.md).
 - positions: x_m ~ N(initial position, position_var), default variance s^2.
 """
 
@@ -11,6 +14,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from abhm_cli.config import PriorSettings
+
+LENGTHSCALE_PER_SPACING = 0.7
 
 
 @dataclass(frozen=True)
@@ -27,7 +32,7 @@ class Priors:
 
 
 def derive_priors(settings: PriorSettings, spacing: float) -> Priors:
-    lengthscale = settings.lengthscale if settings.lengthscale is not None else spacing
+    lengthscale = settings.lengthscale if settings.lengthscale is not None else LENGTHSCALE_PER_SPACING * spacing
     gamma_mode = 1.0 / (2.0 * lengthscale**2)
     alpha = settings.gamma_shape
     # alpha <= 1 has its mode at 0; fall back to matching the mean instead.
