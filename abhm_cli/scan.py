@@ -152,7 +152,7 @@ class Beams:
     Beam i of scan ``scan[i]`` leaves the laser at (``scan_x``, ``scan_y``)[scan] in direction
     (dx, dy) with range r; ``hit`` beams end in an occupied sample. Free space runs to
     ``r - hit_margin`` for a hit, to ``min(r, no_return_free_cap)`` otherwise, standing for
-    ``max(rint(length * free_per_metre), min_free_per_beam)`` samples. 13 bytes a beam.
+    ``max(rint(length * free_per_metre), min_free_per_beam)`` samples. 17 bytes a beam.
     The per-beam columns may be given as lists of chunks: they are joined on first use, so reading
     a log never copies them.
     """

@@ -13,11 +13,9 @@ process whose peak resident memory is reported: it does not grow with the log's 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -28,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from _common import peak_rss_mb  # noqa: E402
 from abhm_cli.formats.ros import RosOptions, RosStats, read_ros_scans  # noqa: E402
 from abhm_cli.formats.ros_write import CONTAINERS, write_ros_log  # noqa: E402
 from abhm_cli.scan import Scan  # noqa: E402
@@ -48,15 +47,6 @@ def simulated(n: int, beams: int, seed: int = 0) -> list[Scan]:
         scans.append(Scan(i, 1000.0 + 0.025 * i, 5 * math.cos(0.001 * i), 5 * math.sin(0.001 * i),
                           0.001 * i + math.pi / 2, angles, ranges.astype(np.float32), 30.0))
     return scans
-
-
-def peak_rss_mb() -> float:
-    """VmHWM of this process (ru_maxrss would carry over the forking parent's peak on Linux)."""
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def time_read(path: Path, samples: bool) -> dict[str, float]:
