@@ -22,7 +22,7 @@ import numpy as np
 from abhm_cli.config import SampleSettings
 from abhm_cli.scan import Beams, LabelledPoints, Samples, Scan
 
-BATCH_SCANS = 512
+BATCH_SCANS = 2048  # scans per sampling batch: fewer, larger numpy calls contend less with the reader thread (about 10 % faster than 512, measured)
 
 
 @dataclass
