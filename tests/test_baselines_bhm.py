@@ -8,22 +8,7 @@ import torch
 
 from abhm_cli import metrics
 from abhm_cli.baselines.bhm import BayesianHilbertMap, BayesianHilbertMapSettings, jaakkola_jordan_lambda
-from abhm_cli.config import SampleSettings
 from abhm_cli.errors import UsageError
-from abhm_cli.model.build import hinge_bounds
-from abhm_cli.samples import build_samples
-from abhm_cli.simulate import SimulationSettings, simulate
-
-
-@pytest.fixture(scope="module")
-def world() -> dict:
-    """A small simulated rooms world: training points from its scans, test points from its ground truth."""
-    sim = simulate(SimulationSettings(width=10, height=7, scans=30, seed=2))
-    samples = build_samples(iter(sim.scans), SampleSettings(free_per_metre=0.5))
-    points = samples.materialise(0)
-    test_xy, test_y = sim.truth.sample_points(4000, 1, observed_only=True)
-    return {"xy": points.xy, "y": points.occupied, "bounds": hinge_bounds(samples.extent_points(), 1.0),
-            "test_xy": test_xy, "test_y": test_y.astype(np.int64)}
 
 
 def _dense(model: BayesianHilbertMap, xy: np.ndarray) -> np.ndarray:
@@ -33,20 +18,20 @@ def _dense(model: BayesianHilbertMap, xy: np.ndarray) -> np.ndarray:
     return np.where(d2 < f.radius**2, np.exp(-d2 / (2 * f.lengthscale**2)), 0.0)
 
 
-def test_bhm_separates_occupied_from_free(world: dict) -> None:
-    bhm = BayesianHilbertMap(BayesianHilbertMapSettings(iterations=20), world["bounds"]).fit(world["xy"], world["y"])
-    p = bhm.probability(world["test_xy"])
+def test_bhm_separates_occupied_from_free(baseline_world: dict) -> None:
+    bhm = BayesianHilbertMap(BayesianHilbertMapSettings(iterations=20), baseline_world["bounds"]).fit(baseline_world["xy"], baseline_world["y"])
+    p = bhm.probability(baseline_world["test_xy"])
     assert p.shape == (4000,) and ((p > 0) & (p < 1)).all()
-    assert metrics.roc_auc(p, world["test_y"]) > 0.95
-    assert metrics.mnll(p, world["test_y"]) < 0.3
-    assert bhm.details()["training_points"] == len(world["y"]) and len(bhm.details()["cg_steps"]) == 20
+    assert metrics.roc_auc(p, baseline_world["test_y"]) > 0.95
+    assert metrics.mnll(p, baseline_world["test_y"]) < 0.3
+    assert bhm.details()["training_points"] == len(baseline_world["y"]) and len(bhm.details()["cg_steps"]) == 20
 
 
-def test_bhm_is_deterministic(world: dict) -> None:
+def test_bhm_is_deterministic(baseline_world: dict) -> None:
     settings = BayesianHilbertMapSettings(iterations=5)
-    a = BayesianHilbertMap(settings, world["bounds"]).fit(world["xy"], world["y"])
-    b = BayesianHilbertMap(settings, world["bounds"]).fit(world["xy"], world["y"])
-    assert np.array_equal(a.probability(world["test_xy"]), b.probability(world["test_xy"]))
+    a = BayesianHilbertMap(settings, baseline_world["bounds"]).fit(baseline_world["xy"], baseline_world["y"])
+    b = BayesianHilbertMap(settings, baseline_world["bounds"]).fit(baseline_world["xy"], baseline_world["y"])
+    assert np.array_equal(a.probability(baseline_world["test_xy"]), b.probability(baseline_world["test_xy"]))
     assert torch.equal(a.variance, b.variance)
 
 

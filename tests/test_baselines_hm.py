@@ -8,22 +8,7 @@ from abhm_cli import metrics
 from abhm_cli.baselines.features import RBFFeatures, spatial_order
 from abhm_cli.baselines.hm import HilbertMap, HilbertMapSettings
 from abhm_cli.baselines.validation import choose_lengthscale, validation_mask
-from abhm_cli.config import SampleSettings
 from abhm_cli.errors import UsageError
-from abhm_cli.model.build import hinge_bounds
-from abhm_cli.samples import build_samples
-from abhm_cli.simulate import SimulationSettings, simulate
-
-
-@pytest.fixture(scope="module")
-def world() -> dict:
-    """A small simulated rooms world: training points from its scans, test points from its ground truth."""
-    sim = simulate(SimulationSettings(width=10, height=7, scans=30, seed=2))
-    samples = build_samples(iter(sim.scans), SampleSettings(free_per_metre=0.5))
-    points = samples.materialise(0)
-    test_xy, test_y = sim.truth.sample_points(4000, 1, observed_only=True)
-    return {"xy": points.xy, "y": points.occupied, "scan": points.scan, "bounds": hinge_bounds(samples.extent_points(), 1.0),
-            "test_xy": test_xy, "test_y": test_y.astype(np.int64)}
 
 
 def _dense(features: RBFFeatures, xy: np.ndarray) -> np.ndarray:
@@ -52,21 +37,21 @@ def test_sparse_design_matches_dense_features() -> None:
     assert sorted(order.tolist()) == list(range(700))
 
 
-def test_hm_separates_occupied_from_free(world: dict) -> None:
-    hm = HilbertMap(HilbertMapSettings(), world["bounds"]).fit(world["xy"], world["y"])
-    p = hm.probability(world["test_xy"])
+def test_hm_separates_occupied_from_free(baseline_world: dict) -> None:
+    hm = HilbertMap(HilbertMapSettings(), baseline_world["bounds"]).fit(baseline_world["xy"], baseline_world["y"])
+    p = hm.probability(baseline_world["test_xy"])
     assert p.shape == (4000,) and ((p > 0) & (p < 1)).all()
-    assert metrics.roc_auc(p, world["test_y"]) > 0.95
-    assert metrics.mnll(p, world["test_y"]) < 0.3
+    assert metrics.roc_auc(p, baseline_world["test_y"]) > 0.95
+    assert metrics.mnll(p, baseline_world["test_y"]) < 0.3
     details = hm.details()
-    assert details["hinges"] == hm.features.count and details["training_points"] == len(world["y"])
+    assert details["hinges"] == hm.features.count and details["training_points"] == len(baseline_world["y"])
     assert 0 < details["iterations_run"] <= 100
 
 
-def test_hm_is_deterministic(world: dict) -> None:
-    a = HilbertMap(HilbertMapSettings(iterations=30), world["bounds"]).fit(world["xy"], world["y"])
-    b = HilbertMap(HilbertMapSettings(iterations=30), world["bounds"]).fit(world["xy"], world["y"])
-    assert np.array_equal(a.probability(world["test_xy"]), b.probability(world["test_xy"]))
+def test_hm_is_deterministic(baseline_world: dict) -> None:
+    a = HilbertMap(HilbertMapSettings(iterations=30), baseline_world["bounds"]).fit(baseline_world["xy"], baseline_world["y"])
+    b = HilbertMap(HilbertMapSettings(iterations=30), baseline_world["bounds"]).fit(baseline_world["xy"], baseline_world["y"])
+    assert np.array_equal(a.probability(baseline_world["test_xy"]), b.probability(baseline_world["test_xy"]))
 
 
 def test_hm_is_penalised_logistic_regression() -> None:
@@ -85,17 +70,17 @@ def test_hm_is_penalised_logistic_regression() -> None:
     assert hm.bias == pytest.approx(reference.intercept_[0], abs=2e-3)
 
 
-def test_lengthscale_chosen_on_held_out_scans(world: dict) -> None:
-    mask = validation_mask(world["scan"], seed=0)
-    scans = np.unique(world["scan"][mask])
-    assert 0 < scans.size < np.unique(world["scan"]).size
-    assert not np.isin(world["scan"][~mask], scans).any()  # whole scans
-    assert np.array_equal(mask, validation_mask(world["scan"], seed=0))
+def test_lengthscale_chosen_on_held_out_scans(baseline_world: dict) -> None:
+    mask = validation_mask(baseline_world["scan"], seed=0)
+    scans = np.unique(baseline_world["scan"][mask])
+    assert 0 < scans.size < np.unique(baseline_world["scan"]).size
+    assert not np.isin(baseline_world["scan"][~mask], scans).any()  # whole scans
+    assert np.array_equal(mask, validation_mask(baseline_world["scan"], seed=0))
 
     def fit(lengthscale: float, xy: np.ndarray, y: np.ndarray):
-        return HilbertMap(HilbertMapSettings(lengthscale=lengthscale, iterations=30), world["bounds"]).fit(xy, y).probability
+        return HilbertMap(HilbertMapSettings(lengthscale=lengthscale, iterations=30), baseline_world["bounds"]).fit(xy, y).probability
 
-    choice = choose_lengthscale(fit, world["xy"], world["y"], mask, [0.25, 2.0])
+    choice = choose_lengthscale(fit, baseline_world["xy"], baseline_world["y"], mask, [0.25, 2.0])
     assert choice.lengthscale == 0.25  # a 2 m kernel cannot draw 10 x 7 m rooms
     assert set(choice.validation_mnll) == {"0.25", "2"} and choice.validation_points == int(mask.sum())
 
