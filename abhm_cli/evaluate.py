@@ -323,7 +323,8 @@ def _sampling_description(protocol: str, options: EvaluateOptions, held: np.ndar
     return {
         "logs": [str(p) for p in logs],
         "held_out_scans": int(held.shape[0]) if protocol == "held-out" else None,
-        "rule": f"every valid beam shorter than {TEST_MAX_RANGE:g} m gives its endpoint (label 1) and "
+        "rule": f"every valid beam shorter than {TEST_MAX_RANGE:g} m and than the scan's max range (no return) "
+                f"gives its endpoint (label 1) and "
                 f"max(1, int(d/2)) free points uniform on [0, d - {TEST_FREE_MARGIN:g}] (label 0)",
         "seed": options.seed,
     }

@@ -291,7 +291,7 @@ def evaluation_points(scans: Iterable[Scan], seed: int, max_range: float = 40.0,
     parts: list[LabelledPoints] = []
     for batch in _batches(scans, BATCH_SCANS):
         beams = _valid_beams(batch, None)
-        keep = beams.r < max_range
+        keep = beams.r < np.minimum(beams.max_range, max_range)
         r = beams.r[keep]
         sel = np.flatnonzero(keep)
         parts.append(

@@ -77,6 +77,16 @@ def test_evaluation_points_follow_the_ramos_ott_rule() -> None:
     assert np.hypot(free.x, free.y).max() <= 39.0 - 0.1
 
 
+def test_evaluation_points_leave_out_no_returns_of_a_short_range_sensor() -> None:
+    # a 12 m sensor reports no return as 12.0: not an obstacle, so neither endpoint nor free points
+    s = scan([5.0, 12.0, 13.0, 1.0], max_range=12.0)
+    pts = evaluation_points([s], seed=0)
+    assert int(pts.occupied.sum()) == 2
+    hits = pts.select(pts.occupied == 1)
+    np.testing.assert_allclose(np.sort(np.hypot(hits.x, hits.y)), [1.0, 5.0], rtol=1e-9)
+    assert len(pts) == 2 + int(5 / 2) + max(1, int(1 / 2))
+
+
 @pytest.mark.parametrize("n,fraction,length", [(910, 0.1, 40), (100, 0.2, 10), (50, 0.1, 40)])
 def test_holdout_blocks(n: int, fraction: float, length: int) -> None:
     held = holdout_blocks(np.arange(n), fraction, length, seed=0)
