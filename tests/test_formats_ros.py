@@ -384,6 +384,24 @@ def test_ranges_follow_rep117(tmp_path: Path) -> None:
     assert scan.max_range == 8.0
 
 
+def test_rep117_is_applied_per_scan_within_a_batch(tmp_path: Path) -> None:
+    # clean and dirty scans of different lengths and limits in one batch: each is fixed by its own limits
+    m = Msgs(False)
+    scans = [(np.array([1.0, 2.0, 3.0], np.float32), 0.0, 8.0),
+             (np.array([np.inf, 4.0], np.float32), 0.0, 5.0),
+             (np.array([0.05, 6.0, 7.0, 1.0], np.float32), 0.1, 8.0),
+             (np.array([np.inf, 2.0, 9.0], np.float32), 0.0, np.inf)]
+    items = [("/scan", LS, 1.0 + 0.1 * i, m.laserscan(1.0 + 0.1 * i, "laser", 0, 0.1, r, range_min=lo, range_max=hi))
+             for i, (r, lo, hi) in enumerate(scans)]
+    items += [*moving_tf(m, np.array([0.0, 2.0]), np.zeros(2)),
+              static_tf(m, "base_link", "laser", (0, 0, 0), np.array([0, 0, 0, 1.0]))]
+    got, _ = read(write_custom(tmp_path / "rep117_batch", items))
+    expected = [[1.0, 2.0, 3.0], [5.0, 4.0], [np.nan, 6.0, 7.0, 1.0], [np.inf, 2.0, 9.0]]
+    assert len(got) == 4
+    for scan, want in zip(got, expected):
+        np.testing.assert_array_equal(scan.ranges, want)
+
+
 def test_upside_down_laser_is_mirrored(tmp_path: Path) -> None:
     m = Msgs(False)
     flip = np.array([1.0, 0.0, 0.0, 0.0])  # roll = pi
@@ -499,6 +517,77 @@ def test_bag_without_index_reads_record_by_record(tmp_path: Path) -> None:
     got, stats = read(tmp_path / "b.bag")
     assert_poses(got, scans)
     assert any("no index" in w and "record by record" in w for w in stats.warnings)
+
+
+def ros1_messages(path: Path, topics: set[str] | None, use_index: bool) -> tuple[list[tuple[str, int, bytes]], Any]:
+    from abhm_cli.formats.ros import _Ros1Records
+
+    with open(path, "rb") as stream:
+        records = _Ros1Records(stream, use_index=use_index)
+        if use_index:
+            records.read_index()
+        got = [(records.conns[cid][0], stamp, bytes(raw)) for cid, stamp, raw in records.messages(topics)]
+    return got, records
+
+
+@pytest.mark.parametrize("compression", [None, "bz2", "lz4"])
+def test_bag_index_finds_the_same_messages_as_a_walk(tmp_path: Path, compression: str | None) -> None:
+    m = Msgs(True)
+    stamps = np.arange(0.0, 40.0, 0.1)
+    rng = np.random.default_rng(5)
+    items = [("/scan", LS, float(s), m.laserscan(float(s), "laser", 0, 0.01, rng.uniform(1, 9, 360))) for s in stamps]
+    items += moving_tf(m, stamps, stamps)
+    items += [("/pose", PS, float(s) + 0.05, m.pose_stamped(float(s) + 0.05, "map", (float(s), 0.0, 0.0), np.array([0, 0, 0, 1.0])))
+              for s in stamps[::3]]
+    items.append(static_tf(m, "base_link", "laser", (0, 0, 0), np.array([0, 0, 0, 1.0])))
+    path = write_custom(tmp_path / "many.bag", items, ros1=True, compression=compression)
+    for topics in ({"/scan"}, {"/tf", "/tf_static", "/pose"}, None):
+        walked, _ = ros1_messages(path, topics, use_index=False)
+        indexed, records = ros1_messages(path, topics, use_index=True)
+        assert records.known_connections
+        assert indexed == walked and len(walked) > 0
+
+
+@pytest.mark.parametrize("compression", [None, "lz4"])
+def test_bag_index_section_agrees_with_rosbags(tmp_path: Path, compression: str | None) -> None:
+    from rosbags.highlevel import AnyReader
+
+    m = Msgs(True)
+    stamps = np.arange(0.0, 30.0, 0.1)
+    items = [("/scan", LS, float(s), m.laserscan(float(s), "laser", 0, 0.01, np.full(90, 3.0))) for s in stamps]
+    items += moving_tf(m, stamps, stamps)
+    items += [("/odom", OD, float(s), m.odometry(float(s), "odom", "base_link", (float(s), 0.0, 0.0),
+                                                 np.array([0, 0, 0, 1.0]))) for s in stamps[::2]]
+    path = write_custom(tmp_path / "topics.bag", items, ros1=True, compression=compression)
+    log = open_ros_log(path)
+    with AnyReader([path]) as reader:
+        want = {name: (info.msgtype, info.msgcount) for name, info in reader.topics.items()}
+        assert (log.start_ns, log.end_ns) == (reader.start_time, reader.end_time - 1)
+        assert log.digests == {c.msgtype: c.digest for c in reader.connections}
+    log.close()
+    assert {t.name: (t.msgtype, t.count) for t in log.topics.values()} == want
+    assert log.container == "ros1 bag" and log.warnings == []
+
+
+def test_bag_chunk_with_a_wrong_index_is_walked(tmp_path: Path) -> None:
+    scans = make_scans(40)
+    write_ros_log(tmp_path / "a.bag", scans, container="ros1")
+    raw = bytearray((tmp_path / "a.bag").read_bytes())
+    pos = raw.index(b"\n") + 1  # top-level records: [header length][header][data length][data]
+    while True:
+        hlen = int.from_bytes(raw[pos:pos + 4], "little")
+        header = bytes(raw[pos + 4:pos + 4 + hlen])
+        data_at = pos + 8 + hlen
+        if b"op=\x04" in header:  # IndexData: (sec, nsec, offset) triples
+            offset = int.from_bytes(raw[data_at + 8:data_at + 12], "little")
+            raw[data_at + 8:data_at + 12] = (offset + 1).to_bytes(4, "little")
+            break
+        pos = data_at + int.from_bytes(raw[data_at - 4:data_at], "little")
+    (tmp_path / "b.bag").write_bytes(bytes(raw))
+    indexed, _ = ros1_messages(tmp_path / "b.bag", None, use_index=True)
+    assert indexed == ros1_messages(tmp_path / "a.bag", None, use_index=False)[0]
+    got, stats = read(tmp_path / "b.bag")
+    assert_poses(got, scans)
 
 
 @pytest.mark.parametrize("compression", [None, "bz2", "lz4"])

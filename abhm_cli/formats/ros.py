@@ -17,6 +17,7 @@ per-field Python objects); anything else falls back to the rosbags typestore.
 from __future__ import annotations
 
 import bz2
+import collections
 import contextlib
 import dataclasses
 import heapq
@@ -24,6 +25,7 @@ import math
 import sqlite3
 import struct
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -43,8 +45,9 @@ POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovari
 SCAN_TYPES = (LASERSCAN, POINTCLOUD2)
 POSE_SOURCES = ("auto", "tf", "odom", "pose")
 
-BATCH = 256          # scans per vectorised pose lookup
+BATCH = 2048         # scans per vectorised pose lookup and range check
 REORDER_WINDOW = 512  # scans held back per log to emit them in stamp order
+CHUNK_LOOKAHEAD = 2   # MCAP chunks decompressed ahead of the parser
 
 
 @dataclass
@@ -588,7 +591,7 @@ def _describe(exc: BaseException) -> str:
 
 
 class _RosbagsLog(RosLog):
-    """ROS1 .bag, sqlite3 rosbag2 directory or bare .db3, through rosbags' AnyReader."""
+    """sqlite3 rosbag2 directory or bare .db3, through rosbags' AnyReader (ROS1 bags: _Ros1Log)."""
 
     def __init__(self, path: Path, container: str, typestore: str) -> None:
         super().__init__(path)
@@ -613,12 +616,6 @@ class _RosbagsLog(RosLog):
             self.start_ns, self.end_ns = self.reader.start_time, self.reader.end_time - 1
 
     def _raw(self, topics: set[str]) -> Iterator[tuple[str, int, Any]]:
-        if self.ros1:  # file order, several times faster than rosbags' index walk (see _Ros1Records)
-            with open(self.path, "rb") as stream:
-                records = _Ros1Records(stream)
-                for cid, stamp, raw in records.messages(topics):
-                    yield records.conns[cid][0], stamp, raw
-            return
         conns = [c for c in self.reader.connections if c.topic in topics]
         for conn, stamp, raw in self.reader.messages(connections=conns):
             yield conn.topic, stamp, raw
@@ -739,33 +736,61 @@ class _McapFile:
     def records(self, wanted: set[str] | None) -> Iterator[tuple[int, int, Any]]:
         """(channel id, log time, data) of messages whose topic is ``wanted`` (all if None), in file order.
 
+        Compressed chunks are decompressed CHUNK_LOOKAHEAD chunks ahead in a worker thread (zstd and
+        lz4 release the GIL), so decompression overlaps the parsing of the chunk before.
         Raises _Truncated where the file ends before its data-end record.
         """
+        ids: set[int] = set()
+        ahead: collections.deque[tuple[int, Any, bool]] = collections.deque()
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-mcap-chunks")
+        try:
+            for op, body, partial in self._top_level():
+                if op == 0x06 and not partial:
+                    body = pool.submit(_chunk_data, body, False)
+                ahead.append((op, body, partial))
+                if len(ahead) > CHUNK_LOOKAHEAD:
+                    yield from self._records_of(*ahead.popleft(), wanted, ids)
+            while ahead:
+                yield from self._records_of(*ahead.popleft(), wanted, ids)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def _top_level(self) -> Iterator[tuple[int, Any, bool]]:
+        """(op, body, cut short) of the records after the header, up to the data end; a truncated
+        file ends with its cut chunk (if any) and then (-1, _Truncated, True)."""
         f = self.stream
         pos = self.data_start
         f.seek(pos)
-        ids: set[int] = set()
         while True:
             head = f.read(9)
             if len(head) < 9:
-                raise _Truncated(f"truncated: the file ends at byte {pos} without an MCAP footer")
+                yield -1, _Truncated(f"truncated: the file ends at byte {pos} without an MCAP footer"), True
+                return
             op = head[0]
             (length,) = _unpack("<Q", head, 1)
             if op in (0x0F, 0x02):  # data end, footer
                 return
             if pos + 9 + length > self.size:
                 if op == 0x06:  # the messages of a cut chunk that can still be decoded
-                    yield from self._chunk(f.read(), wanted, ids, partial=True)
-                raise _Truncated(f"truncated: the record at byte {pos} runs past the end of the file")
+                    yield op, f.read(), True
+                yield -1, _Truncated(f"truncated: the record at byte {pos} runs past the end of the file"), True
+                return
             if op in (0x03, 0x04, 0x05, 0x06):
-                body = f.read(length)
-                if op == 0x06:
-                    yield from self._chunk(body, wanted, ids)
-                else:
-                    yield from self._plain(op, body, wanted, ids)
+                yield op, f.read(length), False
             else:
                 f.seek(length, 1)
             pos += 9 + length
+
+    def _records_of(self, op: int, body: Any, partial: bool, wanted: set[str] | None,
+                    ids: set[int]) -> Iterator[tuple[int, int, Any]]:
+        if op == -1:
+            raise body
+        if op == 0x06:
+            data = body.result() if isinstance(body, Future) else _chunk_data(body, partial)
+            if data is not None:
+                yield from self._chunk(data, wanted, ids, partial)
+        else:
+            yield from self._plain(op, body, wanted, ids)
 
     def _plain(self, op: int, body: Any, wanted: set[str] | None, ids: set[int]) -> Iterator[tuple[int, int, Any]]:
         if op == 0x05:
@@ -782,19 +807,9 @@ class _McapFile:
         if wanted is not None:
             ids.update(cid for cid, ch in self.channels.items() if ch[0] in wanted)
 
-    def _chunk(self, body: bytes, wanted: set[str] | None, ids: set[int],
+    def _chunk(self, data: bytes, wanted: set[str] | None, ids: set[int],
                partial: bool = False) -> Iterator[tuple[int, int, Any]]:
-        """Messages of a chunk; ``partial``: the chunk is cut short, yield its complete records only."""
-        try:
-            _, _, usize, _ = _unpack("<QQQI", body, 0)
-            compression, pos = _mcap_string(body, 28)
-            (n,) = _unpack("<Q", body, pos)
-        except struct.error:
-            if partial:
-                return
-            raise
-        packed = memoryview(body)[pos + 8:pos + 8 + n]
-        data = _decompress_partial(packed, compression) if partial else _decompress(packed, compression, usize)
+        """Messages of a decompressed chunk; ``partial``: the chunk is cut short, yield its complete records only."""
         self._want(wanted, ids)
         mv = memoryview(data)
         pos, end = 0, len(data)
@@ -821,6 +836,20 @@ class _McapFile:
 
     def close(self) -> None:
         self.stream.close()
+
+
+def _chunk_data(body: bytes, partial: bool) -> bytes | None:
+    """The records of an MCAP chunk record, decompressed (None: a cut chunk whose header is cut too)."""
+    try:
+        _, _, usize, _ = _unpack("<QQQI", body, 0)
+        compression, pos = _mcap_string(body, 28)
+        (n,) = _unpack("<Q", body, pos)
+    except struct.error:
+        if partial:
+            return None
+        raise
+    packed = memoryview(body)[pos + 8:pos + 8 + n]
+    return _decompress_partial(packed, compression) if partial else _decompress(packed, compression, usize)
 
 
 def _mcap_string(buf: Any, pos: int) -> tuple[str, int]:
@@ -963,14 +992,21 @@ class _Ros1Records:
 
     Message-data headers almost always repeat byte for byte except for their ``conn`` and ``time``
     values: once one has been parsed, the next ones are read by fixed-offset unpacks.
+
+    ``use_index`` (after ``read_index``): each chunk's messages on the wanted topics are located by
+    the IndexData records that follow it instead of walking every record of the chunk (a chunk whose
+    index does not check out is walked). Other topics, e.g. tf beside the scans or camera images,
+    are then never parsed in the pass that does not want them.
     """
 
-    def __init__(self, stream: BinaryIO) -> None:
+    def __init__(self, stream: BinaryIO, use_index: bool = False) -> None:
         self.stream = stream
         self.conns: dict[int, tuple[str, str]] = {}  # id -> topic, msgtype
         self.definitions: dict[str, str] = {}
         self.digests: dict[str, str] = {}
         self.template: tuple[int, int, int, bytes, bytes, bytes] | None = None
+        self.use_index = use_index
+        self.known_connections = False  # all connections read from the index section (read_index)
 
     def messages(self, wanted: set[str] | None) -> Iterator[tuple[int, int, Any]]:
         """(connection id, log time ns, data) of messages on ``wanted`` topics (all if None).
@@ -999,7 +1035,8 @@ class _Ros1Records:
             data = f.read(dlen)
             if op == 0x05:
                 cut = len(data) < dlen  # a recording cut short: its last chunk is incomplete
-                yield from self._chunk(fields, data, wanted, partial=cut)
+                index = self._chunk_index() if self.use_index and self.known_connections and not cut else None
+                yield from self._chunk(fields, data, wanted, partial=cut, index=index)
                 if cut:
                     raise _Truncated("the file ends inside a chunk")
             elif len(data) < dlen:
@@ -1012,11 +1049,164 @@ class _Ros1Records:
     def _wanted(self, fields: dict[bytes, bytes], wanted: set[str] | None) -> bool:
         return wanted is None or self.conns.get(_unpack("<I", fields[b"conn"], 0)[0], ("",))[0] in wanted
 
+    def read_index(self) -> tuple[dict[int, int], int | None, int | None]:
+        """Connections, messages per connection and the time span (ns) from the index section that
+        the bag header's ``index_pos`` points to: its connection and chunk-info records (nothing per
+        message is loaded). Raises _NoIndex when the bag has none, _Malformed when it is damaged.
+        """
+        f = self.stream
+        f.seek(0)
+        if not f.readline().startswith(b"#ROSBAG V2.0"):
+            raise _Malformed("not a ROS bag 2.0")
+        op, fields, _ = self._read_record(with_data=False)
+        if op != 0x03:
+            raise _Malformed("the bag header record is missing")
+        try:
+            (index_pos,) = _unpack("<Q", fields[b"index_pos"], 0)
+            (conn_count,) = _unpack("<I", fields[b"conn_count"], 0)
+            (chunk_count,) = _unpack("<I", fields[b"chunk_count"], 0)
+        except (KeyError, struct.error):
+            raise _Malformed("the bag header lacks index_pos, conn_count or chunk_count") from None
+        if index_pos == 0:
+            raise _NoIndex("not indexed")
+        f.seek(index_pos)
+        counts: dict[int, int] = {}
+        start = end = None
+        connections = chunks = 0
+        while True:
+            op, fields, data = self._read_record(with_data=True)
+            if op is None:
+                break
+            if op == 0x07:
+                self._connection(fields, data)
+                connections += 1
+            elif op == 0x06:
+                try:
+                    t0, t1 = _ros1_time(fields[b"start_time"]), _ros1_time(fields[b"end_time"])
+                    pairs = np.frombuffer(data, "<u4").reshape(-1, 2)
+                except (KeyError, struct.error, ValueError):
+                    raise _Malformed("a chunk info record of the index is malformed") from None
+                for cid, n in pairs.tolist():
+                    counts[cid] = counts.get(cid, 0) + n
+                if pairs.shape[0]:
+                    start = t0 if start is None else min(start, t0)
+                    end = t1 if end is None else max(end, t1)
+                chunks += 1
+        if connections != conn_count or chunks != chunk_count:
+            raise _Malformed(f"the index holds {connections} of {conn_count} connections and "
+                             f"{chunks} of {chunk_count} chunk infos")
+        self.known_connections = True
+        return counts, start, end
+
+    def _read_record(self, with_data: bool) -> tuple[int | None, dict[bytes, bytes], bytes]:
+        """(op, header fields, data) of the record at the stream's position; (None, {}, b"") at the
+        end of the file. Raises _Malformed when the file ends inside the record."""
+        f = self.stream
+        head = f.read(4)
+        if not head:
+            return None, {}, b""
+        (hlen,) = _unpack("<I", head.ljust(4, b"\0"), 0)
+        header, size_raw = f.read(hlen), f.read(4)
+        if len(head) < 4 or len(header) < hlen or len(size_raw) < 4:
+            raise _Malformed("the file ends inside a record of the index")
+        (dlen,) = _unpack("<I", size_raw, 0)
+        fields, _ = _ros1_fields(header, 0, hlen)
+        data = b""
+        if with_data:
+            data = f.read(dlen)
+            if len(data) < dlen:
+                raise _Malformed("the file ends inside a record of the index")
+        else:
+            f.seek(dlen, 1)
+        return fields.get(b"op", b"\0")[0], fields, data
+
+    def _chunk_index(self) -> dict[int, bytes] | None:
+        """The IndexData records right after a chunk: connection id -> (sec, nsec, offset) triples.
+
+        None when they are missing or malformed (the chunk is then walked record by record).
+        """
+        f = self.stream
+        index: dict[int, bytes] = {}
+        while True:
+            at = f.tell()
+            head = f.read(4)
+            if len(head) < 4:
+                f.seek(at)
+                break
+            (hlen,) = _unpack("<I", head, 0)
+            header, size_raw = f.read(hlen), f.read(4)
+            if len(header) < hlen or len(size_raw) < 4:
+                f.seek(at)
+                break
+            rec, _ = _ros1_fields(header, 0, hlen)
+            if rec.get(b"op", b"\0")[0] != 0x04:
+                f.seek(at)
+                break
+            (dlen,) = _unpack("<I", size_raw, 0)
+            data = f.read(dlen)
+            try:
+                (cid,) = _unpack("<I", rec[b"conn"], 0)
+                (count,) = _unpack("<I", rec[b"count"], 0)
+            except (KeyError, struct.error):
+                return None
+            if len(data) != dlen or dlen != 12 * count or cid in index:
+                return None
+            index[cid] = data
+        return index or None
+
+    def _from_index(self, data: bytes, mv: memoryview, index: dict[int, bytes],
+                    ids: set[int]) -> list[tuple[int, int, Any]] | None:
+        """The wanted messages of a chunk at the offsets its index gives, in file order; None when
+        an offset does not hold a message record of its connection (then the chunk is walked)."""
+        if any(cid not in self.conns for cid in index):
+            return None
+        parts = [(np.frombuffer(index[cid], "<u4").reshape(-1, 3)[:, 2], cid) for cid in index if cid in ids]
+        if not parts:
+            return []
+        offsets = np.concatenate([p for p, _ in parts])
+        owners = np.concatenate([np.full(p.shape[0], cid, np.int64) for p, cid in parts])
+        order = np.argsort(offsets, kind="stable")
+        out: list[tuple[int, int, Any]] = []
+        end, previous = len(data), 0
+        for pos, want in zip(offsets[order].tolist(), owners[order].tolist()):
+            if pos < previous or pos + 4 > end:
+                return None
+            (hlen,) = _unpack("<I", data, pos)
+            hs = pos + 4
+            if hs + hlen + 4 > end:
+                return None
+            (dlen,) = _unpack("<I", data, hs + hlen)
+            body = hs + hlen + 4
+            previous = body + dlen
+            if previous > end:
+                return None
+            t = self.template
+            if (t is not None and hlen == t[0] and data[hs:hs + t[1]] == t[3]
+                    and data[hs + t[1] + 4:hs + t[2]] == t[4] and data[hs + t[2] + 8:hs + hlen] == t[5]):
+                (cid,) = _unpack("<I", data, hs + t[1])
+                stamp = _ros1_time(data[hs + t[2]:hs + t[2] + 8])
+            else:
+                rec, offsets_in = _ros1_fields(data, hs, hs + hlen)
+                if rec.get(b"op", b"\0")[0] != 0x02 or b"conn" not in rec or b"time" not in rec:
+                    return None
+                self._learn(data[hs:hs + hlen], offsets_in)
+                (cid,) = _unpack("<I", rec[b"conn"], 0)
+                stamp = _ros1_time(rec[b"time"])
+            if cid != want:
+                return None
+            out.append((cid, stamp, mv[body:previous]))
+        return out
+
     def _chunk(self, fields: dict[bytes, bytes], data: bytes, wanted: set[str] | None,
-               partial: bool) -> Iterator[tuple[int, int, Any]]:
+               partial: bool, index: dict[int, bytes] | None = None) -> Iterator[tuple[int, int, Any]]:
         data = _ros1_inflate(fields.get(b"compression", b"none").decode(), data, partial)
         ids = {cid for cid, (topic, _) in self.conns.items() if wanted is None or topic in wanted}
         mv = memoryview(data)
+        if index is not None:
+            picked = self._from_index(data, mv, index, ids)
+            if picked is not None:
+                yield from picked
+                return
         pos, end = 0, len(data)
         while pos + 4 <= end:
             (hlen,) = _unpack("<I", data, pos)
@@ -1081,6 +1271,43 @@ def _ros1_inflate(compression: str, data: bytes, partial: bool) -> bytes:
 
         return lz4.frame.decompress(data)
     return data
+
+
+class _NoIndex(Exception):
+    pass
+
+
+class _Ros1Log(RosLog):
+    """A ROS1 bag 2.0 with an index: connections, counts and time span come from its index section,
+    nothing per message is held (memory does not grow with the bag); messages are read in file order
+    with the chunks' IndexData locating the wanted ones (see _Ros1Records)."""
+
+    container = "ros1 bag"
+    ros1 = True
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        self.stream: BinaryIO = open(path, "rb")
+        try:
+            self.records = _Ros1Records(self.stream, use_index=True)
+            counts, self.start_ns, self.end_ns = self.records.read_index()
+        except BaseException:
+            self.stream.close()
+            raise
+        self.digests = dict(self.records.digests)
+        defs = [(t, "ros1msg", d) for t, d in self.records.definitions.items() if d]
+        self.store = _store_from(defs, "ros1_noetic", self)
+        for cid, (topic, msgtype) in self.records.conns.items():
+            info = self.topics.setdefault(topic, TopicInfo(topic, msgtype, 0))
+            info.count += counts.get(cid, 0)
+
+    def _raw(self, topics: set[str]) -> Iterator[tuple[str, int, Any]]:
+        conns = self.records.conns
+        for cid, stamp, data in self.records.messages(topics):
+            yield conns[cid][0], stamp, data
+
+    def close(self) -> None:
+        self.stream.close()
 
 
 class _Ros1LinearLog(RosLog):
@@ -1168,8 +1395,6 @@ def _open(path: Path, typestore: str) -> RosLog:
 
 
 def _open_ros1(path: Path, head: bytes, typestore: str) -> RosLog:
-    from rosbags.highlevel import AnyReaderError
-
     if not head.startswith(b"#ROSBAG V"):
         raise InputError(path, "not a ROS bag (bad magic line)")
     version = head[9:].split(b"\n")[0].decode("ascii", "replace")
@@ -1177,14 +1402,11 @@ def _open_ros1(path: Path, head: bytes, typestore: str) -> RosLog:
         raise InputError(path, f"ROS bag format {version} is older than 2.0 and not supported; rewrite it with "
                                "ROS1's `rosbag filter in.bag out.bag True`, which writes format 2.0")
     try:
-        return _RosbagsLog(path, "ros1 bag", typestore)
-    except AnyReaderError as exc:
-        text = _describe(exc)
-        if "not indexed" in text:
-            return _Ros1LinearLog(path, "has no index (a recording that was not closed?)")
-        if "index" in text.lower() or "could not be read" in text or "Got only" in text:
-            return _Ros1LinearLog(path, "has a damaged index (a truncated file?)")
-        raise InputError(path, f"cannot read the bag: {text}") from None
+        return _Ros1Log(path)
+    except _NoIndex:
+        return _Ros1LinearLog(path, "has no index (a recording that was not closed?)")
+    except (_Malformed, struct.error, UnicodeDecodeError, ValueError):
+        return _Ros1LinearLog(path, "has a damaged index (a truncated file?)")
 
 
 def _open_rosbag2_dir(path: Path, typestore: str) -> RosLog:
@@ -1489,9 +1711,10 @@ class _Raw:
     frame: str
     source: str
     angles: np.ndarray | None = None     # LaserScan
-    ranges: np.ndarray | None = None
+    ranges: np.ndarray | None = None     # float32 as in the message until _rep117_ranges
     max_range: float = math.inf
     time_increment: float = 0.0
+    range_min: float = 0.0
     points: np.ndarray | None = None     # PointCloud2: (N, 3) in the cloud's frame
 
 
@@ -1521,13 +1744,15 @@ def _decoded_scans(log: RosLog, topic: str, msgtype: str, stats: RosStats) -> It
     source = log.path.name
     angles = _AngleCache()
     laser = msgtype == LASERSCAN
+    frame_in, frame_out = "", ""  # the last frame id and its normal form (frame ids repeat)
     for _, _, raw in log.messages([topic]):
         stats.messages += 1
         try:
             if laser:
                 stamp, frame, amin, inc, tinc, rmin, rmax, r32 = decode(raw)
-                yield _Raw(stamp, normalize_frame(frame), source, angles.get(amin, inc, r32.shape[0]),
-                           _ros_ranges(r32, rmin, rmax), rmax, tinc)
+                if frame != frame_in:
+                    frame_in, frame_out = frame, normalize_frame(frame)
+                yield _Raw(stamp, frame_out, source, angles.get(amin, inc, r32.shape[0]), r32, rmax, tinc, rmin)
             else:
                 stamp, frame, points = cloud_points(decode(raw))
                 yield _Raw(stamp, normalize_frame(frame), source, points=points)
@@ -1535,12 +1760,35 @@ def _decoded_scans(log: RosLog, topic: str, msgtype: str, stats: RosStats) -> It
             stats.skip("malformed")
 
 
+def _rep117_ranges(batch: list[_Raw]) -> None:
+    """``_ros_ranges`` for a batch of LaserScan records, with the ranges of the batch joined into one
+    float32 array: two reductions over the batch find the few scans that need fixing (per-scan
+    reductions cost more in call overhead than in arithmetic). Each record's ranges become its
+    slice of the joined array, so the message buffers are not kept alive by the scans."""
+    lasers = [r for r in batch if r.points is None and r.ranges is not None and r.ranges.shape[0]]
+    if not lasers:
+        return
+    sizes = np.fromiter((r.ranges.shape[0] for r in lasers), np.int64, len(lasers))  # type: ignore[union-attr]
+    ends = np.cumsum(sizes)
+    starts = ends - sizes
+    joined = np.concatenate([r.ranges for r in lasers]).astype(np.float32, copy=False)  # type: ignore[misc]
+    low, high = np.minimum.reduceat(joined, starts), np.maximum.reduceat(joined, starts)
+    range_min = np.fromiter((r.range_min for r in lasers), np.float64, len(lasers))
+    range_max = np.fromiter((r.max_range for r in lasers), np.float64, len(lasers))
+    with np.errstate(invalid="ignore"):
+        suspect = ((range_min > 0) & ~(low >= range_min)) | (~(high < np.inf) & np.isfinite(range_max) & (range_max > 0))
+    for i, (a, b) in enumerate(zip(starts.tolist(), ends.tolist())):
+        lasers[i].ranges = joined[a:b]
+    for i in np.flatnonzero(suspect).tolist():
+        rec = lasers[i]
+        rec.ranges = _ros_ranges(rec.ranges, rec.range_min, rec.max_range)  # type: ignore[arg-type]
+
+
 def _ros_ranges(r32: np.ndarray, range_min: float, range_max: float) -> np.ndarray:
     """REP 117: +Inf is "no return" (-> range_max, abhm's no-return value); readings below
     range_min are not measurements (-> NaN, which samples drop). Other values pass unchanged.
 
-    Float32. When nothing changes this is the read-only view into the message bytes (no copy: the
-    sampler stacks the ranges anyway); a Scan kept beyond the stream then holds its decoded chunk.
+    Float32; the input itself when nothing changes.
     """
     if r32.shape[0] == 0:
         return r32
@@ -1635,6 +1883,7 @@ def _with_poses(records: Iterator[_Raw], plan: RosPlan, options: RosOptions, sta
     buffer, fixed = plan.buffer, plan.fixed_frame
     index = 0
     for batch in _batches(records, BATCH):
+        _rep117_ranges(batch)
         trans, quats, valid = _batch_poses(batch, buffer, fixed, stats)
         xs, ys = trans[:, 0].tolist(), trans[:, 1].tolist()
         yaws = yaw_of(quats).tolist()
