@@ -590,15 +590,35 @@ def test_bag_chunk_with_a_wrong_index_is_walked(tmp_path: Path) -> None:
     assert_poses(got, scans)
 
 
-@pytest.mark.parametrize("compression", [None, "bz2", "lz4"])
-def test_truncated_bag_reads_up_to_the_cut(tmp_path: Path, compression: str | None) -> None:
+def minute_bag(path: Path, compression: str | None) -> Path:
+    """A ROS 1 bag of 600 scans of 720 beams over 60 s, with tf."""
     m = Msgs(True)
     stamps = np.arange(0.0, 60.0, 0.1)
     rng = np.random.default_rng(2)
     items = [("/scan", LS, float(s), m.laserscan(float(s), "laser", 0, 0.01, rng.uniform(1, 9, 720))) for s in stamps]
     items += moving_tf(m, stamps, stamps)
     items.append(static_tf(m, "base_link", "laser", (0, 0, 0), np.array([0, 0, 0, 1.0])))
-    full = write_custom(tmp_path / "full.bag", items, ros1=True, compression=compression)
+    return write_custom(path, items, ros1=True, compression=compression)
+
+
+def test_bag_with_a_damaged_chunk_reads_up_to_it(tmp_path: Path) -> None:
+    # the index is sound but the last bz2 chunk is not: the scans before it, and a warning
+    full = minute_bag(tmp_path / "full.bag", "bz2")
+    raw = bytearray(full.read_bytes())
+    starts = [i for i in range(len(raw)) if raw.startswith(b"BZh9", i)]
+    assert len(starts) >= 2
+    at = starts[-1] + 100
+    raw[at:at + 64] = bytes(64)
+    (tmp_path / "damaged.bag").write_bytes(bytes(raw))
+    got, stats = read(tmp_path / "damaged.bag")
+    assert 0 < len(got) < 600
+    assert_poses(got, read(full)[0][: len(got)])
+    assert any("stopped reading" in w for w in stats.warnings)
+
+
+@pytest.mark.parametrize("compression", [None, "bz2", "lz4"])
+def test_truncated_bag_reads_up_to_the_cut(tmp_path: Path, compression: str | None) -> None:
+    full = minute_bag(tmp_path / "full.bag", compression)
     assert len(read(full)[0]) == 600
     raw = full.read_bytes()
     cut = tmp_path / "cut.bag"

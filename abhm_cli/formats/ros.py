@@ -1303,8 +1303,11 @@ class _Ros1Log(RosLog):
 
     def _raw(self, topics: set[str]) -> Iterator[tuple[str, int, Any]]:
         conns = self.records.conns
-        for cid, stamp, data in self.records.messages(topics):
-            yield conns[cid][0], stamp, data
+        try:
+            for cid, stamp, data in self.records.messages(topics):
+                yield conns[cid][0], stamp, data
+        except _Truncated as exc:  # a cut data section behind a sound index: damage, ends the stream
+            raise _Malformed(str(exc)) from None
 
     def close(self) -> None:
         self.stream.close()
