@@ -630,6 +630,43 @@ def test_truncated_bag_reads_up_to_the_cut(tmp_path: Path, compression: str | No
     assert any("damaged index" in w and "the file ends inside a chunk" in w for w in stats.warnings)
 
 
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_mcap_chunks_read_ahead_give_every_message_in_order(tmp_path: Path, compression: str) -> None:
+    # many small chunks (decompressed ahead in a thread), checked against the mcap library's reader
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    from abhm_cli.formats.ros import _McapFile, _Truncated
+
+    rng = np.random.default_rng(7)
+    path = tmp_path / "many_chunks.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream, chunk_size=4096, compression=getattr(CompressionType, compression.upper()))
+        writer.start(profile="ros2", library="test")
+        schema = writer.register_schema("pkg/msg/Blob", "ros2msg", b"uint8[] data")
+        channels = [writer.register_channel(topic, "cdr", schema) for topic in ("/a", "/b")]
+        for i in range(600):
+            payload = rng.integers(0, 255, int(rng.integers(10, 900)), dtype=np.uint8).tobytes()
+            writer.add_message(channels[i % 3 == 0], log_time=1000 + i, data=payload, publish_time=1000 + i)
+        writer.finish()
+    with open(path, "rb") as stream:
+        want = [(c.topic, m.log_time, bytes(m.data)) for _, c, m in make_reader(stream).iter_messages(log_time_order=False)]
+    mcap = _McapFile(path)
+    got = [(mcap.channels[cid][0], stamp, bytes(data)) for cid, stamp, data in mcap.records(None)]
+    only_b = [(mcap.channels[cid][0], stamp, bytes(data)) for cid, stamp, data in mcap.records({"/b"})]
+    mcap.close()
+    assert got == want and len(got) == 600
+    assert only_b == [w for w in want if w[0] == "/b"]
+    raw = path.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(raw[: len(raw) // 2])
+    cut, prefix = _McapFile(tmp_path / "cut.mcap"), []
+    with pytest.raises(_Truncated):
+        for cid, stamp, data in cut.records(None):
+            prefix.append((cut.channels[cid][0], stamp, bytes(data)))
+    cut.close()
+    assert 100 < len(prefix) < 600 and prefix == want[: len(prefix)]
+
+
 @pytest.mark.parametrize("container", ["mcap", "mcap-ros1", "ros2-mcap"])
 def test_truncated_mcap_reads_up_to_the_cut(tmp_path: Path, container: str) -> None:
     scans = big_scans()

@@ -737,7 +737,8 @@ class _McapFile:
         """(channel id, log time, data) of messages whose topic is ``wanted`` (all if None), in file order.
 
         Compressed chunks are decompressed CHUNK_LOOKAHEAD chunks ahead in a worker thread (zstd and
-        lz4 release the GIL), so decompression overlaps the parsing of the chunk before.
+        lz4 release the GIL), so decompression overlaps the parsing of the chunk before; uncompressed
+        ones are unpacked in place.
         Raises _Truncated where the file ends before its data-end record.
         """
         ids: set[int] = set()
@@ -745,7 +746,7 @@ class _McapFile:
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-mcap-chunks")
         try:
             for op, body, partial in self._top_level():
-                if op == 0x06 and not partial:
+                if op == 0x06 and not partial and _chunk_compressed(body):
                     body = pool.submit(_chunk_data, body, False)
                 ahead.append((op, body, partial))
                 if len(ahead) > CHUNK_LOOKAHEAD:
@@ -836,6 +837,15 @@ class _McapFile:
 
     def close(self) -> None:
         self.stream.close()
+
+
+def _chunk_compressed(body: bytes) -> bool:
+    """Whether an MCAP chunk record names a compression (uncompressed chunks skip the worker thread)."""
+    try:
+        (n,) = _unpack("<I", body, 28)
+    except struct.error:
+        return False
+    return n > 0
 
 
 def _chunk_data(body: bytes, partial: bool) -> bytes | None:
