@@ -8,6 +8,13 @@ process whose peak resident memory is reported: it does not grow with the log's 
 
     .venv/bin/python benchmarks/ingest_ros.py                 # 20,000 scans x 1081 beams
     .venv/bin/python benchmarks/ingest_ros.py --scans 2000 --containers ros1,mcap --json out.json
+    .venv/bin/python benchmarks/ingest_ros.py --stages        # where a read spends its time
+
+``--stages`` times the stages of one read separately (best of ``--repeat``, cumulative where a
+stage includes the one before): the raw message walk of the scan topic, + decoding into scan
+records, the pose pass alone (tf), the whole ``read_ros_scans``, the sampler on scans held in
+memory, and the whole ingest (reader and sampler threads together). It reaches into private
+functions of ``abhm_cli.formats.ros`` on purpose: it is a profile, not an API.
 """
 
 from __future__ import annotations
@@ -79,6 +86,47 @@ def time_read(path: Path, samples: bool) -> dict[str, float]:
             "peak_rss_mb": peak_rss_mb(), "points": float(points)}
 
 
+def time_stages(path: Path, repeat: int) -> dict[str, float]:
+    """Seconds of each stage of a read of ``path`` (best of ``repeat``); see the module docstring."""
+    import rosbags.highlevel  # noqa: F401
+
+    from abhm_cli.config import SampleSettings
+    from abhm_cli.formats import ros
+    from abhm_cli.samples import build_samples
+
+    def walk() -> None:
+        with ros.open_ros_logs([path]) as logs:
+            for _ in logs[0].messages(["/scan"]):
+                pass
+
+    def records() -> None:
+        with ros.open_ros_logs([path]) as logs:
+            for _ in ros._decoded_scans(logs[0], "/scan", ros.LASERSCAN, RosStats()):
+                pass
+
+    def poses() -> None:
+        with ros.open_ros_logs([path]) as logs:
+            ros.plan_ros_read(logs, RosOptions(), RosStats())
+
+    def read() -> None:
+        for _ in read_ros_scans([path], RosOptions(), RosStats()):
+            pass
+
+    held = list(read_ros_scans([path], RosOptions(), RosStats()))
+    stages = {"walk scan messages": walk, "+ decode into records": records, "pose pass (tf)": poses,
+              "read_ros_scans": read, "sampler alone": lambda: build_samples(iter(held), SampleSettings()),
+              "ingest": lambda: build_samples(read_ros_scans([path], RosOptions(), RosStats()), SampleSettings())}
+    out = {}
+    for name, stage in stages.items():
+        best = math.inf
+        for _ in range(repeat):
+            start = time.perf_counter()
+            stage()
+            best = min(best, time.perf_counter() - start)
+        out[name] = best
+    return out
+
+
 def read_in_subprocess(path: Path, samples: bool) -> dict[str, float]:
     command = [sys.executable, __file__, "--read", str(path)] + (["--samples"] if samples else [])
     done = subprocess.run(command, capture_output=True, text=True, check=True)
@@ -93,13 +141,18 @@ def main() -> None:
     parser.add_argument("--samples", action="store_true", help="also time decode + build_samples")
     parser.add_argument("--repeat", type=int, default=1, help="reads per container (the best is kept)")
     parser.add_argument("--json", type=Path, help="write the figures here as JSON")
+    parser.add_argument("--stages", action="store_true", help="time the stages of a read separately")
     parser.add_argument("--read", type=Path, help=argparse.SUPPRESS)  # internal: one timed read
     args = parser.parse_args()
     if args.read:
-        print(json.dumps(time_read(args.read, args.samples)))
+        result = time_stages(args.read, args.repeat) if args.stages else time_read(args.read, args.samples)
+        print(json.dumps(result))
         return
     containers = [c for c in args.containers.split(",") if c]
     scans = simulated(args.scans, args.beams)
+    if args.stages:
+        stage_report(scans, containers, args.repeat, args.json)
+        return
     results: dict[str, dict[str, float]] = {}
     print(f"{args.scans} LaserScans x {args.beams} beams, each read in a fresh process (best of {args.repeat})")
     with tempfile.TemporaryDirectory(prefix="abhm-bench-") as tmp:
@@ -124,6 +177,22 @@ def main() -> None:
         meta = {"scans": args.scans, "beams": args.beams, "python": platform.python_version(),
                 "machine": platform.machine(), "processor": platform.processor()}
         args.json.write_text(json.dumps({"settings": meta, "results": results}, indent=2) + "\n")
+
+
+def stage_report(scans: list[Scan], containers: list[str], repeat: int, json_path: Path | None) -> None:
+    results: dict[str, dict[str, float]] = {}
+    print(f"{len(scans)} LaserScans x {scans[0].ranges.shape[0]} beams: ms per stage (best of {repeat}, fresh process)")
+    with tempfile.TemporaryDirectory(prefix="abhm-bench-") as tmp:
+        for container in containers:
+            path = Path(tmp) / NAMES[container]
+            write_ros_log(path, scans, container=container)
+            command = [sys.executable, __file__, "--read", str(path), "--stages", "--repeat", str(repeat)]
+            done = subprocess.run(command, capture_output=True, text=True, check=True)
+            results[container] = json.loads(done.stdout)
+            print(f"{container:13s} " + "  ".join(f"{k} {1e3 * v:.0f}" for k, v in results[container].items()),
+                  flush=True)
+    if json_path:
+        json_path.write_text(json.dumps({"scans": len(scans), "seconds": results}, indent=2) + "\n")
 
 
 if __name__ == "__main__":
