@@ -519,6 +519,17 @@ def test_bag_without_index_reads_record_by_record(tmp_path: Path) -> None:
     assert any("no index" in w and "record by record" in w for w in stats.warnings)
 
 
+def minute_bag(path: Path, compression: str | None, extra: list[tuple[str, str, float, Any]] | None = None) -> Path:
+    """A ROS 1 bag of 600 scans of 720 beams over 60 s, with tf (and ``extra`` messages)."""
+    m = Msgs(True)
+    stamps = np.arange(0.0, 60.0, 0.1)
+    rng = np.random.default_rng(2)
+    items = [("/scan", LS, float(s), m.laserscan(float(s), "laser", 0, 0.01, rng.uniform(1, 9, 720))) for s in stamps]
+    items += moving_tf(m, stamps, stamps)
+    items.append(static_tf(m, "base_link", "laser", (0, 0, 0), np.array([0, 0, 0, 1.0])))
+    return write_custom(path, items + (extra or []), ros1=True, compression=compression)
+
+
 def ros1_messages(path: Path, topics: set[str] | None, use_index: bool) -> tuple[list[tuple[str, int, bytes]], Any]:
     from abhm_cli.formats.ros import _Ros1Records
 
@@ -533,14 +544,9 @@ def ros1_messages(path: Path, topics: set[str] | None, use_index: bool) -> tuple
 @pytest.mark.parametrize("compression", [None, "bz2", "lz4"])
 def test_bag_index_finds_the_same_messages_as_a_walk(tmp_path: Path, compression: str | None) -> None:
     m = Msgs(True)
-    stamps = np.arange(0.0, 40.0, 0.1)
-    rng = np.random.default_rng(5)
-    items = [("/scan", LS, float(s), m.laserscan(float(s), "laser", 0, 0.01, rng.uniform(1, 9, 360))) for s in stamps]
-    items += moving_tf(m, stamps, stamps)
-    items += [("/pose", PS, float(s) + 0.05, m.pose_stamped(float(s) + 0.05, "map", (float(s), 0.0, 0.0), np.array([0, 0, 0, 1.0])))
-              for s in stamps[::3]]
-    items.append(static_tf(m, "base_link", "laser", (0, 0, 0), np.array([0, 0, 0, 1.0])))
-    path = write_custom(tmp_path / "many.bag", items, ros1=True, compression=compression)
+    poses = [("/pose", PS, s + 0.05, m.pose_stamped(s + 0.05, "map", (s, 0.0, 0.0), np.array([0, 0, 0, 1.0])))
+             for s in np.arange(0.0, 60.0, 0.3).tolist()]
+    path = minute_bag(tmp_path / "many.bag", compression, extra=poses)
     for topics in ({"/scan"}, {"/tf", "/tf_static", "/pose"}, None):
         walked, _ = ros1_messages(path, topics, use_index=False)
         indexed, records = ros1_messages(path, topics, use_index=True)
@@ -588,17 +594,6 @@ def test_bag_chunk_with_a_wrong_index_is_walked(tmp_path: Path) -> None:
     assert indexed == ros1_messages(tmp_path / "a.bag", None, use_index=False)[0]
     got, stats = read(tmp_path / "b.bag")
     assert_poses(got, scans)
-
-
-def minute_bag(path: Path, compression: str | None) -> Path:
-    """A ROS 1 bag of 600 scans of 720 beams over 60 s, with tf."""
-    m = Msgs(True)
-    stamps = np.arange(0.0, 60.0, 0.1)
-    rng = np.random.default_rng(2)
-    items = [("/scan", LS, float(s), m.laserscan(float(s), "laser", 0, 0.01, rng.uniform(1, 9, 720))) for s in stamps]
-    items += moving_tf(m, stamps, stamps)
-    items.append(static_tf(m, "base_link", "laser", (0, 0, 0), np.array([0, 0, 0, 1.0])))
-    return write_custom(path, items, ros1=True, compression=compression)
 
 
 def test_bag_with_a_damaged_chunk_reads_up_to_it(tmp_path: Path) -> None:

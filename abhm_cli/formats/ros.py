@@ -1287,13 +1287,31 @@ class _NoIndex(Exception):
     pass
 
 
-class _Ros1Log(RosLog):
-    """A ROS1 bag 2.0 with an index: connections, counts and time span come from its index section,
-    nothing per message is held (memory does not grow with the bag); messages are read in file order
-    with the chunks' IndexData locating the wanted ones (see _Ros1Records)."""
+class _Ros1Bag(RosLog):
+    """What the two ROS1 bag readers share: the file, its record reader and the connections it found."""
 
     container = "ros1 bag"
     ros1 = True
+    stream: BinaryIO
+    records: _Ros1Records
+
+    def _adopt_connections(self, counts: dict[int, int]) -> None:
+        """Digests, a typestore of the stored definitions and the topics with their message counts."""
+        self.digests = dict(self.records.digests)
+        defs = [(t, "ros1msg", d) for t, d in self.records.definitions.items() if d]
+        self.store = _store_from(defs, "ros1_noetic", self)
+        for cid, (topic, msgtype) in self.records.conns.items():
+            info = self.topics.setdefault(topic, TopicInfo(topic, msgtype, 0))
+            info.count += counts.get(cid, 0)
+
+    def close(self) -> None:
+        self.stream.close()
+
+
+class _Ros1Log(_Ros1Bag):
+    """A ROS1 bag 2.0 with an index: connections, counts and time span come from its index section,
+    nothing per message is held (memory does not grow with the bag); messages are read in file order
+    with the chunks' IndexData locating the wanted ones (see _Ros1Records)."""
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
@@ -1304,12 +1322,7 @@ class _Ros1Log(RosLog):
         except BaseException:
             self.stream.close()
             raise
-        self.digests = dict(self.records.digests)
-        defs = [(t, "ros1msg", d) for t, d in self.records.definitions.items() if d]
-        self.store = _store_from(defs, "ros1_noetic", self)
-        for cid, (topic, msgtype) in self.records.conns.items():
-            info = self.topics.setdefault(topic, TopicInfo(topic, msgtype, 0))
-            info.count += counts.get(cid, 0)
+        self._adopt_connections(counts)
 
     def _raw(self, topics: set[str]) -> Iterator[tuple[str, int, Any]]:
         conns = self.records.conns
@@ -1319,15 +1332,9 @@ class _Ros1Log(RosLog):
         except _Truncated as exc:  # a cut data section behind a sound index: damage, ends the stream
             raise _Malformed(str(exc)) from None
 
-    def close(self) -> None:
-        self.stream.close()
 
-
-class _Ros1LinearLog(RosLog):
+class _Ros1LinearLog(_Ros1Bag):
     """A ROS1 bag whose index is missing or damaged, read record by record up to the first damage."""
-
-    container = "ros1 bag"
-    ros1 = True
 
     def __init__(self, path: Path, why: str) -> None:
         super().__init__(path)
@@ -1350,12 +1357,7 @@ class _Ros1LinearLog(RosLog):
         self.start_ns, self.end_ns = start, end
         self.warn(f"the bag {why}: read record by record" + (f", up to where {damage}" if damage else ""))
         self.partial = damage is not None
-        self.digests = dict(self.records.digests)
-        defs = [(t, "ros1msg", d) for t, d in self.records.definitions.items() if d]
-        self.store = _store_from(defs, "ros1_noetic", self)
-        for cid, (topic, msgtype) in self.records.conns.items():
-            info = self.topics.setdefault(topic, TopicInfo(topic, msgtype, 0))
-            info.count += counts.get(cid, 0)
+        self._adopt_connections(counts)
 
     def _raw(self, topics: set[str]) -> Iterator[tuple[str, int, Any]]:
         conns = self.records.conns
@@ -1365,9 +1367,6 @@ class _Ros1LinearLog(RosLog):
         except _Truncated:
             if not self.partial:
                 raise
-
-    def close(self) -> None:
-        self.stream.close()
 
 
 # -- opening -----------------------------------------------------------------------------------
