@@ -1292,8 +1292,24 @@ class _Ros1Bag(RosLog):
 
     container = "ros1 bag"
     ros1 = True
-    stream: BinaryIO
     records: _Ros1Records
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        self.stream: BinaryIO = open(path, "rb")
+
+    def _raw(self, topics: set[str]) -> Iterator[tuple[str, int, Any]]:
+        conns = self.records.conns
+        try:
+            for cid, stamp, data in self.records.messages(topics):
+                yield conns[cid][0], stamp, data
+        except _Truncated as exc:
+            self._cut_short(exc)
+
+    def _cut_short(self, exc: _Truncated) -> None:
+        """The data section ends inside a record while streaming. Behind a sound index that is
+        damage: it ends the stream with a warning (see RosLog.messages)."""
+        raise _Malformed(str(exc)) from None
 
     def _adopt_connections(self, counts: dict[int, int]) -> None:
         """Digests, a typestore of the stored definitions and the topics with their message counts."""
@@ -1315,7 +1331,6 @@ class _Ros1Log(_Ros1Bag):
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
-        self.stream: BinaryIO = open(path, "rb")
         try:
             self.records = _Ros1Records(self.stream, use_index=True)
             counts, self.start_ns, self.end_ns = self.records.read_index()
@@ -1324,21 +1339,12 @@ class _Ros1Log(_Ros1Bag):
             raise
         self._adopt_connections(counts)
 
-    def _raw(self, topics: set[str]) -> Iterator[tuple[str, int, Any]]:
-        conns = self.records.conns
-        try:
-            for cid, stamp, data in self.records.messages(topics):
-                yield conns[cid][0], stamp, data
-        except _Truncated as exc:  # a cut data section behind a sound index: damage, ends the stream
-            raise _Malformed(str(exc)) from None
-
 
 class _Ros1LinearLog(_Ros1Bag):
     """A ROS1 bag whose index is missing or damaged, read record by record up to the first damage."""
 
     def __init__(self, path: Path, why: str) -> None:
         super().__init__(path)
-        self.stream: BinaryIO = open(path, "rb")
         self.records = _Ros1Records(self.stream)
         counts: dict[int, int] = {}
         start = end = None
@@ -1359,14 +1365,10 @@ class _Ros1LinearLog(_Ros1Bag):
         self.partial = damage is not None
         self._adopt_connections(counts)
 
-    def _raw(self, topics: set[str]) -> Iterator[tuple[str, int, Any]]:
-        conns = self.records.conns
-        try:
-            for cid, stamp, data in self.records.messages(topics):
-                yield conns[cid][0], stamp, data
-        except _Truncated:
-            if not self.partial:
-                raise
+    def _cut_short(self, exc: _Truncated) -> None:
+        """A bag already known to be cut ends quietly where it ends (the opening warned)."""
+        if not self.partial:
+            raise exc
 
 
 # -- opening -----------------------------------------------------------------------------------
