@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from abhm_cli.baselines.features import RBFFeatures, SparseDesign, spatial_order
+from abhm_cli.baselines.features import RBFFeatures, RBFGridSettings, SparseDesign, spatial_order
 from abhm_cli.errors import UsageError
 from abhm_cli.model.hinges import Bounds
 
@@ -46,10 +46,7 @@ __all__ = ["BayesianHilbertMapSettings", "BayesianHilbertMap"]
 
 
 @dataclass
-class BayesianHilbertMapSettings:
-    spacing: float = 0.5        # hinge grid spacing (m)
-    lengthscale: float = 0.5    # l of exp(-|x - h|^2 / (2 l^2)) (m)
-    cutoff: float = 3.0         # kernels truncated beyond cutoff * lengthscale
+class BayesianHilbertMapSettings(RBFGridSettings):
     prior_mean: float = 0.0     # of every weight and the bias
     prior_var: float = 100.0
     iterations: int = 8         # EM iterations (xi, variances, means)
@@ -57,10 +54,7 @@ class BayesianHilbertMapSettings:
     cg_tolerance: float = 1e-4  # relative residual that stops a mean update early
 
     def validate(self) -> None:
-        for name in ("spacing", "lengthscale", "cutoff", "prior_var"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise UsageError(None, f"bhm {name} must be positive and finite, not {value!r}")
+        self.check_positive("bhm", "prior_var")
         if not math.isfinite(self.prior_mean):
             raise UsageError(None, "bhm prior_mean must be finite")
         if self.iterations < 1 or self.cg_iterations < 1 or not self.cg_tolerance > 0:

@@ -17,12 +17,29 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from abhm_cli.errors import UsageError
 from abhm_cli.model.hinges import Bounds, grid
 from abhm_cli.model.neighbours import CellTable
 
-__all__ = ["RBFFeatures", "SparseDesign", "spatial_order"]
+__all__ = ["RBFGridSettings", "RBFFeatures", "SparseDesign", "spatial_order"]
 
 CHUNK = 16384  # points per feature evaluation: (CHUNK, 9 * hinges per cell) temporaries
+
+
+@dataclass
+class RBFGridSettings:
+    """The feature settings the HM and BHM baselines share."""
+
+    spacing: float = 0.5      # hinge grid spacing (m)
+    lengthscale: float = 0.5  # l of exp(-|x - h|^2 / (2 l^2)) (m)
+    cutoff: float = 3.0       # kernels truncated beyond cutoff * lengthscale
+
+    def check_positive(self, method: str, *names: str) -> None:
+        """The grid settings and ``names`` must be positive and finite (UsageError naming ``method``)."""
+        for name in ("spacing", "lengthscale", "cutoff", *names):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise UsageError(None, f"{method} {name} must be positive and finite, not {value!r}")
 
 
 def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:

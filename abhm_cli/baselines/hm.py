@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch.nn.functional import softplus
 
-from abhm_cli.baselines.features import RBFFeatures, spatial_order
+from abhm_cli.baselines.features import RBFFeatures, RBFGridSettings, spatial_order
 from abhm_cli.errors import UsageError
 from abhm_cli.model.hinges import Bounds
 
@@ -32,18 +32,12 @@ __all__ = ["HilbertMapSettings", "HilbertMap"]
 
 
 @dataclass
-class HilbertMapSettings:
-    spacing: float = 0.5      # hinge grid spacing (m)
-    lengthscale: float = 0.5  # l of exp(-|x - h|^2 / (2 l^2)) (m)
-    cutoff: float = 3.0       # kernels truncated beyond cutoff * lengthscale
+class HilbertMapSettings(RBFGridSettings):
     l2: float = 0.01          # penalty l2 / 2 |w|^2 on the summed log loss
     iterations: int = 100     # L-BFGS iterations (at most 1.25x as many objective evaluations)
 
     def validate(self) -> None:
-        for name in ("spacing", "lengthscale", "cutoff"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise UsageError(None, f"hm {name} must be positive and finite, not {value!r}")
+        self.check_positive("hm")
         if not (math.isfinite(self.l2) and self.l2 >= 0):
             raise UsageError(None, "hm l2 must be finite and >= 0")
         if self.iterations < 1:
