@@ -19,7 +19,7 @@ import yaml
 
 from abhm_cli.errors import InputError, UsageError
 
-PLACEMENTS = ("grid", "mc", "halton", "ghalton", "sobol")
+PLACEMENTS = ("data", "grid", "mc", "halton", "ghalton", "sobol")
 
 
 @dataclass
@@ -53,6 +53,11 @@ class SampleSettings:
     hit_margin: float = 0.1          # free samples stop this far before the hit
     no_return_free_cap: float = 10.0  # a no-return beam gives free points up to this distance
     min_free_per_beam: int = 1
+    # Extra free samples in the last ``near_free_length`` metres before each hit's margin, where a wall's
+    # free side is decided (0: none)
+    near_free_per_metre: float = 0.0
+    near_free_length: float = 0.0
+    crossing_free: float = 0.0         # research: cell size of the pass-through free points in hit cells (0: none)
 
 
 @dataclass
@@ -67,10 +72,17 @@ class PriorSettings:
 
 @dataclass
 class ModelSettings:
-    hinge_spacing: float = 0.35
-    placement: str = "grid"
+    hinge_spacing: float = 0.35       # open-space hinges: metres between them
+    # data: hinges only where the samples are (open-space cells the beams reached, plus surface hinges
+    # at the hits); grid, mc, halton, ghalton, sobol: fill the bounding box (the paper's experiments)
+    placement: str = "data"
+    surface_spacing: float = 0.1      # data placement: one surface hinge per cell of this size holding hits (0: none)
+    surface_min_scans: int = 1        # ... of at least this many scans
     learn_positions: bool = True
     learn_lengthscales: bool = True
+    learn_kernel_std: bool = True     # research: learn the posterior stds of positions and log-gammas
+    label_noise: bool = False         # research: robust likelihood with learned label-noise rates
+    learn_bias: bool = True           # research: learn the bias (False: fixed at the occupied fraction)
     # Kernel aggregation (paper section 3.1): fixed lengthscales hinged on every hinge. Empty: one
     # learned SE kernel per hinge (ABHM).
     aggregation_lengthscales: list[float] = field(default_factory=list)

@@ -30,7 +30,7 @@ from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.model_npz import load_model, save_model
 from abhm_cli.formats.ros import RosOptions, RosStats, is_ros_log, read_ros_scans
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
-from abhm_cli.model.build import hinge_bounds, make_model
+from abhm_cli.model.build import hinge_bounds, make_model, plan_hinges
 from abhm_cli.model.priors import Priors
 from abhm_cli.progress import Progress
 from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks
@@ -109,6 +109,9 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
         scans = iter_scans(inputs, settings, ros_stats)
         built = build_samples(scans, settings.samples, stats)
         count_free(built, stats)
+        if settings.samples.crossing_free > 0 and built.beams is not None:
+            from abhm_cli.samples import crossing_free_points
+            built = Samples(crossing_free_points(built.beams, settings.samples.crossing_free), beams=built.beams)
         parts.append(built)
         if ros_stats.scan_topic:
             stats.reader = ros_stats.summary()
@@ -192,7 +195,8 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     extent = train.extent_points()
     bounds = hinge_bounds(extent, settings.model.bounds_margin)
     torch.manual_seed(settings.train.seed)
-    model = make_model(bounds, settings.model, train.occupied_fraction, settings.train.seed)
+    plan = plan_hinges(train, bounds, settings.model, settings.train.seed)
+    model = make_model(plan, settings.model, train.occupied_fraction)
     trainer = Trainer(model, train, settings.train, checkpoint)
     if progress:
         progress.total = settings.train.iterations
@@ -212,6 +216,7 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
         "settings": settings.to_dict(),
         "priors": model.priors.to_dict(),
         "radius": model.radius,
+        "priors_spacing": model.priors_spacing,
         "bounds": list(bounds),
         "data_bounds": list(data_bounds),
         "inputs": [i.to_dict() for i in inputs],
@@ -287,7 +292,8 @@ def open_model(path: Path) -> LoadedModel:
         info = meta["model"]
         model = model_from_arrays(arrays, priors, float(meta["radius"]), aggregated=bool(info["aggregated"]),
                                   learn_positions=bool(info["learn_positions"]),
-                                  learn_lengthscales=bool(info["learn_lengthscales"]))
+                                  learn_lengthscales=bool(info["learn_lengthscales"]),
+                                  priors_spacing=float(meta.get("priors_spacing", meta["settings"]["model"]["hinge_spacing"])))
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise InputError(path, f"corrupt model: {exc}") from None
     return LoadedModel(path, model, meta, arrays)

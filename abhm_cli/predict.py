@@ -23,7 +23,7 @@ from abhm_cli.atomic import atomic_open, atomic_path, check_writable
 from abhm_cli.errors import UsageError
 from abhm_cli.formats.nav2 import write_nav2_map
 from abhm_cli.model.abhm import ABHM
-from abhm_cli.model.neighbours import CellTable
+from abhm_cli.model.neighbours import HingeIndex
 
 TILE_CELLS = 1 << 18
 MAX_CELLS = 2_000_000_000
@@ -57,7 +57,7 @@ class RasterGrid:
         return np.stack([gx.ravel(), gy.ravel()], axis=1)
 
 
-def predict_points(model: ABHM, xy: np.ndarray, table: CellTable | None = None) -> tuple[np.ndarray, np.ndarray]:
+def predict_points(model: ABHM, xy: np.ndarray, table: HingeIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
     table = table or model.table()
     p, v = model.predict(torch.as_tensor(np.asarray(xy, dtype=np.float64), dtype=torch.float32), table)
     return p.numpy().astype(np.float64), v.numpy().astype(np.float64)
@@ -138,7 +138,7 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
                 job.result()
         del occ, var
     with torch.no_grad():
-        positions = model.position_mean.numpy().copy()
+        positions = model.position_mean.detach().numpy().copy()
     lengthscales = model.lengthscales().mean(axis=1)
     background = np.load(paths["occupancy_npy"], mmap_mode="r")
     step = max(1, max(h, w) // 800)

@@ -21,12 +21,13 @@ import torch
 
 from abhm_cli.atomic import atomic_path
 from abhm_cli.config import TrainSettings
-from abhm_cli.model.abhm import ABHM
-from abhm_cli.model.neighbours import CellTable
+from abhm_cli.model.abhm import ABHM, POSITION_NOISE_CAP
+from abhm_cli.model.neighbours import HingeIndex
 from abhm_cli.progress import Progress
 from abhm_cli.scan import Samples
 
 HISTORY_EVERY = 10
+SLACK_FRACTION = 0.25  # of a hinge's radius: how far a drawn position may be from the neighbour lists' one
 _EPOCH_STREAM = 0x5EED0001
 _NOISE_STREAM = 0x5EED0002
 
@@ -56,7 +57,7 @@ def _generator(stream: int, seed: int, counter: int) -> torch.Generator:
 
 def _param_groups(model: ABHM, lr: float) -> list[dict[str, Any]]:
     kernel = [p for n, p in model.named_parameters() if n.startswith(("position_", "log_gamma_")) and p.requires_grad]
-    weights = [p for n, p in model.named_parameters() if n.startswith(("weight_", "bias_"))]
+    weights = [p for n, p in model.named_parameters() if n.startswith(("weight_", "bias_", "noise_")) and p.requires_grad]
     groups: list[dict[str, Any]] = [{"params": weights, "lr": lr, "name": "weights"}]
     if kernel:
         groups.append({"params": kernel, "lr": lr, "name": "kernels"})
@@ -83,6 +84,7 @@ class Trainer:
         self.scan_origin = torch.as_tensor(np.stack([free.scan_x, free.scan_y], axis=1), dtype=torch.float32)
         self.free_direction = torch.as_tensor(np.stack([free.dx, free.dy], axis=1), dtype=torch.float32)
         self.free_length = torch.as_tensor(free.length, dtype=torch.float32)
+        self.free_start = torch.as_tensor(free.start, dtype=torch.float32)
         self.free_ends = torch.cumsum(torch.as_tensor(free.count, dtype=torch.int64), 0)
         self.explicit = int(self.xy.shape[0])
         self.n = len(samples)
@@ -92,7 +94,9 @@ class Trainer:
         self.step = 0
         self.history: list[dict[str, float]] = []
         self.table_positions = model.position_mean.detach().clone()
-        self.table = CellTable(self.table_positions, model.radius)
+        self.table_slack = self._slack()
+        self.table = HingeIndex(self.table_positions, model.hinge_radius + self.table_slack)
+        self.rebuilds = 0
         self._epoch = -1
         self._perm = torch.zeros(0, dtype=torch.int64)
 
@@ -103,6 +107,7 @@ class Trainer:
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "table_positions": self.table_positions,
+            "table_slack": self.table_slack,
             "history": self.history,
             "n": self.n,
         }
@@ -118,7 +123,8 @@ class Trainer:
         self.step = int(state["step"])
         self.history = list(state["history"])
         self.table_positions = state["table_positions"]
-        self.table = CellTable(self.table_positions, self.model.radius)
+        self.table_slack = state["table_slack"]
+        self.table = HingeIndex(self.table_positions, self.model.hinge_radius + self.table_slack)
 
     # -- one step ------------------------------------------------------------------------------
     def _batch_indices(self, step: int) -> torch.Tensor:
@@ -138,7 +144,7 @@ class Trainer:
         xy[explicit] = self.xy[idx[explicit]]
         y[explicit] = self.y[idx[explicit]]
         segment = torch.searchsorted(self.free_ends, idx[~explicit] - self.explicit, right=True)
-        d = torch.rand(segment.shape[0], generator=generator) * self.free_length[segment]
+        d = self.free_start[segment] + torch.rand(segment.shape[0], generator=generator) * self.free_length[segment]
         xy[~explicit] = self.scan_origin[self.free_scan[segment]] + d[:, None] * self.free_direction[segment]
         return xy, y
 
@@ -148,17 +154,35 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = 0.0 if (group["name"] == "kernels" and warm) else lr
 
+    def _slack(self) -> torch.Tensor:
+        """Per hinge, how far its sampled position may stray from where the neighbour lists put it."""
+        if not self.model.learn_positions:
+            return torch.zeros_like(self.model.hinge_radius)
+        return SLACK_FRACTION * self.model.hinge_radius
+
+    def _neighbours(self) -> HingeIndex:
+        """The neighbour lists, rebuilt around the posterior means when a mean has moved so far that a
+        draw (at most POSITION_NOISE_CAP radii from it) could leave the slack: every point's candidates
+        then hold every hinge whose window can contain it, at every step."""
+        if self.model.learn_positions:
+            mean = self.model.position_mean.detach()
+            moved = (mean - self.table_positions).abs().max(dim=1).values
+            if bool((moved > self.table_slack - POSITION_NOISE_CAP * self.model.hinge_radius).any()):
+                self.table_positions = mean.clone()
+                self.table = HingeIndex(self.table_positions, self.model.hinge_radius + self.table_slack)
+                self.rebuilds += 1
+        return self.table
+
     def run_step(self) -> dict[str, float]:
         step = self.step
-        if self.model.learn_positions and step % self.settings.neighbour_refresh == 0:
-            self.table_positions = self.model.position_mean.detach().clone()
-            self.table = CellTable(self.table_positions, self.model.radius)
         idx = self._batch_indices(step)
         noise = _generator(_NOISE_STREAM, self.settings.seed, step)
+        table, _ = self.model.hinge_table(noise)
         xy, y = self._points(idx, noise)
-        mean, var = self.model.logit_moments(xy, self.table.candidates(xy), noise)
+        mean, var = self.model.logit_moments(xy, self._neighbours().pairs(xy), table=table)
         logits = mean + var.sqrt() * torch.randn(mean.shape, generator=noise)
-        nll = torch.nn.functional.binary_cross_entropy_with_logits(logits, y, reduction="mean")
+        occupied, free = self.model.log_likelihoods(logits)
+        nll = -(y * occupied + (1 - y) * free).mean()
         kl = self.model.kl() / self.n
         loss = nll + kl
         self._set_learning_rates(step)
@@ -178,10 +202,6 @@ class Trainer:
         start = time.monotonic()
         if progress:
             progress.begin(self.step)
-        # Multi-threaded scatter-adds in the backward pass sum in a varying order; the deterministic
-        # kernels make a run bit-reproducible for a given seed (and a resume exact).
-        was_deterministic = torch.are_deterministic_algorithms_enabled()
-        torch.use_deterministic_algorithms(True)
         # Ctrl-C only raises a flag: the step in flight completes, so the checkpoint is consistent.
         interrupted = threading.Event()
         previous = None
@@ -197,7 +217,6 @@ class Trainer:
                 if self.step % self.settings.checkpoint_every == 0:
                     self.save_checkpoint()
         finally:
-            torch.use_deterministic_algorithms(was_deterministic)
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)
         if interrupted.is_set():

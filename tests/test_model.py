@@ -8,9 +8,9 @@ import torch
 
 from abhm_cli.config import ModelSettings, PriorSettings
 from abhm_cli.model.abhm import ABHM, kl_lognormal_gamma, kl_normal, model_from_arrays, posterior_arrays
-from abhm_cli.model.build import make_model
+from abhm_cli.model.build import HingePlan, make_model
 from abhm_cli.model.hinges import halton, place_hinges
-from abhm_cli.model.neighbours import CellTable
+from abhm_cli.model.neighbours import HingeIndex
 from abhm_cli.model.priors import derive_priors
 
 BOUNDS = (-2.0, -1.0, 3.0, 2.0)
@@ -38,17 +38,27 @@ def test_halton_matches_the_van_der_corput_digits() -> None:
     np.testing.assert_allclose(scrambled[:, 1], [2 / 3, 1 / 3, 2 / 9, 8 / 9])
 
 
-def test_cell_table_finds_every_hinge_within_the_radius() -> None:
+@pytest.mark.parametrize("mixed", [False, True])
+def test_hinge_index_finds_every_hinge_whose_window_holds_the_point(mixed: bool) -> None:
     rng = np.random.default_rng(0)
-    hinges = torch.as_tensor(rng.uniform(-5, 5, (400, 2)), dtype=torch.float32)
-    table = CellTable(hinges, radius=1.3)
-    xy = torch.as_tensor(rng.uniform(-7, 7, (300, 2)), dtype=torch.float32)
-    idx = table.candidates(xy)
-    dist = torch.cdist(xy, hinges)
+    hinges = torch.as_tensor(rng.uniform(-5, 5, (400, 2)), dtype=torch.float64)
+    reach = torch.as_tensor(np.where(rng.random(400) < 0.5, 0.3, 1.3) if mixed else np.full(400, 1.3))
+    index = HingeIndex(hinges, reach)
+    xy = torch.as_tensor(rng.uniform(-7, 7, (500, 2)), dtype=torch.float64)
+    idx = index.candidates(xy)
     for i in range(xy.shape[0]):
         found = set(idx[i][idx[i] < 400].tolist())
         assert len(found) == int((idx[i] < 400).sum())  # no duplicates
-        assert set(torch.nonzero(dist[i] < 1.3).flatten().tolist()) <= found
+        inside = ((xy[i] - hinges).abs() < reach[:, None]).all(1)
+        assert set(torch.nonzero(inside).flatten().tolist()) <= found
+
+
+def test_hinge_index_memory_follows_the_hinges_not_their_bounding_box() -> None:
+    hinges = torch.tensor([[0.0, 0.0], [0.5, 0.2], [1e6, -1e6]], dtype=torch.float64)
+    index = HingeIndex(hinges, 0.4)
+    assert sum(lists.table.numel() for lists in index._lists) < 1000  # a bounding box would hold ~1e14 cells
+    idx = index.candidates(torch.tensor([[1e6 + 0.1, -1e6], [0.2, 0.1], [5e5, 0.0]], dtype=torch.float64))
+    assert set(idx[0].tolist()) - {3} == {2} and {0, 1} <= set(idx[1].tolist()) and set(idx[2].tolist()) == {3}
 
 
 def small_model(**kwargs) -> ABHM:
@@ -62,9 +72,9 @@ def test_logit_moments_match_a_dense_computation() -> None:
         model.weight_mean.normal_()
         model.log_gamma_mean.add_(torch.randn_like(model.log_gamma_mean) * 0.3)
     xy = torch.rand(64, 2) * torch.tensor([5.0, 3.0]) + torch.tensor([-2.0, -1.0])
-    mean, var = model.logit_moments(xy, model.table().candidates(xy))
+    mean, var = model.logit_moments(xy, model.table().pairs(xy))
     pos = model.position_mean.detach()
-    gamma = torch.exp(model.log_gamma_mean.detach().clamp(min=model.log_gamma_floor))[:, 0, :]
+    gamma = torch.exp(torch.maximum(model.log_gamma_mean.detach(), model.log_gamma_floor))[:, 0, :]
     sq = (xy[:, None, :] - pos[None]) ** 2
     phi = torch.exp(-(sq * gamma[None]).sum(-1)) * (sq < 1.5**2).all(-1)  # square truncation window
     expected_mean = phi @ model.weight_mean.detach()[:, 0] + model.bias_mean.detach()
@@ -95,7 +105,7 @@ def test_gauss_hermite_predictive_matches_sampling() -> None:
     xy = torch.rand(16, 2) * 2
     table = model.table()
     p, v = model.predict(xy, table)
-    mean, var = model.logit_moments(xy, table.candidates(xy))
+    mean, var = model.logit_moments(xy, table.pairs(xy))
     draws = torch.sigmoid(mean + var.sqrt() * torch.randn(200_000, 16))
     torch.testing.assert_close(p, draws.mean(0), atol=3e-3, rtol=0)
     torch.testing.assert_close(v, draws.var(0), atol=3e-3, rtol=0)
@@ -107,7 +117,7 @@ def test_posterior_round_trips_through_arrays() -> None:
         model.weight_mean.normal_()
     arrays = posterior_arrays(model)
     again = model_from_arrays(arrays, model.priors, model.radius, aggregated=True, learn_positions=True,
-                              learn_lengthscales=False)
+                              learn_lengthscales=False, priors_spacing=model.priors_spacing)
     for name, value in posterior_arrays(again).items():
         np.testing.assert_allclose(value, arrays[name], rtol=1e-5, atol=1e-6)
     assert again.kernels_per_hinge == 2
@@ -123,8 +133,9 @@ def test_priors_are_derived_from_the_spacing() -> None:
 
 
 def test_frozen_variants_have_no_trainable_kernel_parameters() -> None:
-    settings = ModelSettings(hinge_spacing=0.5, learn_positions=False, learn_lengthscales=False)
-    model = make_model(BOUNDS, settings, 0.3, 0)
+    settings = ModelSettings(hinge_spacing=0.5, placement="grid", learn_positions=False, learn_lengthscales=False)
+    positions = place_hinges("grid", BOUNDS, 0.5, 0)
+    model = make_model(HingePlan(positions, np.full(len(positions), 0.5), len(positions), 0), settings, 0.3)
     trainable = {n for n, p in model.named_parameters() if p.requires_grad}
     assert trainable == {"weight_mean", "weight_rho", "bias_mean", "bias_rho"}
     assert model.bias_mean.item() == pytest.approx(math.log(0.3 / 0.7), rel=1e-5)

@@ -6,7 +6,7 @@ import torch
 
 from abhm_cli.config import ModelSettings, TrainSettings
 from abhm_cli.metrics import roc_auc
-from abhm_cli.model.build import make_model
+from abhm_cli.model.build import make_model, plan_hinges
 from abhm_cli.model.abhm import posterior_arrays
 from abhm_cli.scan import FreeSegments, LabelledPoints, Samples
 from abhm_cli.train import Trainer, TrainingInterrupted
@@ -38,8 +38,8 @@ def trainer(tmp_path, points: LabelledPoints | Samples, iterations: int = 60, **
     samples = points if isinstance(points, Samples) else Samples(points, FreeSegments.empty())
     settings = ModelSettings(hinge_spacing=0.4, **model_kwargs)
     torch.manual_seed(0)
-    model = make_model((-1.2, -1.2, 1.6, 1.2), settings, samples.occupied_fraction, 0)
-    train = TrainSettings(iterations=iterations, batch_size=256, checkpoint_every=25, neighbour_refresh=10)
+    model = make_model(plan_hinges(samples, (-1.2, -1.2, 1.6, 1.2), settings, 0), settings, samples.occupied_fraction)
+    train = TrainSettings(iterations=iterations, batch_size=256, checkpoint_every=25)
     return Trainer(model, samples, train, tmp_path / "checkpoint.pt")
 
 

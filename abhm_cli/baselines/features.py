@@ -2,7 +2,7 @@
 
 phi_m(x) = exp(-|x - h_m|^2 / (2 l^2)) for hinges h_m on a regular grid, truncated to 0 beyond
 ``radius`` (as the ABHM truncates its kernels). A point's candidate hinges come from the model's
-spatial hash (``model.neighbours.CellTable``), so the cost per point depends on the hinge density,
+spatial hash (``model.neighbours.HingeIndex``), so the cost per point depends on the hinge density,
 never on the number of hinges, and the design matrix Phi (N x M) is held sparse (CSR, with a CSR copy
 of its transpose for Phi^T u): about 8 bytes per non-zero, never N x M. Torch only, no I/O.
 """
@@ -19,11 +19,11 @@ import torch
 
 from abhm_cli.errors import UsageError
 from abhm_cli.model.hinges import Bounds, grid
-from abhm_cli.model.neighbours import CellTable
+from abhm_cli.model.neighbours import HingeIndex
 
 __all__ = ["RBFGridSettings", "RBFFeatures", "SparseDesign", "spatial_order"]
 
-CHUNK = 16384  # points per feature evaluation: (CHUNK, 9 * hinges per cell) temporaries
+CHUNK = 16384  # points per feature evaluation: (CHUNK, candidates per point) temporaries
 
 
 @dataclass
@@ -101,7 +101,7 @@ class RBFFeatures:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.lengthscale) and self.lengthscale > 0 and self.radius > 0):
             raise ValueError("lengthscale and radius must be positive and finite")
-        self.table = CellTable(self.hinges, self.radius)
+        self.table = HingeIndex(self.hinges, self.radius)
 
     @classmethod
     def on_grid(cls, bounds: Bounds, spacing: float, lengthscale: float, cutoff: float) -> "RBFFeatures":

@@ -19,38 +19,61 @@ import torch
 from torch import nn
 from torch.nn.functional import softplus
 
-from abhm_cli.model.neighbours import CellTable
+from abhm_cli.model.kernel_sum import kernel_sum_pairs
+from abhm_cli.model.neighbours import HingeIndex
 from abhm_cli.model.priors import Priors
 
 # Gauss-Hermite nodes for E[sigmoid(f)] and E[sigmoid(f)^2] under f ~ N(mean, var).
 _GH_X, _GH_W = np.polynomial.hermite_e.hermegauss(24)
 _GH_W = _GH_W / _GH_W.sum()
+POSITION_NOISE_CAP = 0.1  # of a hinge's radius
+MAX_LABEL_NOISE = 0.25
+INIT_LABEL_NOISE = 0.01
 
 
 def inverse_softplus(value: float) -> float:
     return float(value + math.log(-math.expm1(-value)))
 
 
-def kl_normal(mean: torch.Tensor, std: torch.Tensor, prior_mean: torch.Tensor | float, prior_var: float) -> torch.Tensor:
-    return (0.5 * math.log(prior_var) - torch.log(std) + (std**2 + (mean - prior_mean) ** 2) / (2 * prior_var) - 0.5).sum()
+def _inverse_softplus(value: torch.Tensor) -> torch.Tensor:
+    return value + torch.log(-torch.expm1(-value))
 
 
-def kl_lognormal_gamma(mu: torch.Tensor, sigma: torch.Tensor, shape: float, rate: float) -> torch.Tensor:
-    """KL(LogNormal(mu, sigma) || Gamma(shape, rate)), in closed form."""
+def kl_normal(mean: torch.Tensor, std: torch.Tensor, prior_mean: torch.Tensor | float,
+              prior_var: torch.Tensor | float) -> torch.Tensor:
+    var = torch.as_tensor(prior_var, dtype=mean.dtype)
+    return (0.5 * torch.log(var) - torch.log(std) + (std**2 + (mean - prior_mean) ** 2) / (2 * var) - 0.5).sum()
+
+
+def kl_lognormal_gamma(mu: torch.Tensor, sigma: torch.Tensor, shape: float, rate: torch.Tensor | float) -> torch.Tensor:
+    """KL(LogNormal(mu, sigma) || Gamma(shape, rate)), in closed form; ``rate`` broadcasts against mu."""
+    rate = torch.as_tensor(rate, dtype=mu.dtype)
     entropy = mu + 0.5 + torch.log(sigma) + 0.5 * math.log(2 * math.pi)
     expected_log_prior = (
-        shape * math.log(rate) - math.lgamma(shape) + (shape - 1) * mu - rate * torch.exp(mu + 0.5 * sigma**2)
+        shape * torch.log(rate) - math.lgamma(shape) + (shape - 1) * mu - rate * torch.exp(mu + 0.5 * sigma**2)
     )
     return (-entropy - expected_log_prior).sum()
 
 
+def _per_hinge(value: float | np.ndarray | None, m: int, default: float) -> torch.Tensor:
+    if value is None:
+        value = default
+    return torch.as_tensor(np.broadcast_to(np.asarray(value, dtype=np.float32), (m,)).copy())
+
+
 class ABHM(nn.Module):
+    """Per hinge m: ``hinge_spacing[m]`` is the spacing it was placed at, from which its priors follow
+    (``priors`` hold the values at ``priors_spacing``: lengthscale and position std scale with the
+    spacing, see model/priors.py), and ``hinge_radius[m]`` truncates its kernels."""
+
     def __init__(
         self,
         positions: np.ndarray,
         priors: Priors,
         *,
-        radius: float,
+        radius: float | np.ndarray,
+        hinge_spacing: float | np.ndarray | None = None,
+        priors_spacing: float | None = None,
         fixed_lengthscales: list[float] | None = None,
         learn_positions: bool = True,
         learn_lengthscales: bool = True,
@@ -58,36 +81,65 @@ class ABHM(nn.Module):
         init_weight_std: float = 0.1,
         init_position_std: float | None = None,
         init_log_gamma_std: float = 0.05,
+        learn_kernel_std: bool = True,
+        label_noise: bool = False,
+        learn_bias: bool = True,
     ) -> None:
         super().__init__()
         m = positions.shape[0]
         self.priors = priors
-        self.radius = float(radius)
         self.aggregated = bool(fixed_lengthscales)
-        lengthscales = list(fixed_lengthscales) if fixed_lengthscales else [priors.lengthscale]
-        r = len(lengthscales)
         self.learn_positions = learn_positions
         self.learn_lengthscales = learn_lengthscales and not self.aggregated
-        position_std = init_position_std if init_position_std is not None else 0.05 * math.sqrt(priors.position_var)
+        self.priors_spacing = float(priors_spacing) if priors_spacing else 1.0
+        spacing = _per_hinge(hinge_spacing, m, self.priors_spacing)
+        scale = spacing / self.priors_spacing
+        self.register_buffer("hinge_spacing", spacing)
+        self.register_buffer("hinge_radius", _per_hinge(radius, m, 1.0))
+        prior_lengthscale = priors.lengthscale * scale
+        gamma_mode = 1.0 / (2.0 * prior_lengthscale**2)
+        alpha = priors.gamma_shape
+        self.register_buffer("gamma_rate", ((alpha - 1.0) if alpha > 1.0 else alpha) / gamma_mode)
+        self.register_buffer("prior_position_var", priors.position_var * scale**2)
+        # Learned lengthscales are capped at half the truncation radius so a kernel never becomes a
+        # flat disc; fixed (aggregated) lengthscales are the caller's choice.
+        self.register_buffer("log_gamma_floor", torch.log(1.0 / (2.0 * (self.hinge_radius / 2.0) ** 2))[:, None, None])
 
+        if fixed_lengthscales:
+            log_gamma = torch.tensor([[math.log(1.0 / (2.0 * l * l)) for l in fixed_lengthscales]] * m,
+                                     dtype=torch.float32)
+        else:
+            log_gamma = torch.log(gamma_mode)[:, None]
+        r = log_gamma.shape[1]
+        if init_position_std is not None:
+            position_std = torch.full((m, 2), float(init_position_std))
+        else:
+            position_std = (0.05 * torch.sqrt(self.prior_position_var))[:, None].expand(m, 2)
         pos = torch.as_tensor(positions, dtype=torch.float32)
         self.register_buffer("prior_positions", pos.clone())
-        self.position_mean = nn.Parameter(pos.clone(), requires_grad=learn_positions)
-        self.position_rho = nn.Parameter(torch.full((m, 2), inverse_softplus(position_std)), requires_grad=learn_positions)
-        log_gamma = torch.tensor([math.log(1.0 / (2.0 * l * l)) for l in lengthscales], dtype=torch.float32)
-        self.log_gamma_mean = nn.Parameter(
-            log_gamma[None, :, None].expand(m, r, 2).clone(), requires_grad=self.learn_lengthscales
-        )
+        # Positions are learned as offsets from the prior in units of the hinge's own spacing, so one
+        # learning rate moves a 0.1 m surface hinge and a 0.35 m open-space hinge alike relative to their
+        # neighbours; position_mean / position_std are in metres.
+        self.position_offset = nn.Parameter(torch.zeros(m, 2), requires_grad=learn_positions)
+        self.position_rho = nn.Parameter(_inverse_softplus(position_std / spacing[:, None]),
+                                         requires_grad=learn_positions and learn_kernel_std)
+        self.log_gamma_mean = nn.Parameter(log_gamma[:, :, None].expand(m, r, 2).clone(),
+                                           requires_grad=self.learn_lengthscales)
         self.log_gamma_rho = nn.Parameter(
-            torch.full((m, r, 2), inverse_softplus(init_log_gamma_std)), requires_grad=self.learn_lengthscales
+            torch.full((m, r, 2), inverse_softplus(init_log_gamma_std)),
+            requires_grad=self.learn_lengthscales and learn_kernel_std,
         )
         self.weight_mean = nn.Parameter(torch.full((m, r), float(priors.weight_mean)))
         self.weight_rho = nn.Parameter(torch.full((m, r), inverse_softplus(init_weight_std)))
-        self.bias_mean = nn.Parameter(torch.tensor(float(bias)))
-        self.bias_rho = nn.Parameter(torch.tensor(inverse_softplus(init_weight_std)))
-        # Learned lengthscales are capped at half the truncation radius so a kernel never becomes a
-        # flat disc; fixed (aggregated) lengthscales are the caller's choice.
-        self.log_gamma_floor = math.log(1.0 / (2.0 * (self.radius / 2.0) ** 2))
+        self.bias_mean = nn.Parameter(torch.tensor(float(bias)), requires_grad=learn_bias)
+        self.bias_rho = nn.Parameter(torch.tensor(inverse_softplus(init_weight_std)), requires_grad=learn_bias)
+        # Label noise (robust likelihood): p(y = 1 | f) = eps_free + (1 - eps_free - eps_occupied) sigmoid(f),
+        # eps_free the share of hits where the map is free (people, spurious returns), eps_occupied the
+        # share of free samples where it is occupied; each at most MAX_LABEL_NOISE, learned by maximum
+        # likelihood. Without it both are 0 (the plain Bernoulli likelihood).
+        self.label_noise = label_noise
+        init = math.log(INIT_LABEL_NOISE / (MAX_LABEL_NOISE - INIT_LABEL_NOISE))
+        self.noise_logit = nn.Parameter(torch.full((2,), init), requires_grad=label_noise)
 
     @property
     def hinges(self) -> int:
@@ -97,8 +149,24 @@ class ABHM(nn.Module):
     def kernels_per_hinge(self) -> int:
         return int(self.weight_mean.shape[1])
 
+    @property
+    def radius(self) -> float:
+        """The largest truncation radius of any hinge."""
+        return float(self.hinge_radius.max()) if self.hinges else 0.0
+
+    @property
+    def position_mean(self) -> torch.Tensor:
+        return self.prior_positions + self.hinge_spacing[:, None] * self.position_offset
+
     def position_std(self) -> torch.Tensor:
-        return softplus(self.position_rho)
+        return self.hinge_spacing[:, None] * softplus(self.position_rho)
+
+    def set_positions(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Set the position posterior (metres)."""
+        with torch.no_grad():
+            s = self.hinge_spacing[:, None]
+            self.position_offset.copy_((mean - self.prior_positions) / s)
+            self.position_rho.copy_(_inverse_softplus((std / s).clamp(min=1e-12)))
 
     def log_gamma_std(self) -> torch.Tensor:
         return softplus(self.log_gamma_rho)
@@ -106,67 +174,93 @@ class ABHM(nn.Module):
     def weight_std(self) -> torch.Tensor:
         return softplus(self.weight_rho)
 
-    def table(self) -> CellTable:
-        return CellTable(self.position_mean.detach(), self.radius)
+    def table(self, slack: torch.Tensor | float = 0.0) -> HingeIndex:
+        """Neighbour lists of the hinges at their posterior means; ``slack`` (per hinge or one value)
+        widens each window for the movement a trainer allows before rebuilding."""
+        return HingeIndex(self.position_mean.detach(), self.hinge_radius + slack)
 
     def _kernel_params(self, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Positions (M, 2) and gammas (M, R, 2): a reparameterised draw, or the posterior means."""
         pos = self.position_mean
         log_gamma = self.log_gamma_mean
         if generator is not None and self.learn_positions:
-            pos = pos + self.position_std() * torch.randn(pos.shape, generator=generator)
+            # A draw strays at most POSITION_NOISE_CAP radii from the mean (clipped noise), so neighbour
+            # lists built around the means with a fixed slack stay exact at every step.
+            cap = (POSITION_NOISE_CAP * self.hinge_radius)[:, None]
+            noise = self.position_std() * torch.randn(pos.shape, generator=generator)
+            pos = pos + torch.maximum(torch.minimum(noise, cap), -cap)
         if generator is not None and self.learn_lengthscales:
             log_gamma = log_gamma + self.log_gamma_std() * torch.randn(log_gamma.shape, generator=generator)
         if self.learn_lengthscales:
-            log_gamma = torch.clamp(log_gamma, min=self.log_gamma_floor)
+            log_gamma = torch.maximum(log_gamma, self.log_gamma_floor)
         return pos, torch.exp(log_gamma)
 
+    def hinge_table(self, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(hinge table for ``kernel_sum`` with a zero padding row, the positions used in it)."""
+        pos, gamma = self._kernel_params(generator)
+        rows = torch.cat([pos, gamma[:, :, 0], gamma[:, :, 1], self.weight_mean, self.weight_std() ** 2,
+                          (self.hinge_radius**2)[:, None]], dim=1)
+        return torch.cat([rows, torch.zeros(1, rows.shape[1])]), pos
+
     def logit_moments(
-        self, xy: torch.Tensor, idx: torch.Tensor, generator: torch.Generator | None = None
+        self, xy: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor], generator: torch.Generator | None = None,
+        table: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and variance of the logit at ``xy`` (B, 2) given candidate hinges ``idx`` (B, K).
+        """Mean and variance of the logit at ``xy`` (B, 2) given (point, candidate hinge) ``pairs``
+        (``HingeIndex.pairs``).
 
         With a generator, positions and lengthscales are one reparameterised sample (training); the
-        weights are integrated out analytically (local reparameterisation).
+        weights are integrated out analytically (local reparameterisation). ``table`` is a
+        ``hinge_table`` already drawn for this step.
         """
-        pos, gamma = self._kernel_params(generator)
-        b, k = idx.shape
-        r = self.kernels_per_hinge
-        flat = idx.reshape(-1)
+        if table is None:
+            table = self.hinge_table(generator)[0]
+        mean, var = kernel_sum_pairs(xy, pairs[0], pairs[1], table, self.kernels_per_hinge)
+        return mean + self.bias_mean, var + softplus(self.bias_rho) ** 2
 
-        def gather(values: torch.Tensor) -> torch.Tensor:
-            # Row M is padding: zero weight and variance, so it adds nothing wherever it is gathered.
-            padded = torch.cat([values, torch.zeros(1, *values.shape[1:], dtype=values.dtype)])
-            return padded.index_select(0, flat).view(b, k, *values.shape[1:])
+    def noise_rates(self) -> torch.Tensor:
+        """(eps_free, eps_occupied); zeros without label noise."""
+        if not self.label_noise:
+            return torch.zeros(2)
+        return MAX_LABEL_NOISE * torch.sigmoid(self.noise_logit)
 
-        # x and y kept apart: (B, K) tensors are faster than a trailing axis of 2 (measured).
-        dx2 = (xy[:, 0:1] - gather(pos[:, 0])) ** 2
-        dy2 = (xy[:, 1:2] - gather(pos[:, 1])) ** 2
-        r2 = self.radius**2
-        inside = ((dx2 < r2) & (dy2 < r2)).to(dx2.dtype)
-        quad = gather(gamma[:, :, 0]) * dx2[..., None] + gather(gamma[:, :, 1]) * dy2[..., None]  # (B, K, R)
-        phi = torch.exp(-quad) * inside[..., None]
-        mean = (phi * gather(self.weight_mean)).sum((1, 2)) + self.bias_mean
-        var = (phi**2 * gather(self.weight_std() ** 2)).sum((1, 2)) + softplus(self.bias_rho) ** 2
-        return mean, var
+    def log_likelihoods(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """log p(y = 1 | f) and log p(y = 0 | f) at sampled logits, under the label-noise likelihood."""
+        if not self.label_noise:
+            return torch.nn.functional.logsigmoid(logits), torch.nn.functional.logsigmoid(-logits)
+        eps = self.noise_rates()
+        keep = torch.log1p(-eps.sum())
+        occupied = torch.logaddexp(torch.log(eps[0]), keep + torch.nn.functional.logsigmoid(logits))
+        free = torch.logaddexp(torch.log(eps[1]), keep + torch.nn.functional.logsigmoid(-logits))
+        return occupied, free
+
+    def observe(self, p: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predictive occupancy and variance under the label noise, from E[sigmoid(f)] and Var[sigmoid(f)]."""
+        if not self.label_noise:
+            return p, v
+        eps = self.noise_rates().detach()
+        scale = 1.0 - eps.sum()
+        return eps[0] + scale * p, scale * scale * v
 
     def kl(self) -> torch.Tensor:
         p = self.priors
         total = kl_normal(self.weight_mean, self.weight_std(), p.weight_mean, p.weight_var)
         total = total + kl_normal(self.bias_mean, softplus(self.bias_rho), p.weight_mean, p.weight_var)
         if self.learn_positions:
-            total = total + kl_normal(self.position_mean, self.position_std(), self.prior_positions, p.position_var)
+            total = total + kl_normal(self.position_mean, self.position_std(), self.prior_positions,
+                                      self.prior_position_var[:, None])
         if self.learn_lengthscales:
-            total = total + kl_lognormal_gamma(self.log_gamma_mean, self.log_gamma_std(), p.gamma_shape, p.gamma_rate)
+            total = total + kl_lognormal_gamma(self.log_gamma_mean, self.log_gamma_std(), p.gamma_shape,
+                                               self.gamma_rate[:, None, None])
         return total
 
     @torch.no_grad()
-    def predict(self, xy: torch.Tensor, table: CellTable, chunk: int = 65536) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict(self, xy: torch.Tensor, table: HingeIndex, chunk: int = 65536) -> tuple[torch.Tensor, torch.Tensor]:
         """Predictive occupancy E[sigmoid(f)] and its variance, integrating q(w) by Gauss-Hermite."""
         probs, variances = [], []
         for start in range(0, xy.shape[0], chunk):
             part = xy[start : start + chunk]
-            p, v = gauss_hermite_sigmoid(*self.logit_moments(part, table.candidates(part)))
+            p, v = self.observe(*gauss_hermite_sigmoid(*self.logit_moments(part, table.pairs(part))))
             probs.append(p)
             variances.append(v)
         if not probs:
@@ -182,18 +276,18 @@ class ABHM(nn.Module):
         hinges are matrix products Ky^T diag(w) Kx over the hinges near the block only.
         """
         pos, gamma = self._kernel_params(None)
-        r = self.radius
+        r = self.hinge_radius
         near = ((pos[:, 0] > xs.min() - r) & (pos[:, 0] < xs.max() + r)
                 & (pos[:, 1] > ys.min() - r) & (pos[:, 1] < ys.max() + r)).nonzero().squeeze(1)
         bias_var = softplus(self.bias_rho) ** 2
         if near.numel() == 0:
             shape = (ys.shape[0], xs.shape[0])
             return torch.full(shape, float(self.bias_mean)), torch.full(shape, float(bias_var))
-        p, g = pos[near], gamma[near]                                        # (m, 2), (m, R, 2)
+        p, g, r2 = pos[near], gamma[near], (r[near] ** 2)[:, None]           # (m, 2), (m, R, 2), (m, 1)
 
         def factor(coords: torch.Tensor, axis: int) -> torch.Tensor:      # (m * R, len(coords))
             d2 = (coords[None, :] - p[:, axis : axis + 1]) ** 2
-            inside = (d2 < r * r).to(d2.dtype)
+            inside = (d2 < r2).to(d2.dtype)
             return (torch.exp(-g[:, :, axis, None] * d2[:, None, :]) * inside[:, None, :]).reshape(-1, coords.shape[0])
 
         kx, ky = factor(xs, 0), factor(ys, 1)
@@ -209,7 +303,7 @@ class ABHM(nn.Module):
         that only the hinges near each block enter its matrix products."""
         probs, variances = [], []
         for start in range(0, xs.shape[0], block):
-            p, v = gauss_hermite_sigmoid(*self.grid_moments(xs[start : start + block], ys))
+            p, v = self.observe(*gauss_hermite_sigmoid(*self.grid_moments(xs[start : start + block], ys)))
             probs.append(p)
             variances.append(v)
         return torch.cat(probs, dim=1), torch.cat(variances, dim=1)
@@ -218,7 +312,7 @@ class ABHM(nn.Module):
         """(M, R, 2) lengthscales at the posterior mean of log gamma: l = 1/sqrt(2 gamma)."""
         lg = self.log_gamma_mean.detach()
         if self.learn_lengthscales:
-            lg = torch.clamp(lg, min=self.log_gamma_floor)
+            lg = torch.maximum(lg, self.log_gamma_floor)
         return (1.0 / torch.sqrt(2.0 * torch.exp(lg))).numpy()
 
 
@@ -235,6 +329,9 @@ POSTERIOR_ARRAYS = (
     "position_mean", "position_std", "prior_positions", "log_gamma_mean", "log_gamma_std",
     "weight_mean", "weight_std", "bias",
 )
+# Per-hinge truncation radius and placement spacing (model schema 2); schema 1 files have one radius
+# and one spacing for every hinge.
+HINGE_ARRAYS = ("hinge_radius", "hinge_spacing")
 
 
 def posterior_arrays(model: ABHM) -> dict[str, np.ndarray]:
@@ -249,29 +346,38 @@ def posterior_arrays(model: ABHM) -> dict[str, np.ndarray]:
             "weight_mean": model.weight_mean.numpy().copy(),
             "weight_std": model.weight_std().numpy().copy(),
             "bias": np.array([model.bias_mean.item(), softplus(model.bias_rho).item()], dtype=np.float32),
+            "hinge_radius": model.hinge_radius.numpy().copy(),
+            "hinge_spacing": model.hinge_spacing.numpy().copy(),
+            "label_noise": model.noise_rates().numpy().astype(np.float32),
         }
 
 
 def model_from_arrays(arrays: dict[str, np.ndarray], priors: Priors, radius: float, *, aggregated: bool,
-                      learn_positions: bool, learn_lengthscales: bool) -> ABHM:
-    """Rebuild an ABHM whose posterior equals the stored arrays (inverse of ``posterior_arrays``)."""
+                      learn_positions: bool, learn_lengthscales: bool, priors_spacing: float | None = None) -> ABHM:
+    """Rebuild an ABHM whose posterior equals the stored arrays (inverse of ``posterior_arrays``).
+    ``radius`` and ``priors_spacing`` stand for every hinge where the arrays have no per-hinge values."""
     lengthscales = None
     if aggregated:
         lengthscales = [float(v) for v in 1.0 / np.sqrt(2.0 * np.exp(arrays["log_gamma_mean"][0, :, 0]))]
-    model = ABHM(arrays["prior_positions"], priors, radius=radius, fixed_lengthscales=lengthscales,
-                 learn_positions=learn_positions, learn_lengthscales=learn_lengthscales)
+    model = ABHM(arrays["prior_positions"], priors, radius=arrays.get("hinge_radius", radius),
+                 hinge_spacing=arrays.get("hinge_spacing"), priors_spacing=priors_spacing,
+                 fixed_lengthscales=lengthscales, learn_positions=learn_positions,
+                 learn_lengthscales=learn_lengthscales,
+                 label_noise=bool("label_noise" in arrays and np.any(arrays["label_noise"] > 0)))
 
     def rho(std: np.ndarray) -> torch.Tensor:
         s = torch.as_tensor(std, dtype=torch.float32).clamp(min=1e-12)
         return s + torch.log(-torch.expm1(-s))
 
     with torch.no_grad():
-        model.position_mean.copy_(torch.as_tensor(arrays["position_mean"]))
-        model.position_rho.copy_(rho(arrays["position_std"]))
+        model.set_positions(torch.as_tensor(arrays["position_mean"]), torch.as_tensor(arrays["position_std"]))
         model.log_gamma_mean.copy_(torch.as_tensor(arrays["log_gamma_mean"]))
         model.log_gamma_rho.copy_(rho(arrays["log_gamma_std"]))
         model.weight_mean.copy_(torch.as_tensor(arrays["weight_mean"]))
         model.weight_rho.copy_(rho(arrays["weight_std"]))
         model.bias_mean.fill_(float(arrays["bias"][0]))
         model.bias_rho.copy_(rho(np.asarray(arrays["bias"][1:2]))[0])
+        if model.label_noise:
+            eps = torch.as_tensor(arrays["label_noise"], dtype=torch.float32) / MAX_LABEL_NOISE
+            model.noise_logit.copy_(torch.log(eps / (1 - eps)))
     return model

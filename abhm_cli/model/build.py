@@ -1,15 +1,30 @@
-"""Construct an ABHM from the training data's extent and the model settings."""
+"""Construct an ABHM from the training samples and the model settings.
+
+Placement ``data`` (the default) puts hinges only where the samples are, so memory follows the mapped
+area and never the bounding box of the data (one stray point costs a hinge, not a bounding box):
+
+- open-space hinges at the centres of the ``hinge_spacing`` cells that beams swept or ended in;
+- surface hinges, one per ``surface_spacing`` cell holding hits, at the mean of its hits: small kernels
+  that can draw a wall as thin as the evidence for it.
+
+Each hinge's priors follow from the spacing it was placed at (model/priors.py): a prior lengthscale
+of 0.7 spacings, a position std of one spacing, kernels truncated at ``cutoff`` prior lengthscales.
+The other placements (grid, mc, halton, ghalton, sobol) fill the bounding box, as in the paper's
+experiments.
+"""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from abhm_cli.config import ModelSettings
 from abhm_cli.model.abhm import ABHM
-from abhm_cli.model.hinges import Bounds, place_hinges
+from abhm_cli.model.hinges import Bounds, grid_shape, occupied_cells, place_hinges, surface_hinges, swept_cells
 from abhm_cli.model.priors import derive_priors
+from abhm_cli.scan import Samples
 
 
 def hinge_bounds(xy: np.ndarray, margin: float) -> Bounds:
@@ -18,17 +33,63 @@ def hinge_bounds(xy: np.ndarray, margin: float) -> Bounds:
     return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
-def make_model(bounds: Bounds, settings: ModelSettings, occupied_fraction: float, seed: int) -> ABHM:
-    spacing = settings.hinge_spacing
-    priors = derive_priors(settings.priors, spacing)
-    positions = place_hinges(settings.placement, bounds, spacing, seed)
+@dataclass
+class HingePlan:
+    """Where the hinges go and the spacing each was placed at."""
+
+    positions: np.ndarray   # (M, 2)
+    spacing: np.ndarray     # (M,)
+    open_hinges: int
+    surface_hinges: int
+
+
+def bounding_box_hinges(bounds: Bounds, settings: ModelSettings) -> int:
+    """How many hinges a bounding-box placement of ``settings`` puts in ``bounds``."""
+    nx, ny = grid_shape(bounds, settings.hinge_spacing)
+    return nx * ny
+
+
+def plan_hinges(samples: Samples, bounds: Bounds, settings: ModelSettings, seed: int) -> HingePlan:
+    if settings.placement != "data":
+        positions = place_hinges(settings.placement, bounds, settings.hinge_spacing, seed)
+        return HingePlan(positions, np.full(positions.shape[0], settings.hinge_spacing), positions.shape[0], 0)
+    hits = samples.points.xy[samples.points.occupied == 1]
+    free_points = samples.points.xy[samples.points.occupied == 0]
+    free = samples.free
+    origins = np.stack([free.ox, free.oy], axis=1)
+    directions = np.stack([free.dx, free.dy], axis=1).astype(np.float64)
+    swept = swept_cells(origins, directions, free.length.astype(np.float64), settings.hinge_spacing)
+    reached = occupied_cells(np.concatenate([hits, free_points, swept]), settings.hinge_spacing)
+    parts = [reached]
+    spacing = [np.full(reached.shape[0], settings.hinge_spacing)]
+    surface = np.zeros((0, 2))
+    if settings.surface_spacing > 0 and not settings.aggregation_lengthscales:
+        hit_scans = samples.points.scan[samples.points.occupied == 1]
+        surface = surface_hinges(hits, settings.surface_spacing, hit_scans, settings.surface_min_scans)
+        parts.append(surface)
+        spacing.append(np.full(surface.shape[0], settings.surface_spacing))
+    return HingePlan(np.concatenate(parts), np.concatenate(spacing), reached.shape[0], surface.shape[0])
+
+
+def make_model(plan: HingePlan, settings: ModelSettings, occupied_fraction: float) -> ABHM:
+    priors = derive_priors(settings.priors, settings.hinge_spacing)
+    scale = plan.spacing / settings.hinge_spacing
+    if settings.aggregation_lengthscales:
+        radius = np.full(plan.spacing.shape[0], settings.cutoff * max(settings.aggregation_lengthscales))
+    else:
+        radius = settings.cutoff * priors.lengthscale * scale
     fraction = min(max(occupied_fraction, 1e-3), 1 - 1e-3)
     return ABHM(
-        positions,
+        plan.positions,
         priors,
-        radius=settings.cutoff * max([priors.lengthscale, *settings.aggregation_lengthscales]),
+        radius=radius,
+        hinge_spacing=plan.spacing,
+        priors_spacing=settings.hinge_spacing,
         fixed_lengthscales=settings.aggregation_lengthscales or None,
         learn_positions=settings.learn_positions,
         learn_lengthscales=settings.learn_lengthscales,
         bias=math.log(fraction / (1 - fraction)),
+        learn_kernel_std=settings.learn_kernel_std,
+        label_noise=settings.label_noise,
+        learn_bias=settings.learn_bias,
     )

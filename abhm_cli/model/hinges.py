@@ -80,3 +80,61 @@ def place_hinges(method: str, bounds: Bounds, spacing: float, seed: int) -> np.n
     if method == "sobol":
         return sobol(count, bounds, seed)
     raise ValueError(f"unknown placement {method!r}")
+
+
+# -- placement from the data -------------------------------------------------------------------
+CELL_KEY_LIMIT = 1 << 30  # cells per axis: coordinates must stay within +-2^30 cells of the origin
+
+
+def _cell_keys(xy: np.ndarray, spacing: float) -> np.ndarray:
+    cells = np.floor(np.asarray(xy, dtype=np.float64) / spacing).astype(np.int64)
+    return (cells[:, 0] + CELL_KEY_LIMIT) * (2 * CELL_KEY_LIMIT) + (cells[:, 1] + CELL_KEY_LIMIT)
+
+
+def _key_centres(keys: np.ndarray, spacing: float) -> np.ndarray:
+    ix = keys // (2 * CELL_KEY_LIMIT) - CELL_KEY_LIMIT
+    iy = keys % (2 * CELL_KEY_LIMIT) - CELL_KEY_LIMIT
+    return np.stack([(ix + 0.5) * spacing, (iy + 0.5) * spacing], axis=1)
+
+
+def surface_hinges(hits: np.ndarray, spacing: float, scans: np.ndarray | None = None, min_scans: int = 1) -> np.ndarray:
+    """One hinge per ``spacing`` cell holding hits (of at least ``min_scans`` distinct scans), at the mean
+    of its hits: kernels on the surfaces the beams ended on, sorted by cell."""
+    if hits.shape[0] == 0:
+        return np.zeros((0, 2))
+    keys, inverse, counts = np.unique(_cell_keys(hits, spacing), return_inverse=True, return_counts=True)
+    centres = np.stack([np.bincount(inverse, hits[:, 0]) / counts, np.bincount(inverse, hits[:, 1]) / counts], axis=1)
+    if min_scans > 1 and scans is not None:
+        seen = np.unique(np.stack([inverse.astype(np.int64), np.asarray(scans, dtype=np.int64)], axis=1), axis=0)
+        centres = centres[np.bincount(seen[:, 0], minlength=keys.shape[0]) >= min_scans]
+    return centres
+
+
+def swept_cells(origins: np.ndarray, directions: np.ndarray, lengths: np.ndarray, spacing: float,
+                chunk: int = 1 << 21) -> np.ndarray:
+    """Centres of the ``spacing`` cells that the segments origin + d * direction, d in [0, length],
+    pass through (sampled every half cell, both ends included), sorted by cell."""
+    step = spacing / 2
+    found: list[np.ndarray] = []
+    counts = np.floor(np.maximum(lengths, 0) / step).astype(np.int64) + 2
+    start = 0
+    while start < lengths.shape[0]:
+        stop = start + max(1, int(np.searchsorted(np.cumsum(counts[start:]), chunk)))
+        n = counts[start:stop]
+        owner = np.repeat(np.arange(start, stop), n)
+        rank = np.arange(owner.shape[0]) - np.repeat(np.cumsum(n) - n, n)
+        d = np.minimum(rank * step, lengths[owner])
+        xy = origins[owner] + d[:, None] * directions[owner]
+        found.append(np.unique(_cell_keys(xy, spacing)))
+        if len(found) > 8:
+            found = [np.unique(np.concatenate(found))]
+        start = stop
+    keys = np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
+    return _key_centres(keys, spacing)
+
+
+def occupied_cells(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Centres of the ``spacing`` cells holding points, sorted by cell."""
+    if points.shape[0] == 0:
+        return np.zeros((0, 2))
+    return _key_centres(np.unique(_cell_keys(points, spacing)), spacing)
