@@ -1,14 +1,13 @@
 """Query a trained model: rasters at any resolution (computed in tiles) and arbitrary points.
 
-Raster convention: cell (row i, column j) covers [xmin + j*res, xmin + (j+1)*res) x [ymin + i*res, ...);
-row 0 is the lowest y. Probabilities and variances go to float32 ``.npy`` files written through
-memory maps, tile by tile, so memory stays bounded by the tile size plus the 8-bit images.
+Raster convention (``abhm_cli/raster.py``): cell (row i, column j) covers [xmin + j*res, xmin + (j+1)*res)
+x [ymin + i*res, ...); row 0 is the lowest y. Probabilities and variances go to float32 ``.npy`` files
+written through memory maps, tile by tile, so memory stays bounded by the tile size plus the 8-bit images.
 """
 
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -24,37 +23,10 @@ from abhm_cli.errors import UsageError
 from abhm_cli.formats.nav2 import write_nav2_map
 from abhm_cli.model.abhm import ABHM
 from abhm_cli.model.neighbours import CellTable
+from abhm_cli.raster import RasterGrid
 
 TILE_CELLS = 1 << 18
 MAX_CELLS = 2_000_000_000
-
-
-@dataclass(frozen=True)
-class RasterGrid:
-    bounds: tuple[float, float, float, float]
-    resolution: float
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        xmin, ymin, xmax, ymax = self.bounds
-        return (max(1, math.ceil((ymax - ymin) / self.resolution - 1e-9)),
-                max(1, math.ceil((xmax - xmin) / self.resolution - 1e-9)))
-
-    @property
-    def origin(self) -> tuple[float, float]:
-        return self.bounds[0], self.bounds[1]
-
-    def axis_centres(self) -> tuple[np.ndarray, np.ndarray]:
-        """Cell-centre x of every column and y of every row."""
-        h, w = self.shape
-        xmin, ymin = self.origin
-        return xmin + (np.arange(w) + 0.5) * self.resolution, ymin + (np.arange(h) + 0.5) * self.resolution
-
-    def row_centres(self, rows: slice) -> np.ndarray:
-        """(n_rows * W, 2) cell centres of the given rows, row-major."""
-        xs, ys = self.axis_centres()
-        gx, gy = np.meshgrid(xs, ys[rows])
-        return np.stack([gx.ravel(), gy.ravel()], axis=1)
 
 
 def predict_points(model: ABHM, xy: np.ndarray, table: CellTable | None = None) -> tuple[np.ndarray, np.ndarray]:

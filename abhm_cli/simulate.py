@@ -25,19 +25,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from abhm_cli.errors import UsageError
-from abhm_cli.formats.ground_truth import GroundTruth
+from abhm_cli.formats.ground_truth import Door, GroundTruth
 from abhm_cli.scan import Scan
 
 WORLDS = ("rooms", "corridors", "clutter")
 SCAN_PERIOD = 0.1                # seconds between scans (10 Hz)
-ROBOT_CLEARANCE = 0.42           # metres; 0.4 promised, the rest absorbs the sampling of segments
+ROBOT_CLEARANCE = 0.22           # metres; 0.2 promised (a 0.4 m robot), the rest absorbs the sampling of segments
 ROBOT_RADIUS = 0.3               # moving discs keep this far (plus their radius) from the robot
 MAX_STEP = 0.4                   # metres of tour per scan: the tour stops growing at scans * MAX_STEP
 PLAN_CELL = 0.1                  # metres, nominal cell of the planning grid
 HEADING_SMOOTHING = 1.5          # metres of path either side averaged into the heading
 OUTER_WALL = 0.3
 WALL_THICKNESS = (0.15, 0.3)
-DOOR_WIDTH = (1.3, 1.7)
+DOOR_WIDTH = (0.7, 1.0)          # metres, before the opening is snapped to whole cells (never below 0.7)
 DOOR_MARGIN = 0.35               # doors keep this far from room corners
 ROOM_SIZE = 5.0                  # nominal room size (rooms world)
 SIDE_ROOM_WIDTH = 4.5            # nominal side-room width along a corridor
@@ -130,6 +130,7 @@ class World:
     occupied: np.ndarray          # (H, W) bool, origin (0, 0), row 0 = lowest y
     resolution: float
     places: list[tuple[float, float]]   # points the tour should visit
+    doors: list[Door] = field(default_factory=list)
 
 
 def simulate(settings: SimulationSettings) -> Simulation:
@@ -158,7 +159,8 @@ def simulate(settings: SimulationSettings) -> Simulation:
              angles.copy(), ranges[i], max_range=settings.max_range, source="simulated")
         for i in range(settings.scans)
     ]
-    truth = GroundTruth(world.occupied.copy(), observed, res, (0.0, 0.0), settings.world, settings.seed)
+    truth = GroundTruth(world.occupied.copy(), observed, res, (0.0, 0.0), settings.world, settings.seed,
+                        list(world.doors))
     return Simulation(scans, truth, discs)
 
 
@@ -207,16 +209,24 @@ def _split(lo: float, hi: float, target: float, rng: np.random.Generator) -> lis
 
 
 def _door(grid: np.ndarray, res: float, wall: tuple[float, float], along: tuple[float, float],
-          wall_is_vertical: bool, rng: np.random.Generator) -> None:
-    """Carve a doorway through ``wall`` (its extent across) somewhere within ``along``."""
+          wall_is_vertical: bool, rng: np.random.Generator) -> Door:
+    """Carve a doorway through ``wall`` (its extent across) somewhere within ``along``; returns it.
+
+    The opening's edges lie on cell edges, so the free gap is exactly the recorded width (a whole
+    number of cells, at least DOOR_WIDTH[0])."""
     width = rng.uniform(*DOOR_WIDTH)
     lo, hi = along[0] + DOOR_MARGIN + width / 2, along[1] - DOOR_MARGIN - width / 2
     centre = rng.uniform(lo, hi) if hi > lo else (along[0] + along[1]) / 2
+    cells = max(math.ceil(DOOR_WIDTH[0] / res - _EPS), round(width / res))
+    start = round((centre - width / 2) / res) * res
+    a, b = start, start + cells * res
     across = (wall[0] - 0.5, wall[1] + 0.5)    # reaches into the free space on both sides
+    middle = (wall[0] + wall[1]) / 2
     if wall_is_vertical:
-        _carve(grid, res, (across[0], centre - width / 2, across[1], centre + width / 2))
-    else:
-        _carve(grid, res, (centre - width / 2, across[0], centre + width / 2, across[1]))
+        _carve(grid, res, (across[0], a, across[1], b))
+        return Door((middle, (a + b) / 2), (1.0, 0.0), b - a, wall[1] - wall[0])
+    _carve(grid, res, (a, across[0], b, across[1]))
+    return Door(((a + b) / 2, middle), (0.0, 1.0), b - a, wall[1] - wall[0])
 
 
 def _door_edges(nx: int, ny: int, rng: np.random.Generator) -> list[tuple[tuple[int, int], tuple[int, int]]]:
@@ -249,13 +259,14 @@ def _rooms_world(settings: SimulationSettings, rng: np.random.Generator) -> Worl
     for x0, x1 in xs:
         for y0, y1 in ys:
             _carve(grid, res, (x0, y0, x1, y1))
+    doors = []
     for (i, j), (k, l) in _door_edges(len(xs), len(ys), rng):
         if k > i:   # wall between columns i and k, door along room row j
-            _door(grid, res, (xs[i][1], xs[k][0]), ys[j], True, rng)
+            doors.append(_door(grid, res, (xs[i][1], xs[k][0]), ys[j], True, rng))
         else:
-            _door(grid, res, (ys[j][1], ys[l][0]), xs[i], False, rng)
+            doors.append(_door(grid, res, (ys[j][1], ys[l][0]), xs[i], False, rng))
     places = [((x0 + x1) / 2, (y0 + y1) / 2) for x0, x1 in xs for y0, y1 in ys]
-    return World(grid, res, places)
+    return World(grid, res, places, doors)
 
 
 def _corridors_world(settings: SimulationSettings, rng: np.random.Generator) -> World:
@@ -269,6 +280,7 @@ def _corridors_world(settings: SimulationSettings, rng: np.random.Generator) -> 
     n_bands = max(1, round((h - 2 * OUTER_WALL) / BAND_HEIGHT))
     edges = np.linspace(OUTER_WALL, h - OUTER_WALL, n_bands + 1)
     segments = [(OUTER_WALL, vx - half - t), (vx + half + t, w - OUTER_WALL)]
+    doors = []
     for k in range(n_bands):
         lo = edges[k] + (t / 2 if k > 0 else 0.0)
         hi = edges[k + 1] - (t / 2 if k < n_bands - 1 else 0.0)
@@ -284,9 +296,9 @@ def _corridors_world(settings: SimulationSettings, rng: np.random.Generator) -> 
                     continue
                 for x0, x1 in _split(x_lo, x_hi, SIDE_ROOM_WIDTH, rng):
                     _carve(grid, res, (x0, y0, x1, y1))
-                    _door(grid, res, wall, (x0, x1), False, rng)
+                    doors.append(_door(grid, res, wall, (x0, x1), False, rng))
                     places.append(((x0 + x1) / 2, (y0 + y1) / 2))
-    return World(grid, res, [(float(x), float(y)) for x, y in places])
+    return World(grid, res, [(float(x), float(y)) for x, y in places], doors)
 
 
 def _clutter_world(settings: SimulationSettings, rng: np.random.Generator) -> World:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from abhm_cli.errors import InputError
-from abhm_cli.formats.ground_truth import GroundTruth, load_ground_truth, save_ground_truth
+from abhm_cli.formats.ground_truth import Door, GroundTruth, load_ground_truth, save_ground_truth
 
 
 def _truth() -> GroundTruth:
@@ -151,7 +151,25 @@ def test_file_layout_is_plain_uint8_and_json(tmp_path: Path) -> None:
         assert data["occupied"].dtype == np.uint8 and data["observed"].dtype == np.uint8
         assert data["meta"].shape == () and data["meta"].dtype.kind == "U"
         meta = json.loads(str(data["meta"][()]))
-    assert meta == {"schema": 1, "resolution": 0.5, "origin": [-1.0, 2.0], "world": "rooms", "seed": 7}
+    assert meta == {"schema": 2, "resolution": 0.5, "origin": [-1.0, 2.0], "world": "rooms", "seed": 7, "doors": []}
+
+
+def test_doors_round_trip(tmp_path: Path) -> None:
+    truth = _truth()
+    truth.doors = [Door((0.25, 2.5), (0.0, 1.0), 0.8, 0.2), Door((1.0, 3.0), (1.0, 0.0), 0.7, 0.15)]
+    save_ground_truth(tmp_path / "t.npz", truth)
+    assert load_ground_truth(tmp_path / "t.npz").doors == truth.doors
+
+
+def test_schema_1_files_load_without_doors(tmp_path: Path) -> None:
+    truth = load_ground_truth(_write_npz(tmp_path / "old.npz"))
+    assert truth.doors is None and truth.shape == (2, 3)
+
+
+def test_door_across_is_normalised(tmp_path: Path) -> None:
+    meta = {"schema": 2, "resolution": 0.1, "origin": [0, 0], "doors": [
+        {"centre": [1, 2], "across": [0, -3], "width": 0.9, "depth": 0.1}]}
+    assert load_ground_truth(_write_npz(tmp_path / "d.npz", meta=meta)).doors == [Door((1.0, 2.0), (0.0, -1.0), 0.9, 0.1)]
 
 
 def test_save_replaces_existing_file_atomically(tmp_path: Path) -> None:
@@ -160,6 +178,15 @@ def test_save_replaces_existing_file_atomically(tmp_path: Path) -> None:
     save_ground_truth(path, _truth())
     assert load_ground_truth(path).occupied[0, 1]
     assert [p.name for p in tmp_path.iterdir()] == ["t.npz"]
+
+
+def test_golden_schema_1_file_still_loads(golden: Path) -> None:
+    old = load_ground_truth(golden / "ground_truth_tiny_schema1.npz")
+    expected = _tiny_module().tiny_truth()
+    expected.occupied[2, 0] = True         # schema 1 predates the door
+    np.testing.assert_array_equal(old.occupied, expected.occupied)
+    np.testing.assert_array_equal(old.observed, expected.observed)
+    assert old.doors is None and (old.resolution, old.origin) == (0.25, (-1.0, 2.0))
 
 
 def test_golden_file_loads_to_the_expected_arrays(golden: Path) -> None:
@@ -171,10 +198,11 @@ def test_golden_file_loads_to_the_expected_arrays(golden: Path) -> None:
     np.testing.assert_array_equal(truth.observed, expected.observed)
     assert truth.shape == (6, 8)
     assert (truth.resolution, truth.origin, truth.world, truth.seed) == (0.25, (-1.0, 2.0), "hand-made", None)
-    # conventions, independently of the script: wall on the lowest-y row and lowest-x column,
-    # the lone obstacle at (row 3, col 5) = x in [0.25, 0.5), y in [2.75, 3.0)
+    assert truth.doors == expected.doors == [Door((-0.875, 2.625), (1.0, 0.0), 0.25, 0.25)]
+    # conventions, independently of the script: wall on the lowest-y row and lowest-x column (its door
+    # at row 2), the lone obstacle at (row 3, col 5) = x in [0.25, 0.5), y in [2.75, 3.0)
     assert truth.occupied[0].all() and not truth.occupied[5].any()
-    assert int(truth.occupied.sum()) == 8 + 4 + 1
+    assert int(truth.occupied.sum()) == 8 + 3 + 1 and not truth.occupancy_at(np.array([truth.doors[0].centre]))[0]
     assert truth.occupancy_at(np.array([[0.3, 2.8], [0.3, 3.1], [0.1, 2.8], [-0.9, 2.1]])).tolist() == [1, 0, 0, 1]
     assert truth.observed_at(np.array([[0.3, 2.8], [0.9, 2.8], [0.0, 3.4]])).tolist() == [True, False, False]
 
@@ -235,7 +263,14 @@ def test_pickled_meta_is_refused(tmp_path: Path) -> None:
     [
         ("not json", "meta is not valid JSON"),
         ([1, 2], "meta must be a JSON object"),
-        ({"schema": 2, "resolution": 0.1, "origin": [0, 0]}, "unsupported ground-truth schema 2"),
+        ({"schema": 3, "resolution": 0.1, "origin": [0, 0]}, "unsupported ground-truth schema 3 .this abhm reads 1 and 2"),
+        ({"schema": 2, "resolution": 0.1, "origin": [0, 0]}, "meta doors must be a list"),
+        ({"schema": 2, "resolution": 0.1, "origin": [0, 0], "doors": [{"centre": [0, 0], "across": [0, 0],
+                                                                         "width": 1, "depth": 0.1}]}, r"doors\[0\]"),
+        ({"schema": 2, "resolution": 0.1, "origin": [0, 0], "doors": [{"centre": [0, 0], "across": [1, 0],
+                                                                         "width": -1, "depth": 0.1}]}, r"width > 0"),
+        ({"schema": 2, "resolution": 0.1, "origin": [0, 0], "doors": [{"centre": [0], "across": [1, 0],
+                                                                         "width": 1, "depth": 0.1}]}, r"doors\[0\]"),
         ({"resolution": 0.1, "origin": [0, 0]}, "unsupported ground-truth schema None"),
         ({"schema": 1, "resolution": -0.05, "origin": [0, 0]}, "resolution must be a positive number"),
         ({"schema": 1, "resolution": "0.1", "origin": [0, 0]}, "resolution must be a positive number"),

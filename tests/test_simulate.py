@@ -7,6 +7,8 @@ import pytest
 
 from abhm_cli.errors import UsageError
 from abhm_cli.formats.ground_truth import GroundTruth
+from abhm_cli.map_metrics import doors_passable
+from abhm_cli.raster import RasterGrid
 from abhm_cli.simulate import WORLDS, Simulation, SimulationSettings, build_world, simulate
 
 SMALL = dict(width=14.0, height=10.0, scans=80, beams=91)
@@ -125,6 +127,46 @@ def test_every_room_is_reachable_through_doors(world: str) -> None:
     assert len(w.places) >= 12
 
 
+@pytest.mark.parametrize(("world", "seed"), [("rooms", 0), ("rooms", 4), ("corridors", 0), ("corridors", 3)])
+def test_doors_are_recorded_realistic_and_open_in_the_truth(world: str, seed: int) -> None:
+    truth = simulate(SimulationSettings(world=world, seed=seed, scans=60, beams=31)).truth
+    res = truth.resolution
+    assert len(truth.doors) >= 5
+    for door in truth.doors:
+        assert 0.7 - 1e-9 <= door.width <= 1.0 + res + 1e-9
+        assert abs(round(door.width / res) * res - door.width) < 1e-9          # whole cells
+        assert 0.15 - 1e-9 <= door.depth <= 0.3 + 1e-9
+        (cx, cy), (ux, uy) = door.centre, door.across
+        along = np.array([-uy, ux])
+        # the opening: free through the wall across its whole width ...
+        s = np.linspace(-door.width / 2 + res / 2, door.width / 2 - res / 2, 9)
+        t = np.linspace(-door.depth / 2 - 0.2, door.depth / 2 + 0.2, 9)
+        pts = np.array([[cx, cy]]) + s[:, None, None] * along + t[None, :, None] * np.array([ux, uy])
+        assert not truth.occupancy_at(pts.reshape(-1, 2)).any()
+        # ... and its jambs, a cell beyond the width either side in the middle of the wall, are wall
+        jambs = np.array([[cx, cy]]) + np.array([[-1.0], [1.0]]) * (door.width / 2 + res / 2) * along
+        assert truth.occupancy_at(jambs).all()
+    free = ~truth.occupied
+    assert all(doors_passable(free, RasterGrid(truth.bounds, res), truth.doors))
+
+
+def test_clutter_world_records_no_doors() -> None:
+    assert simulate(_small(world="clutter", scans=10)).truth.doors == []
+
+
+def test_tour_goes_through_doors() -> None:
+    sim = simulate(SimulationSettings(world="rooms", seed=1, scans=300, beams=31))
+    xy = _poses(sim)[:, :2]
+    crossed = 0
+    for door in sim.truth.doors:
+        rel = xy - np.array(door.centre)
+        across = rel @ np.array(door.across)
+        along = rel @ np.array([-door.across[1], door.across[0]])
+        inside = (np.abs(along) < door.width / 2) & (np.abs(across) < door.depth / 2 + 0.5)
+        crossed += bool((across[inside] < 0).any() and (across[inside] > 0).any())
+    assert crossed >= 5
+
+
 def test_walls_are_at_least_three_cells_thick() -> None:
     w = build_world(SimulationSettings(world="rooms"), np.random.default_rng(2))
     occ = w.occupied
@@ -141,7 +183,7 @@ def test_walls_are_at_least_three_cells_thick() -> None:
 
 
 def test_path_is_collision_free(noiseless: Simulation) -> None:
-    assert _min_clearance(noiseless.truth, _poses(noiseless)[:, :2]) >= 0.4
+    assert _min_clearance(noiseless.truth, _poses(noiseless)[:, :2]) >= 0.2     # a 0.4 m wide robot
 
 
 def test_path_moves_with_smooth_headings(noiseless: Simulation) -> None:
@@ -216,7 +258,7 @@ def test_dropout_and_no_return_encodings_at_their_rates() -> None:
     assert 0.05 < no_return.mean() < 0.95            # both kinds present with a 4 m range
     kept = ~dropped
     assert (r[kept & no_return] == 4.0).all()          # no-return: exactly max_range
-    assert np.nanmax(r) == 4.0 and np.nanmin(r) > 0.3
+    assert np.nanmax(r) == 4.0 and np.nanmin(r) > 0.15          # 0.2 m clearance, less the noise
     # a hit reads max_range only when the noise pushed it there
     assert (r0[kept & ~no_return & (r == 4.0)] > 4.0 - 0.06).all()
 
@@ -295,7 +337,7 @@ def test_tiny_worlds_still_work() -> None:
     one_room = simulate(SimulationSettings(world="rooms", width=8.0, height=6.0, scans=40, beams=11))
     xy = _poses(one_room)[:, :2]
     assert np.hypot(*np.diff(xy, axis=0).T).sum() > 2.0          # it still drives around
-    assert _min_clearance(one_room.truth, xy) >= 0.4
+    assert _min_clearance(one_room.truth, xy) >= 0.2
 
 
 def test_default_run_shape() -> None:

@@ -20,11 +20,26 @@ import numpy as np
 from abhm_cli.atomic import atomic_path
 from abhm_cli.errors import InputError
 
-SCHEMA = 1
+SCHEMA = 2
+READABLE_SCHEMAS = (1, 2)   # schema 1 has no doors
 ARRAYS = ("occupied", "observed", "meta")
 # Jitter stays this far (as a fraction of a cell) from cell edges so that floating-point rounding
 # can never move a sampled point into the neighbouring cell.
 _EDGE = 1e-6
+
+
+@dataclass(frozen=True)
+class Door:
+    """A doorway through a straight wall: the centre of its opening, the unit direction across the
+    wall, the opening's width along the wall and the wall's thickness (metres, world frame)."""
+
+    centre: tuple[float, float]
+    across: tuple[float, float]
+    width: float
+    depth: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"centre": list(self.centre), "across": list(self.across), "width": self.width, "depth": self.depth}
 
 
 @dataclass
@@ -37,6 +52,7 @@ class GroundTruth:
     origin: tuple[float, float]      # world (x, y) of the lower-left corner of cell (0, 0)
     world: str = ""                  # provenance, stored in meta: the simulated world type
     seed: int | None = None          # provenance: the simulation seed
+    doors: list[Door] | None = None  # every doorway of the world; None: not recorded (schema 1 files)
 
     def __post_init__(self) -> None:
         self.occupied = np.asarray(self.occupied, dtype=bool)
@@ -132,6 +148,7 @@ def save_ground_truth(path: Path, truth: GroundTruth) -> None:
         "origin": [truth.origin[0], truth.origin[1]],
         "world": truth.world,
         "seed": truth.seed,
+        "doors": [d.to_dict() for d in truth.doors or []],
     }
     with atomic_path(path) as tmp:
         # A file handle, not a name: np.savez would append ".npz" to a name lacking it.
@@ -157,7 +174,8 @@ def load_ground_truth(path: Path) -> GroundTruth:
     observed = _binary_raster(path, arrays["observed"], "observed")
     if occupied.shape != observed.shape:
         raise InputError(path, f"occupied {occupied.shape} and observed {observed.shape} differ in shape")
-    return GroundTruth(occupied, observed, meta["resolution"], meta["origin"], meta["world"], meta["seed"])
+    return GroundTruth(occupied, observed, meta["resolution"], meta["origin"], meta["world"], meta["seed"],
+                       meta["doors"])
 
 
 def _read_arrays(path: Path) -> dict[str, np.ndarray]:
@@ -201,8 +219,10 @@ def _parse_meta(path: Path, raw: np.ndarray) -> dict[str, Any]:
         raise InputError(path, f"meta is not valid JSON: {exc}") from exc
     if not isinstance(meta, dict):
         raise InputError(path, "meta must be a JSON object")
-    if meta.get("schema") != SCHEMA:
-        raise InputError(path, f"unsupported ground-truth schema {meta.get('schema')!r} (this abhm reads {SCHEMA})")
+    schema = meta.get("schema")
+    if isinstance(schema, bool) or schema not in READABLE_SCHEMAS:
+        readable = " and ".join(str(v) for v in READABLE_SCHEMAS)
+        raise InputError(path, f"unsupported ground-truth schema {schema!r} (this abhm reads {readable})")
     res = meta.get("resolution")
     if isinstance(res, bool) or not isinstance(res, (int, float)) or not (math.isfinite(res) and res > 0):
         raise InputError(path, f"meta resolution must be a positive number, not {res!r}")
@@ -217,7 +237,31 @@ def _parse_meta(path: Path, raw: np.ndarray) -> dict[str, Any]:
     seed = meta.get("seed")
     if not isinstance(world, str) or not (seed is None or (isinstance(seed, int) and not isinstance(seed, bool))):
         raise InputError(path, "meta world must be a string and seed an integer or null")
-    return {"resolution": float(res), "origin": (float(origin[0]), float(origin[1])), "world": world, "seed": seed}
+    doors = _parse_doors(path, meta.get("doors")) if schema >= 2 else None
+    return {"resolution": float(res), "origin": (float(origin[0]), float(origin[1])), "world": world, "seed": seed,
+            "doors": doors}
+
+
+def _numbers(value: Any, count: int) -> bool:
+    return (isinstance(value, list) and len(value) == count
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
+
+
+def _parse_doors(path: Path, raw: Any) -> list[Door]:
+    if not isinstance(raw, list):
+        raise InputError(path, f"meta doors must be a list (schema 2), not {raw!r}")
+    doors = []
+    for k, item in enumerate(raw):
+        ok = (isinstance(item, dict) and _numbers(item.get("centre"), 2) and _numbers(item.get("across"), 2)
+              and _numbers([item.get("width"), item.get("depth")], 2))
+        norm = math.hypot(*item["across"]) if ok else 0.0
+        if not ok or norm < 1e-9 or item["width"] <= 0 or item["depth"] < 0:
+            raise InputError(path, f"meta doors[{k}] must have centre [x, y], a non-zero across [ux, uy], width > 0 "
+                                   f"and depth >= 0, not {item!r}")
+        doors.append(Door((float(item["centre"][0]), float(item["centre"][1])),
+                          (item["across"][0] / norm, item["across"][1] / norm),
+                          float(item["width"]), float(item["depth"])))
+    return doors
 
 
 def _binary_raster(path: Path, raw: np.ndarray, name: str) -> np.ndarray:

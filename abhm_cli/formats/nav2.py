@@ -21,7 +21,8 @@ from PIL import Image, UnidentifiedImageError
 from abhm_cli.atomic import atomic_open, atomic_path
 from abhm_cli.errors import InputError, UsageError
 
-__all__ = ["write_nav2_map", "read_nav2_map", "MODES", "MAX_TRINARY_FREE_THRESH"]
+__all__ = ["write_nav2_map", "read_nav2_map", "trinary_classes", "MODES", "MAX_TRINARY_FREE_THRESH",
+           "OCCUPIED_THRESH", "FREE_THRESH"]
 
 MODES = ("trinary", "scale", "raw")
 OCCUPIED_PIXEL = 0
@@ -33,6 +34,9 @@ RAW_UNKNOWN_PIXEL = 255
 MAX_TRINARY_FREE_THRESH = 0.196
 # ... and it reads free grey 254 as 1/255, which must stay below free_thresh to read as free.
 MIN_TRINARY_FREE_THRESH = 1.0 / 255.0
+# What predict writes (nav2's saver writes the same pair into every trinary YAML).
+OCCUPIED_THRESH = 0.65
+FREE_THRESH = MAX_TRINARY_FREE_THRESH
 REQUIRED_KEYS = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
 
 
@@ -40,7 +44,7 @@ REQUIRED_KEYS = ("image", "resolution", "origin", "negate", "occupied_thresh", "
 
 
 def write_nav2_map(yaml_path: Path, prob: np.ndarray, resolution: float, origin: tuple[float, float],
-                   *, mode: str = "trinary", occupied_thresh: float = 0.65, free_thresh: float = 0.196,
+                   *, mode: str = "trinary", occupied_thresh: float = OCCUPIED_THRESH, free_thresh: float = FREE_THRESH,
                    unknown: np.ndarray | None = None) -> Path:
     """Write ``prob`` as a map_server map; returns the image path (same stem as ``yaml_path``).
 
@@ -107,11 +111,22 @@ def _check_parameters(path: Path, resolution: float, origin: tuple[float, float]
             bad("occupied_thresh must be below 1 or map_server reads occupied (black) as unknown")
 
 
+def trinary_classes(p: np.ndarray, occupied_thresh: float = OCCUPIED_THRESH,
+                    free_thresh: float = FREE_THRESH) -> tuple[np.ndarray, np.ndarray]:
+    """(free, occupied) masks of a trinary map: p <= free_thresh, p >= occupied_thresh (occupied wins
+    when the two overlap); NaN is neither (unknown)."""
+    p = np.asarray(p)
+    with np.errstate(invalid="ignore"):
+        occupied = p >= occupied_thresh
+        free = (p <= free_thresh) & ~occupied
+    return free, occupied
+
+
 def _trinary_pixels(p: np.ndarray, unknown: np.ndarray, occupied: float, free: float) -> np.ndarray:
     pixels = np.full(p.shape, UNKNOWN_PIXEL, dtype=np.uint8)
-    with np.errstate(invalid="ignore"):
-        pixels[p <= free] = FREE_PIXEL
-        pixels[p >= occupied] = OCCUPIED_PIXEL
+    free_cells, occupied_cells = trinary_classes(p, occupied, free)
+    pixels[free_cells] = FREE_PIXEL
+    pixels[occupied_cells] = OCCUPIED_PIXEL
     pixels[unknown] = UNKNOWN_PIXEL
     return pixels[::-1]
 
