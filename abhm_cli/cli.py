@@ -253,11 +253,16 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
 @click.option("--baseline-lengthscale", type=float, default=None,
               help="Fixed kernel lengthscale (m) of hm and bhm. Default: chosen among 0.5, 0.7 and 1 hinge "
                    "spacings by MNLL on held-out blocks of the training scans.")
+@click.option("--map-resolution", type=float, default=0.05, show_default=True,
+              help="Cell size (m) of the map metrics: wall precision / recall against a counting grid of the "
+                   "training scans, IoU and passable doors against a ground truth.")
+@click.option("--no-map-metrics", is_flag=True, help="Skip the map metrics (AUC / MNLL only).")
 @click.option("--force", is_flag=True)
 @ros_options
 @handle_errors
 def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_truth: Path | None, baselines: str,
-             seed: int, ogm_resolution: float, baseline_lengthscale: float | None, force: bool, **ros: Any) -> None:
+             seed: int, ogm_resolution: float, baseline_lengthscale: float | None, map_resolution: float,
+             no_map_metrics: bool, force: bool, **ros: Any) -> None:
     """AUC / MNLL / calibration of MODEL on held-out scans, a test log, or a ground truth."""
     from abhm_cli import evaluate as evaluation
     from abhm_cli import pipeline
@@ -265,13 +270,39 @@ def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_tru
     loaded = pipeline.open_model(model_path)
     options = evaluation.EvaluateOptions(seed=seed, baselines=[b.strip() for b in baselines.split(",") if b.strip()],
                                          ogm_resolution=ogm_resolution, baseline_lengthscale=baseline_lengthscale,
+                                         map_resolution=None if no_map_metrics else map_resolution,
                                          ros_overrides=_ros_flags(ros))
     report = evaluation.evaluate(loaded, list(logs), out_dir, ground_truth=ground_truth, options=options, force=force)
     for r in report.data["results"]:
         secs = "" if r["build_seconds"] is None else f"  build {r['build_seconds']:.1f} s"
         _info(f"{r['method']}: AUC {r['auc']:.4f}  MNLL {r['mnll']:.4f}  ECE {r['ece']:.4f}{secs}")
+    _report_map(report.data)
     for path in report.files:
         click.echo(str(path))
+
+
+def _report_map(data: dict[str, Any]) -> None:
+    section = data.get("map")
+    if section is None:
+        return
+    if "skipped" in section:
+        _info(f"map metrics skipped: {section['skipped']}")
+        return
+    if "skipped" in section["reference"]:
+        _info(f"no wall precision / recall: {section['reference']['skipped']}")
+    for r in data["results"]:
+        m = r.get("map")
+        if m is None:
+            continue
+        parts = [f"{m['occupied_cells']} occupied cells"]
+        if "wall_precision" in m:
+            parts.append(f"wall precision {m['wall_precision']:.3f}  recall {m['wall_recall']:.3f}  "
+                         f"area {m['area_ratio']:.2f}x")
+        if "iou" in m:
+            parts.append(f"IoU {m['iou']:.4f}")
+        if "doors" in m:
+            parts.append(f"doors passable {m['doors_passable']} of {m['doors']}")
+        _info(f"{r['method']} map at {section['resolution']:g} m: " + "  ".join(parts))
 
 
 @main.command()

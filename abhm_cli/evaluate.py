@@ -5,10 +5,16 @@ Protocols (written into every report):
   build held out (``--holdout``), by the Ramos & Ott rule (samples.evaluation_points).
 - ``test-log``: any other log; every scan of it gives test points by the same rule.
 - ``ground-truth``: a simulator ground-truth raster; points drawn uniformly in observed cells.
+
+Where the inputs allow, every method is also rasterised at ``map_resolution`` (0.05 m) over the model's
+data bounds and scored as a map (``map_evaluation``): wall precision / recall / area ratio against a
+counting grid of the model's training scans (held-out scans removed), and with a ground truth the
+occupied-cell IoU and the doors left passable.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -19,18 +25,21 @@ from typing import Any
 
 import numpy as np
 
-from abhm_cli import metrics, render
+from abhm_cli import map_evaluation, metrics, render
 from abhm_cli.atomic import atomic_open, check_writable
 from abhm_cli.baselines.bhm import BayesianHilbertMap, BayesianHilbertMapSettings
+from abhm_cli.baselines.counting_grid import CountingGrid, CountingGridSettings
 from abhm_cli.baselines.hm import HilbertMap, HilbertMapSettings
 from abhm_cli.baselines.ogm import OccupancyGrid, OccupancyGridSettings
 from abhm_cli.baselines.validation import SPACING_MULTIPLES, LengthscaleChoice, choose_lengthscale, validation_mask
 from abhm_cli.config import Settings, resolve_settings
 from abhm_cli.errors import InputError, UsageError
 from abhm_cli.formats.csv_points import read_points
-from abhm_cli.formats.ground_truth import load_ground_truth
+from abhm_cli.formats.ground_truth import GroundTruth, load_ground_truth
+from abhm_cli.map_metrics import DEFINITIONS as MAP_DEFINITIONS
 from abhm_cli.pipeline import InputFile, LoadedModel, describe_inputs, iter_scans, load_samples
-from abhm_cli.predict import predict_points
+from abhm_cli.predict import predict_points, raster_tiles
+from abhm_cli.raster import RasterGrid
 from abhm_cli.samples import SampleStats, evaluation_points
 from abhm_cli.scan import LabelledPoints, Scan
 
@@ -54,6 +63,7 @@ class EvaluateOptions:
     hm_iterations: int = 100            # L-BFGS iterations
     bhm_iterations: int = 40            # EM iterations
     bhm_cg_iterations: int = 5          # conjugate-gradient steps per BHM mean update
+    map_resolution: float | None = 0.05  # map metrics on cells of this size; None: no map metrics
 
 
 def reading_settings(loaded: LoadedModel, options: EvaluateOptions) -> Settings:
@@ -182,9 +192,16 @@ BASELINES: dict[str, Baseline] = {
 }
 
 
-def _test_set(loaded: LoadedModel, logs: list[Path], ground_truth: Path | None,
-              options: EvaluateOptions) -> tuple[str, LabelledPoints, list[InputFile], np.ndarray]:
-    """(protocol, test points, training inputs for baselines, held-out scan indices)."""
+@dataclass
+class TestSet:
+    protocol: str
+    points: LabelledPoints
+    training: list[InputFile]   # the model's training inputs (baselines and the counting grid use them)
+    held: np.ndarray            # the model's held-out scan indices
+    truth: GroundTruth | None = None
+
+
+def _test_set(loaded: LoadedModel, logs: list[Path], ground_truth: Path | None, options: EvaluateOptions) -> TestSet:
     training = [InputFile(Path(i["path"]), i["format"], i["sha256"]) for i in loaded.meta["inputs"]]
     held = loaded.held_out_scans
     if ground_truth is not None:
@@ -193,7 +210,8 @@ def _test_set(loaded: LoadedModel, logs: list[Path], ground_truth: Path | None,
             xy, labels = truth.sample_points(options.ground_truth_points, options.seed, observed_only=True)
         except ValueError as exc:
             raise InputError(ground_truth, f"cannot draw test points: {exc}") from None
-        return "ground-truth", LabelledPoints(np.zeros(len(labels)), xy[:, 0], xy[:, 1], labels), training, held
+        points = LabelledPoints(np.zeros(len(labels)), xy[:, 0], xy[:, 1], labels)
+        return TestSet("ground-truth", points, training, held, truth)
     if not logs:
         raise UsageError(None, "give the logs to evaluate on, or --ground-truth FILE")
     inputs = describe_inputs(logs)
@@ -206,10 +224,10 @@ def _test_set(loaded: LoadedModel, logs: list[Path], ground_truth: Path | None,
         scans = (s for s in iter_scans(inputs, settings) if s.index in held_set)
         points = evaluation_points(scans, options.seed, TEST_MAX_RANGE, TEST_FREE_MARGIN)
         points = _with_point_inputs(points, inputs, held_set)
-        return "held-out", points, inputs, held
+        return TestSet("held-out", points, inputs, held)
     points = evaluation_points(iter_scans(inputs, settings), options.seed, TEST_MAX_RANGE, TEST_FREE_MARGIN)
     points = _with_point_inputs(points, inputs, None)
-    return "test-log", points, training, held
+    return TestSet("test-log", points, training, held)
 
 
 def _with_point_inputs(points: LabelledPoints, inputs: list[InputFile], held: set[int] | None) -> LabelledPoints:
@@ -252,10 +270,13 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
     if unknown:
         raise UsageError(None, f"unknown baseline {unknown[0]!r}; choose from {', '.join(BASELINES)}")
     _check_baseline_options(options)
+    if options.map_resolution is not None and not (math.isfinite(options.map_resolution) and options.map_resolution > 0):
+        raise UsageError(None, "--map-resolution must be positive and finite")
     files = [out_dir / "report.json", out_dir / "report.md", out_dir / "roc.png"]
     for path in files:
         check_writable(path, force)
-    protocol, test, training, held = _test_set(loaded, logs, ground_truth, options)
+    test_set = _test_set(loaded, logs, ground_truth, options)
+    protocol, test, training, held = test_set.protocol, test_set.points, test_set.training, test_set.held
     if len(test) == 0:
         raise InputError(logs[0] if logs else ground_truth, "no test points (no valid beams shorter than 40 m)")
     y = test.occupied.astype(np.int64)
@@ -267,6 +288,7 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
                     "training_points": loaded.meta["training"].get("train_samples")}
     results = [score("ABHM", p, y, loaded.meta["training"].get("seconds"), options.reliability_bins, abhm_details)]
     curves = {"ABHM": (*metrics.roc_curve(p, y)[:2], results[0]["auc"])}
+    rasterisers: dict[str, Callable[[RasterGrid], np.ndarray]] = {"ABHM": lambda grid: _model_raster(loaded, grid)}
     data_for_baselines: TrainingData | None = None
     if options.baselines:
         data_for_baselines = TrainingData(training, loaded, held, options.seed)
@@ -280,6 +302,7 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
             q = np.asarray(predictor(test.xy), dtype=np.float64)
             results.append(score(name.upper(), q, y, seconds, options.reliability_bins, details))
             curves[name.upper()] = (*metrics.roc_curve(q, y)[:2], results[-1]["auc"])
+            rasterisers[name.upper()] = functools.partial(map_evaluation.raster_from_points, predictor)
     data = {
         "model": str(loaded.path),
         "protocol": protocol,
@@ -296,6 +319,8 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
     }
     if data_for_baselines is not None:
         data["baselines"] = _baselines_description(options, data_for_baselines)
+    if options.map_resolution is not None:
+        data["map"] = _map_geometry(loaded, test_set, options, rasterisers, results)
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_open(files[0]) as handle:
         json.dump(data, handle, indent=2, default=_json_default)
@@ -303,6 +328,62 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
         handle.write(markdown_report(data))
     render.save_image(render.roc_image(curves), files[2])
     return Report(data, files)
+
+
+def _model_raster(loaded: LoadedModel, grid: RasterGrid) -> np.ndarray:
+    out = np.empty(grid.shape, dtype=np.float32)
+    for rows, p, _ in raster_tiles(loaded.model, grid):
+        out[rows] = p
+    return out
+
+
+def _reference_grid(loaded: LoadedModel, test_set: TestSet, raster: RasterGrid) -> tuple[CountingGrid | None, str]:
+    """The counting grid of the model's training scans (its held-out scans removed), or why there is none."""
+    missing = [i.path for i in test_set.training if not i.path.exists()]
+    if missing:
+        return None, f"training log {missing[0]} not found"
+    if all(i.format == "csv-points" for i in test_set.training):
+        return None, "the model's training inputs are labelled points, not scans"
+    samples = loaded.settings.samples
+    grid = CountingGrid(raster, CountingGridSettings(samples.max_range, samples.no_return_free_cap))
+    held = set(test_set.held.tolist())
+    grid.integrate(s for s in iter_scans(test_set.training, loaded.settings) if s.index not in held)
+    if grid.scans_used == 0:
+        return None, "no usable training scans"
+    return grid, ""
+
+
+def _map_geometry(loaded: LoadedModel, test_set: TestSet, options: EvaluateOptions,
+                  rasterisers: dict[str, Callable[[RasterGrid], np.ndarray]], results: list[dict[str, Any]]) -> dict[str, Any]:
+    """The ``map`` section of the report; each method's figures go to its ``results`` entry as ``map``."""
+    assert options.map_resolution is not None
+    raster = map_evaluation.map_raster(loaded.meta.get("data_bounds", loaded.meta["bounds"]), options.map_resolution,
+                                       test_set.truth)
+    section: dict[str, Any] = {
+        "resolution": raster.resolution, "bounds": list(raster.bounds), "shape": list(raster.shape),
+        "raster": "the model's data bounds" + (", cells aligned to the ground truth's" if test_set.truth else ""),
+        "definitions": MAP_DEFINITIONS,
+    }
+    too_big = map_evaluation.fits_in_memory(raster)
+    if too_big:
+        section["skipped"] = too_big
+        return section
+    grid, why = _reference_grid(loaded, test_set, raster)
+    if grid is None:
+        section["reference"] = {"skipped": why}
+    else:
+        section["reference"] = {**grid.summary(), "scans": "the model's training scans, its held-out scans removed"}
+    if grid is None and test_set.truth is None:
+        return section
+    scorer = map_evaluation.MapScorer(raster, grid, test_set.truth)
+    if test_set.truth is not None:
+        section["truth"] = scorer.truth_summary()
+        if grid is not None:
+            section["reference"].update({k: v for k, v in scorer.score(grid.probability()).items()
+                                         if k in ("iou", "doors_passable", "doors")})
+    for row in results:
+        row["map"] = scorer.score(rasterisers[row["method"]](raster))
+    return section
 
 
 def _json_default(value: Any) -> Any:
@@ -375,6 +456,7 @@ def markdown_report(data: dict[str, Any]) -> str:
             tp = baselines["training_points"]
             lines.append(f"- HM / BHM training points: {tp['count']} ({tp['occupied']} occupied), seed {tp['seed']}, "
                          f"prepared in {tp['seconds']:.1f} s")
+    lines += _map_markdown(data)
     lines += ["", "## Reliability (predicted vs observed occupancy)", ""]
     for r in data["results"]:
         lines += [f"### {r['method']} (ECE {r['ece']:.4f})", "", "| bin | count | mean predicted | observed |",
@@ -386,6 +468,58 @@ def markdown_report(data: dict[str, Any]) -> str:
         lines.append("")
     lines += ["## Definitions", ""] + [f"- {k}: {v}" for k, v in data["metrics_definition"].items()] + [""]
     return "\n".join(lines)
+
+
+def _map_markdown(data: dict[str, Any]) -> list[str]:
+    section = data.get("map")
+    if section is None:
+        return []
+    h, w = section["shape"]
+    lines = ["", f"## Map geometry ({section['resolution']:g} m cells)", "",
+             f"- raster: {w} x {h} cells over {section['raster']}, bounds "
+             f"[{', '.join(f'{v:.3f}' for v in section['bounds'])}]"]
+    if "skipped" in section:
+        return lines + [f"- skipped: {section['skipped']}"]
+    reference = section["reference"]
+    if "skipped" in reference:
+        lines.append(f"- no wall precision / recall: {reference['skipped']}")
+    else:
+        lines.append(f"- reference: counting grid of {reference['scans_used']} scans ({reference['scans']}), "
+                     f"{reference['occupied_cells']} occupied cells; {reference['rule']}")
+    truth = section.get("truth")
+    if truth is not None:
+        doors = (f"{truth['doors']} doors, {truth['doors_passable']} passable in the truth" if truth["doors"] is not None
+                 else truth["doors_note"])
+        lines.append(f"- ground truth: {truth['observed_cells']} observed cells "
+                     f"({truth['occupied_observed_cells']} occupied); {doors}")
+    columns = [("occupied_cells", "occupied cells"), ("wall_precision", "wall precision"),
+               ("wall_recall", "wall recall"), ("area_ratio", "area ratio"), ("iou", "IoU"),
+               ("doors_passable", "doors passable")]
+    rows = [(r["method"], r["map"]) for r in data["results"] if "map" in r]
+    if "skipped" not in reference and truth is not None:
+        rows.append(("counting grid (reference)", {**reference, "wall_precision": None, "wall_recall": None,
+                                                   "area_ratio": None}))
+    shown = [(key, title) for key, title in columns if any(key in m for _, m in rows)]
+    if not rows:
+        return lines
+    lines += ["", "| method | " + " | ".join(t for _, t in shown) + " |", "|---" * (len(shown) + 1) + "|"]
+    for name, figures in rows:
+        cells = []
+        for key, _ in shown:
+            value = figures.get(key)
+            if value is None:
+                cells.append("")
+            elif key == "doors_passable":
+                cells.append(f"{value} of {figures['doors']}")
+            elif key == "occupied_cells":
+                cells.append(str(value))
+            elif key == "area_ratio":
+                cells.append(f"{value:.2f}x")
+            else:
+                cells.append(f"{value:.4f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [""] + [f"- {k}: {v}" for k, v in section["definitions"].items()]
+    return lines
 
 
 def _brief(value: Any) -> str:

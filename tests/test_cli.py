@@ -117,6 +117,19 @@ def test_evaluate_held_out_and_ground_truth(built: Path, world: Path, tmp_path: 
     result = invoke("evaluate", built / "model.npz", "--ground-truth", truth, "-o", tmp_path / "gt")
     assert result.exit_code == 0, result.output
     assert json.loads((tmp_path / "gt" / "report.json").read_text())["protocol"] == "ground-truth"
+    assert "ABHM map at 0.05 m: " in result.output and "IoU" in result.output and "doors passable" in result.output
+
+
+def test_evaluate_map_options(built: Path, world: Path, tmp_path: Path) -> None:
+    result = invoke("evaluate", built / "model.npz", world, "-o", tmp_path / "a", "--map-resolution", "0.1")
+    assert result.exit_code == 0, result.output
+    assert "ABHM map at 0.1 m: " in result.output and "wall precision" in result.output
+    assert json.loads((tmp_path / "a" / "report.json").read_text())["map"]["resolution"] == 0.1
+    result = invoke("evaluate", built / "model.npz", world, "-o", tmp_path / "b", "--no-map-metrics")
+    assert result.exit_code == 0 and " map at " not in result.output
+    assert "map" not in json.loads((tmp_path / "b" / "report.json").read_text())
+    bad = invoke("evaluate", built / "model.npz", world, "-o", tmp_path / "c", "--map-resolution", "0")
+    assert bad.exit_code == 2 and "Error: --map-resolution must be positive" in bad.output
 
 
 def test_evaluate_with_every_baseline(built: Path, world: Path, tmp_path: Path) -> None:

@@ -72,3 +72,80 @@ def test_multiple_logs_are_read_in_order(logs, tmp_path) -> None:
     assert [i["name"] for i in meta["inputs"]] == ["train.csv", "other.log"]
     assert [i["format"] for i in meta["inputs"]] == ["csv-scans", "carmen"]
     assert np.isfinite(meta["training"]["final_elbo_per_point"])
+
+
+# ------------------------------------------------------------------------------ map geometry
+
+
+def test_held_out_report_has_wall_figures_against_the_training_scans(logs, tmp_path) -> None:
+    from abhm_cli.baselines.counting_grid import CountingGrid
+    from abhm_cli.map_metrics import wall_scores
+    from abhm_cli.pipeline import describe_inputs, iter_scans
+    from abhm_cli.predict import raster_tiles
+    from abhm_cli.raster import RasterGrid
+
+    model = open_model(make(logs, tmp_path / "m", "blocks:0.2:10"))
+    report = evaluate(model, [logs[0]], tmp_path / "r", options=EvaluateOptions(baselines=["ogm"])).data
+    section = report["map"]
+    assert section["resolution"] == 0.05 and section["bounds"] == model.meta["data_bounds"]
+    assert section["reference"]["scans_used"] == 40 and section["reference"]["occupied_cells"] > 100
+    for row in report["results"]:
+        figures = row["map"]
+        assert set(figures) == {"occupied_cells", "wall_precision", "wall_recall", "area_ratio"}
+        assert 0 <= figures["wall_precision"] <= 1 and 0 <= figures["wall_recall"] <= 1
+        assert figures["area_ratio"] == figures["occupied_cells"] / section["reference"]["occupied_cells"]
+    # the same figures from the parts: the model's raster and the counting grid of its training scans
+    raster = RasterGrid(tuple(model.meta["data_bounds"]), 0.05)
+    p = np.vstack([tile for _, tile, _ in raster_tiles(model.model, raster)])
+    held = set(model.held_out_scans.tolist())
+    grid = CountingGrid(raster).integrate(s for s in iter_scans(describe_inputs([logs[0]]), model.settings)
+                                          if s.index not in held)
+    scores = wall_scores(p >= 0.65, grid.occupied())
+    assert (scores.precision, scores.recall, scores.map_cells) == tuple(
+        report["results"][0]["map"][k] for k in ("wall_precision", "wall_recall", "occupied_cells"))
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "## Map geometry (0.05 m cells)" in text and "| ABHM | " in text and "wall precision" in text
+
+
+def test_ground_truth_report_has_iou_and_doors(logs, tmp_path) -> None:
+    from abhm_cli.formats.ground_truth import load_ground_truth
+
+    model = open_model(make(logs, tmp_path / "m", "blocks:0.2:10"))
+    truth_path = logs[0].with_name("train_truth.npz")
+    truth = load_ground_truth(truth_path)
+    report = evaluate(model, [], tmp_path / "r", ground_truth=truth_path,
+                      options=EvaluateOptions(ground_truth_points=5000, baselines=["ogm"])).data
+    section = report["map"]
+    x0, y0 = section["bounds"][:2]
+    assert abs(x0 / 0.05 - round(x0 / 0.05)) < 1e-6 and abs(y0 / 0.05 - round(y0 / 0.05)) < 1e-6   # truth's cells
+    assert section["truth"]["doors"] == len(truth.doors) > 0
+    assert section["truth"]["doors_passable"] == len(truth.doors)
+    assert {"iou", "doors"} <= set(section["reference"])
+    for row in report["results"]:
+        figures = row["map"]
+        assert 0 < figures["iou"] <= 1 and figures["doors"] == len(truth.doors)
+        assert 0 <= figures["doors_passable"] <= len(truth.doors) and "wall_precision" in figures
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "IoU" in text and "doors passable" in text and "counting grid (reference)" in text
+
+
+def test_map_figures_where_the_inputs_allow(logs, tmp_path, monkeypatch) -> None:
+    import shutil
+
+    copy = tmp_path / "copy.csv"
+    shutil.copy(logs[0], copy)
+    settings = resolve_settings(None, {"train.iterations": 20, "train.batch_size": 512, "model.hinge_spacing": 0.8},
+                                environ={})
+    model = open_model(build([copy], tmp_path / "m", settings).model_path)
+    copy.unlink()                                  # the training log is gone: no counting grid
+    report = evaluate(model, [logs[1]], tmp_path / "r").data
+    assert report["map"]["reference"] == {"skipped": f"training log {copy} not found"}
+    assert "map" not in report["results"][0]
+    assert "no wall precision / recall" in (tmp_path / "r" / "report.md").read_text()
+    off = evaluate(model, [logs[1]], tmp_path / "r2", options=EvaluateOptions(map_resolution=None)).data
+    assert "map" not in off
+    monkeypatch.setenv("ABHM_MEMORY_LIMIT", "1M")
+    small = evaluate(model, [logs[1]], tmp_path / "r3").data
+    assert "would need" in small["map"]["skipped"]
+    with pytest.raises(UsageError, match="map-resolution"):
+        evaluate(model, [logs[1]], tmp_path / "r4", options=EvaluateOptions(map_resolution=-1.0))

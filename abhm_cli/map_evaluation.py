@@ -1,0 +1,106 @@
+"""The map-geometry part of ``evaluate``: every method rasterised on one grid of cells, scored against a
+counting grid of the training scans (wall precision / recall / area) and a ground truth (IoU, doors).
+
+One raster serves every method: the model's data bounds (what ``predict`` rasters by default) at
+``resolution`` (0.05 m), its cells aligned to the ground truth's when one is given. Methods are
+rasterised and scored one at a time, so memory is the reference and truth masks plus one method's
+raster (``BYTES_PER_CELL`` in all), checked against the memory budget before anything is allocated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from abhm_cli import map_metrics
+from abhm_cli.baselines.counting_grid import CountingGrid
+from abhm_cli.formats.ground_truth import GroundTruth
+from abhm_cli.limits import format_bytes, memory_budget
+from abhm_cli.raster import RasterGrid
+
+__all__ = ["MapScorer", "map_raster", "raster_from_points", "fits_in_memory", "BYTES_PER_CELL"]
+
+# beside the counting grid: reference, truth and observed masks (3) + one float32 raster (4) + the
+# metric functions' temporaries (about 12 one-byte masks at the peak of the door and dilation steps)
+BYTES_PER_CELL = 20
+POINT_CHUNK = 1 << 18
+
+
+def map_raster(data_bounds: tuple[float, float, float, float], resolution: float,
+               truth: GroundTruth | None = None) -> RasterGrid:
+    grid = RasterGrid(tuple(float(b) for b in data_bounds), resolution)  # type: ignore[arg-type]
+    return grid.aligned_to(truth.origin) if truth is not None else grid
+
+
+def fits_in_memory(raster: RasterGrid) -> str | None:
+    """None when the map metrics fit the memory budget, else why they are skipped."""
+    need = BYTES_PER_CELL * raster.cells + CountingGrid.memory_needed(raster)
+    budget = memory_budget()
+    if need <= budget:
+        return None
+    h, w = raster.shape
+    return (f"a {w} x {h} raster at {raster.resolution:g} m would need {format_bytes(need)}, more than the "
+            f"{format_bytes(budget)} available")
+
+
+def raster_from_points(predictor: Callable[[np.ndarray], np.ndarray], raster: RasterGrid) -> np.ndarray:
+    """(H, W) float32: a point predictor evaluated at the cell centres, a block of rows at a time."""
+    h, w = raster.shape
+    out = np.empty((h, w), dtype=np.float32)
+    rows_per_block = max(1, POINT_CHUNK // w)
+    for r0 in range(0, h, rows_per_block):
+        rows = slice(r0, min(h, r0 + rows_per_block))
+        out[rows] = np.asarray(predictor(raster.row_centres(rows)), dtype=np.float32).reshape(-1, w)
+    return out
+
+
+def _truth_on(raster: RasterGrid, truth: GroundTruth) -> tuple[np.ndarray, np.ndarray]:
+    """(occupied, observed) of the truth cell holding each raster cell's centre; off the truth: neither."""
+    xs, ys = raster.axis_centres()
+    th, tw = truth.shape
+    cols = np.floor((xs - truth.origin[0]) / truth.resolution)
+    rows = np.floor((ys - truth.origin[1]) / truth.resolution)
+    col_in, row_in = (cols >= 0) & (cols < tw), (rows >= 0) & (rows < th)
+    index = np.ix_(np.where(row_in, rows, 0).astype(np.intp), np.where(col_in, cols, 0).astype(np.intp))
+    inside = row_in[:, None] & col_in[None, :]
+    return truth.occupied[index] & inside, truth.observed[index] & inside
+
+
+class MapScorer:
+    """The reference wall map and the truth on ``raster``; ``score`` gives one method's figures."""
+
+    def __init__(self, raster: RasterGrid, reference: CountingGrid | None, truth: GroundTruth | None) -> None:
+        self.raster = raster
+        self.reference = reference.occupied() if reference is not None else None
+        self.truth = truth
+        if truth is not None:
+            self.truth_occupied, self.truth_observed = _truth_on(raster, truth)
+
+    def score(self, p: np.ndarray) -> dict[str, Any]:
+        occupied = p >= map_metrics.OCCUPIED_THRESH
+        out: dict[str, Any] = {"occupied_cells": int(occupied.sum())}
+        if self.reference is not None:
+            walls = map_metrics.wall_scores(occupied, self.reference)
+            out.update(wall_precision=walls.precision, wall_recall=walls.recall, area_ratio=walls.area_ratio)
+        if self.truth is not None:
+            out["iou"] = map_metrics.occupied_iou(occupied, self.truth_occupied, self.truth_observed)
+            if self.truth.doors is not None:
+                free, _ = map_metrics.trinary_classes(p)
+                passable = map_metrics.doors_passable(free, self.raster, self.truth.doors)
+                out.update(doors_passable=int(sum(passable)), doors=len(passable))
+        return out
+
+    def truth_summary(self) -> dict[str, Any]:
+        assert self.truth is not None
+        out: dict[str, Any] = {"observed_cells": int(self.truth_observed.sum()),
+                               "occupied_observed_cells": int((self.truth_occupied & self.truth_observed).sum())}
+        if self.truth.doors is None:
+            out["doors"] = None
+            out["doors_note"] = "the ground truth records no doors (schema 1)"
+        else:
+            passable = map_metrics.doors_passable(~self.truth_occupied, self.raster, self.truth.doors)
+            out.update(doors=len(passable), doors_passable=int(sum(passable)),
+                       door_widths=[round(d.width, 3) for d in self.truth.doors])
+        return out
