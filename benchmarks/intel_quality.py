@@ -5,7 +5,9 @@
 
 Builds with default settings and `--holdout blocks:0.1:40 --seed 0`, evaluates every method on the
 same held-out test points (GUIDE §5; evaluate seed 0), the paper's Table 3 layout, with ABHM's
-reliability table. Writes benchmarks/results/NAME.{json,md} (default NAME intel_quality).
+reliability table, and scores every method's map at 0.05 m against a counting grid of the training
+scans (GUIDE §8: wall precision, recall and occupied-area ratio; the grid is the reference).
+Writes benchmarks/results/NAME.{json,md} (default NAME intel_quality).
 Needs ../shared/data/intel/intel.gfs.log (development checkouts only); exits 0 with a note if absent.
 """
 
@@ -20,6 +22,12 @@ from _common import INTEL, INTEL_PROTOCOL, fmt, intel_flags, intel_missing, mach
     workspace, write_results
 
 PAPER = {"auc": 0.994, "mnll": 0.093, "hinges": 7200, "points": 300_000, "minutes": 10, "gpu": "GTX 1080 Ti"}
+
+
+def walls(row: dict[str, Any]) -> list[str]:
+    figures = row.get("map", {})
+    return [fmt(figures.get("occupied_cells")), fmt(figures.get("wall_precision"), 3),
+            fmt(figures.get("wall_recall"), 3), fmt(figures.get("area_ratio"), 2)]
 
 
 def main() -> int:
@@ -60,9 +68,13 @@ def main() -> int:
         "evaluate_seconds": round(evaluate_seconds, 1),
         "results": rows, "paper_abhm_intel": PAPER,
         "abhm_ahead_of_all": all(abhm["auc"] > r["auc"] and abhm["mnll"] < r["mnll"] for r in rows[1:]),
+        "map": {k: v for k, v in report.data["map"].items() if k != "definitions"},
     }
-    table = [[r["method"], fmt(r["auc"]), fmt(r["mnll"]), fmt(r["ece"]), fmt(r["build_seconds"], 1)] for r in rows]
-    table.append([f"paper ABHM ({PAPER['gpu']})", PAPER["auc"], PAPER["mnll"], "", f"~{PAPER['minutes'] * 60}"])
+    table = [[r["method"], fmt(r["auc"]), fmt(r["mnll"]), fmt(r["ece"]), fmt(r["build_seconds"], 1), *walls(r)]
+             for r in rows]
+    table.append([f"paper ABHM ({PAPER['gpu']})", PAPER["auc"], PAPER["mnll"], "", f"~{PAPER['minutes'] * 60}",
+                  "", "", "", ""])
+    reference = report.data["map"]["reference"]
     reliability = [[f"{b['lo']:.1f}-{b['hi']:.1f}", b['count'], fmt(b['mean_predicted'], 3), fmt(b['observed_fraction'], 3)]
                    for b in abhm["reliability"]]
     md = [
@@ -73,7 +85,12 @@ def main() -> int:
         f"ABHM: {result.hinges} hinges (spacing {settings.model.hinge_spacing} m), {result.train_samples} training "
         f"samples of {result.samples}, {settings.train.iterations} iterations, free points "
         f"{settings.samples.free_per_metre} per metre.", "",
-        *markdown_table(["method", "AUC", "MNLL", "ECE", "build s"], table), "",
+        *markdown_table(["method", "AUC", "MNLL", "ECE", "build s", "occupied cells", "wall precision",
+                         "wall recall", "area ratio"], table), "",
+        f"Walls: each map at {report.data['map']['resolution']:g} m over the model's data bounds against a counting "
+        f"grid of the {reference['scans_used']} training scans ({reference['occupied_cells']} occupied cells; "
+        f"GUIDE §8): precision = share of the map's cells with p >= 0.65 within 0.1 m of a grid-occupied cell, "
+        f"recall = share of grid-occupied cells within 0.05 m of the map's, area ratio = map / grid cells.", "",
         f"Distance to the paper's Intel figures: AUC {PAPER['auc'] - abhm['auc']:+.4f}, "
         f"MNLL {abhm['mnll'] - PAPER['mnll']:+.4f}. ABHM ahead of every baseline on AUC and MNLL: "
         f"{data['abhm_ahead_of_all']}.", "",
