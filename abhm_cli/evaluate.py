@@ -488,8 +488,9 @@ def _map_markdown(data: dict[str, Any]) -> list[str]:
                      f"{reference['occupied_cells']} occupied cells; {reference['rule']}")
     truth = section.get("truth")
     if truth is not None:
-        doors = (f"{truth['doors']} doors, {truth['doors_passable']} passable in the truth" if truth["doors"] is not None
-                 else truth["doors_note"])
+        doors = (f"{truth['doors']} doors, {truth['doors_passable']} passable in the truth, "
+                 f"{truth['doors_passable_observed']} on its observed cells (unobserved ones unknown)"
+                 if truth["doors"] is not None else truth["doors_note"])
         lines.append(f"- ground truth: {truth['observed_cells']} observed cells "
                      f"({truth['occupied_observed_cells']} occupied); {doors}")
     columns = [("occupied_cells", "occupied cells"), ("wall_precision", "wall precision"),

@@ -101,6 +101,8 @@ class MapScorer:
             out["doors_note"] = "the ground truth records no doors (schema 1)"
         else:
             passable = map_metrics.doors_passable(~self.truth_occupied, self.raster, self.truth.doors)
-            out.update(doors=len(passable), doors_passable=int(sum(passable)),
+            # what a perfect map of the cells the sensor saw (unseen ones unknown) would leave open
+            seen = map_metrics.doors_passable(~self.truth_occupied & self.truth_observed, self.raster, self.truth.doors)
+            out.update(doors=len(passable), doors_passable=int(sum(passable)), doors_passable_observed=int(sum(seen)),
                        door_widths=[round(d.width, 3) for d in self.truth.doors])
         return out

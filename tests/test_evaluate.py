@@ -120,11 +120,13 @@ def test_ground_truth_report_has_iou_and_doors(logs, tmp_path) -> None:
     assert abs(x0 / 0.05 - round(x0 / 0.05)) < 1e-6 and abs(y0 / 0.05 - round(y0 / 0.05)) < 1e-6   # truth's cells
     assert section["truth"]["doors"] == len(truth.doors) > 0
     assert section["truth"]["doors_passable"] == len(truth.doors)
+    assert 0 < section["truth"]["doors_passable_observed"] <= len(truth.doors)
     assert {"iou", "doors"} <= set(section["reference"])
     for row in report["results"]:
         figures = row["map"]
         assert 0 < figures["iou"] <= 1 and figures["doors"] == len(truth.doors)
-        assert 0 <= figures["doors_passable"] <= len(truth.doors) and "wall_precision" in figures
+        assert 0 <= figures["doors_passable"] <= len(truth.doors)
+        assert "wall_precision" in figures
     text = (tmp_path / "r" / "report.md").read_text()
     assert "IoU" in text and "doors passable" in text and "counting grid (reference)" in text
 
