@@ -10,6 +10,12 @@ Per beam (a valid range: finite and positive, from a scan with a finite pose):
   ``no_return_free_cap`` (d <= min(r, cap)), the cap the training samples use.
 A cell is occupied when it has a hit and (hits + 0.5) / (hits + visits + 1) >= ``OCCUPIED``.
 
+Measured sensitivity of the rule: a beam whose endpoint lies more than half a cell into its cell
+visits that cell too, so a wall face lying in the far half of its cells often fails the test. On the
+demo world (rooms, seed 0, 260 training scans) the raster aligned with the truth's cells gives 5,117
+occupied cells, the same raster shifted by (0.022, 0.014) m 3,760; on Intel (830 training scans)
+5,505, and 7,072 if a beam's own endpoint cell were left out of its visits.
+
 Scans are processed in batches and the beams of a batch in chunks of at most ``CHUNK_SAMPLES``
 sample points, so memory is the two count arrays (8 bytes a cell) plus a fixed working set.
 """
