@@ -39,17 +39,21 @@ def test_hit_cell_and_visits_up_to_half_a_cell_before_it() -> None:
     assert grid.summary()["occupied_cells"] == 1
 
 
-def test_a_sample_reaching_into_the_endpoint_cell_visits_it() -> None:
-    # endpoint x = 0.77: the last sample, x = 0.70 (d = 0.65 <= 0.72 - 0.05), lies in the endpoint's column 7
+def test_a_beam_does_not_visit_its_own_endpoint_cell() -> None:
+    # endpoint x = 0.77: the last sample, x = 0.70 (d = 0.65 <= 0.72 - 0.05), lies in the endpoint's column 7,
+    # which gets the beam's hit and no visit from it
     grid = _grid(_scan([0.72]))
-    assert _row(grid.hits)[7] == 1 and _row(grid.visits) == [1, 1, 1, 1, 1, 1, 1, 1, 0, 0]
-    assert not grid.occupied().any()                     # (1 + 0.5) / (1 + 1 + 1) = 0.5 < 0.65
+    assert _row(grid.hits)[7] == 1 and _row(grid.visits) == [1, 1, 1, 1, 1, 1, 1, 0, 0, 0]
+    assert grid.occupied().reshape(RASTER.shape)[2, 7]   # (1 + 0.5) / (1 + 0 + 1) = 0.75 >= 0.65
+    # another beam passing through column 7 still visits it: (1 + 0.5) / (1 + 1 + 1) = 0.5 < 0.65
+    assert not _grid(_scan([0.72]), _scan([0.86], index=1)).occupied().reshape(RASTER.shape)[2, 7]
 
 
 def test_the_sample_exactly_half_a_cell_before_the_hit_counts() -> None:
-    # r = 0.70: samples up to d = 0.65 inclusive (x = 0.70, column 7), whatever the rounding of 0.65 / 0.05
+    # r = 0.70: samples up to d = 0.65 inclusive, whatever the rounding of 0.65 / 0.05; the last one
+    # (x = 0.70) lies in the endpoint's column 7, so it adds no visit there, and column 6 gets its one
     grid = _grid(_scan([0.70]))
-    assert _row(grid.visits)[7] == 1 and _row(grid.hits)[7] == 1
+    assert _row(grid.hits)[7] == 1 and _row(grid.visits) == [1, 1, 1, 1, 1, 1, 1, 0, 0, 0]
 
 
 def test_rows_follow_y() -> None:

@@ -5,16 +5,19 @@ Per beam (a valid range: finite and positive, from a scan with a finite pose):
   cell holding its endpoint gets one hit;
 - points are sampled every half cell along the beam, at d = 0, res/2, res, ... up to half a cell
   before the hit (d <= r - res/2); every distinct cell they fall in gets one visit (once per beam,
-  even when several samples of the beam fall in it; the endpoint's cell too, when a sample reaches it);
+  even when several samples of the beam fall in it), except the beam's own endpoint cell: that cell
+  gets the beam's hit, not also a visit from it;
 - a no-return beam (at or beyond the max range) has no hit and visits the cells sampled up to
   ``no_return_free_cap`` (d <= min(r, cap)), the cap the training samples use.
 A cell is occupied when it has a hit and (hits + 0.5) / (hits + visits + 1) >= ``OCCUPIED``.
 
-Measured sensitivity of the rule: a beam whose endpoint lies more than half a cell into its cell
-visits that cell too, so a wall face lying in the far half of its cells often fails the test. On the
-demo world (rooms, seed 0, 260 training scans) the raster aligned with the truth's cells gives 5,117
-occupied cells, the same raster shifted by (0.022, 0.014) m 3,760; on Intel (830 training scans)
-5,505, and 7,072 if a beam's own endpoint cell were left out of its visits.
+Why the endpoint cell is left out of its own beam's visits: read literally ("sampled up to half a cell
+before the hit"), a beam whose endpoint lies more than half a cell into its cell would visit that
+cell too, so a wall face lying in the far half of its cells would fail the test: the grid then
+depended on where the wall fell in its cells (on the demo world 5,117 occupied cells, 3,760 with the
+raster shifted by (0.022, 0.014) m) and left most of Intel's wall cells out (5,505 of 830 training
+scans; 7,072 with the endpoint cell left out, which also reproduces issue 10's measurement of the
+old defaults: precision 0.44 against its 0.45, 10.7x against its 10.3x the grid's area).
 
 Scans are processed in batches and the beams of a batch in chunks of at most ``CHUNK_SAMPLES``
 sample points, so memory is the two count arrays (8 bytes a cell) plus a fixed working set.
@@ -41,7 +44,7 @@ PRIOR_TOTAL = 1.0
 BATCH_SCANS = 256
 CHUNK_SAMPLES = 1 << 19   # sample points per vectorised step
 BYTES_PER_SAMPLE = 120    # working set per sample point of a chunk (float64 / int64 temporaries)
-RULE = ("a beam's endpoint cell gets a hit; every cell sampled each half cell along the beam up to half a "
+RULE = ("a beam's endpoint cell gets a hit; every other cell sampled each half cell along the beam up to half a "
         "cell before the hit (no-return beams: up to samples.no_return_free_cap) gets a visit, once per beam; "
         f"occupied: hits > 0 and (hits + {PRIOR_HITS}) / (hits + visits + {PRIOR_TOTAL:g}) >= {OCCUPIED}")
 
@@ -125,7 +128,9 @@ class CountingGrid:
         dx, dy = np.cos(heading), np.sin(heading)
         res = self.raster.resolution
         step = res / 2
-        self._add_hits(ox[hit] + r[hit] * dx[hit], oy[hit] + r[hit] * dy[hit])
+        endpoint = np.full(r.size, -1, dtype=np.int64)
+        endpoint[hit] = self._cells(ox[hit] + r[hit] * dx[hit], oy[hit] + r[hit] * dy[hit])
+        self._add_hits(endpoint[hit])
         reach = np.where(hit, r - step, np.minimum(r, self.settings.no_return_free_cap))
         samples = np.where(reach >= 0, np.floor(reach / step + 1e-9).astype(np.int64) + 1, 0)
         ends = np.cumsum(samples)
@@ -135,7 +140,7 @@ class CountingGrid:
             before = ends[start - 1] if start else 0
             stop = max(start + 1, int(np.searchsorted(ends, before + CHUNK_SAMPLES, side="right")))
             part = slice(start, stop)
-            self._add_visits(ox[part], oy[part], dx[part], dy[part], samples[part], step)
+            self._add_visits(ox[part], oy[part], dx[part], dy[part], samples[part], endpoint[part], step)
             start = stop
 
     def _cells(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -147,12 +152,11 @@ class CountingGrid:
         inside = (col >= 0) & (col < self.width) & (row >= 0) & (row < self.height)
         return np.where(inside, row * self.width + col, -1).astype(np.int64)
 
-    def _add_hits(self, x: np.ndarray, y: np.ndarray) -> None:
-        cells = self._cells(x, y)
+    def _add_hits(self, cells: np.ndarray) -> None:
         np.add.at(self.hits, cells[cells >= 0], 1)
 
     def _add_visits(self, ox: np.ndarray, oy: np.ndarray, dx: np.ndarray, dy: np.ndarray,
-                    samples: np.ndarray, step: float) -> None:
+                    samples: np.ndarray, endpoint: np.ndarray, step: float) -> None:
         beam = np.repeat(np.arange(samples.size), samples)
         k = np.arange(beam.size) - np.repeat(np.cumsum(samples) - samples, samples)
         d = k * step
@@ -161,7 +165,7 @@ class CountingGrid:
         # sample of each run counts a cell once per beam.
         first = np.ones(cells.size, dtype=bool)
         first[1:] = (cells[1:] != cells[:-1]) | (k[1:] == 0)
-        cells = cells[first & (cells >= 0)]
+        cells = cells[first & (cells >= 0) & (cells != endpoint[beam])]
         np.add.at(self.visits, cells, 1)
 
 
