@@ -1,3 +1,3 @@
-from abhm_cli.cli import main
+from abhm_cli.cli import run
 
-main()
+run()

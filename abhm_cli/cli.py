@@ -5,8 +5,10 @@ Exit codes: 0 ok, 1 other failure, 2 usage error, 3 bad input, 130 interrupted (
 
 from __future__ import annotations
 
+import errno
 import functools
 import json
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -15,10 +17,8 @@ from typing import Any
 
 import click
 
-from abhm_cli import __version__
-from abhm_cli.errors import EXIT_FAILURE, AbhmError
-
-EXIT_INTERRUPTED = 130
+from abhm_cli import __version__, interrupts
+from abhm_cli.errors import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, AbhmError, TrainingInterrupted, UsageError
 
 
 def _fail(message: str, code: int) -> None:
@@ -26,31 +26,64 @@ def _fail(message: str, code: int) -> None:
     sys.exit(code)
 
 
+def _interrupted() -> None:
+    interrupts.exiting()  # a second Ctrl-C while we leave changes nothing
+    _fail("interrupted", EXIT_INTERRUPTED)
+
+
 def handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
     """One place that turns exceptions into a one-line message and a documented exit code."""
 
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from abhm_cli.train import TrainingInterrupted
-
         try:
             return command(*args, **kwargs)
+        except TrainingInterrupted as exc:
+            interrupts.exiting()
+            click.echo(exc.line(), err=True)
+            sys.exit(exc.exit_code)
         except AbhmError as exc:
             _fail(exc.line(), exc.exit_code)
-        except TrainingInterrupted as exc:
-            click.echo(f"Interrupted at step {exc.step}; checkpoint {exc.checkpoint}. Continue with --resume.", err=True)
-            sys.exit(EXIT_INTERRUPTED)
         except KeyboardInterrupt:
-            _fail("interrupted", EXIT_INTERRUPTED)
+            _interrupted()
+        except click.ClickException as exc:  # e.g. click.BadParameter raised inside a command: usage
+            _fail(exc.format_message(), exc.exit_code if exc.exit_code != 1 else EXIT_USAGE)
+        except MemoryError:
+            _fail("out of memory (set ABHM_MEMORY_LIMIT to what this machine can spare, or reduce the "
+                  "problem: coarser resolution, smaller bounds)", EXIT_FAILURE)
         except OSError as exc:
             where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-            _fail(f"{where}{exc.strerror or exc}", EXIT_FAILURE)
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                what = "the disk is full (no space left on device)"
+            elif isinstance(exc, PermissionError):
+                what = "permission denied"
+            else:
+                what = exc.strerror or str(exc)
+            _fail(f"{where}{what}", EXIT_FAILURE)
         except Exception as exc:  # noqa: BLE001 - the last line of defence against tracebacks
             if os.environ.get("ABHM_DEBUG"):
                 raise
             _fail(f"internal error: {exc.__class__.__name__}: {exc} (set ABHM_DEBUG=1 for a traceback)", EXIT_FAILURE)
 
     return wrapper
+
+
+class AbhmGroup(click.Group):
+    """The command group: the SIGINT policy of abhm_cli.interrupts for the whole run, and a Ctrl-C
+    outside a command's own handling (while click parses) still exits 130, never by the signal."""
+
+    def main(self, *args: Any, **kwargs: Any) -> Any:
+        with interrupts.installed():
+            try:
+                return super().main(*args, **kwargs)
+            except KeyboardInterrupt:
+                _interrupted()
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            _interrupted()
 
 
 def _info(message: str) -> None:
@@ -65,21 +98,24 @@ def _report_input(stats: Any) -> None:
     _info(f"input: {stats.summary()}")
 
 
-def _floats(text: str | None) -> list[float] | None:
+def _floats(text: str | None, option: str) -> list[float] | None:
     if text is None:
         return None
     try:
-        return [float(v) for v in text.replace(",", " ").split()]
+        values = [float(v) for v in text.replace(",", " ").split()]
     except ValueError:
-        raise click.BadParameter(f"expected comma-separated numbers, got {text!r}") from None
+        raise UsageError(option, f"expected comma-separated numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise UsageError(option, f"expected finite numbers, got {text!r}")
+    return values
 
 
 def _bounds(text: str | None) -> tuple[float, float, float, float] | None:
-    values = _floats(text)
+    values = _floats(text, "--bounds")
     if values is None:
         return None
     if len(values) != 4 or values[0] >= values[2] or values[1] >= values[3]:
-        raise click.BadParameter("expected XMIN,YMIN,XMAX,YMAX with XMIN < XMAX and YMIN < YMAX")
+        raise UsageError("--bounds", f"expected XMIN,YMIN,XMAX,YMAX with XMIN < XMAX and YMIN < YMAX, got {text!r}")
     return values[0], values[1], values[2], values[3]
 
 
@@ -111,16 +147,29 @@ def _ros_flags(kwargs: dict[str, Any]) -> dict[str, Any]:
     return {f"ros.{key}": kwargs.pop(key) for key in ROS_KEYS}
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=AbhmGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="abhm")
 def main() -> None:
     """Continuous occupancy maps from lidar logs with Automorphing Bayesian Hilbert Maps."""
+    from abhm_cli.config import unknown_environment
+
+    for warning in unknown_environment():
+        _info(f"Warning: {warning}")
+
+
+# The command-line flag of each dotted setting, to name it in messages as the user wrote it.
+FLAG_NAMES = {
+    "samples.max_range": "--max-range", "train.seed": "--seed", "model.hinge_spacing": "--hinge-spacing",
+    "train.iterations": "--iterations", "holdout.spec": "--holdout", "model.placement": "--placement",
+    "model.aggregation_lengthscales": "--aggregate", "train.batch_size": "--batch-size", "train.threads": "--threads",
+    "samples.free_per_metre": "--free-per-metre", "ros.cloud_z_min": "--cloud-z-min", "ros.cloud_z_max": "--cloud-z-max",
+}
 
 
 def _settings(config: Path | None, flags: dict[str, Any], base: dict[str, Any] | None = None) -> Any:
     from abhm_cli.config import resolve_settings
 
-    return resolve_settings(config, flags, base=base)
+    return resolve_settings(config, flags, base=base, labels=FLAG_NAMES)
 
 
 def _sample_flags(max_range: float | None, seed: int | None) -> dict[str, Any]:
@@ -142,7 +191,7 @@ def _sample_flags(max_range: float | None, seed: int | None) -> dict[str, Any]:
 @click.option("--aggregate", help="Kernel aggregation: fixed lengthscales per hinge, e.g. 5,1,0.1.")
 @click.option("--batch-size", type=int, help="Points per SVI step.")
 @click.option("--threads", type=int, help="Torch CPU threads (0: torch's default).")
-@click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.pt.")
+@click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.npz.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output directory.")
 @ros_options
 @handle_errors
@@ -151,7 +200,7 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
           placement: str | None, freeze_positions: bool | None, freeze_lengthscales: bool | None,
           aggregate: str | None, batch_size: int | None, threads: int | None, resume: bool, force: bool,
           **ros: Any) -> None:
-    """Train an ABHM map from LOGS into OUT (model.npz, config.yaml, elbo.csv, checkpoint.pt)."""
+    """Train an ABHM map from LOGS into OUT (model.npz, config.yaml, elbo.csv, checkpoint.npz)."""
     from abhm_cli import pipeline
     from abhm_cli.progress import Progress
 
@@ -163,7 +212,7 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
         "model.placement": placement,
         "model.learn_positions": False if freeze_positions else None,
         "model.learn_lengthscales": False if freeze_lengthscales else None,
-        "model.aggregation_lengthscales": _floats(aggregate),
+        "model.aggregation_lengthscales": _floats(aggregate, "--aggregate"),
         "train.batch_size": batch_size,
         "train.threads": threads,
         **_ros_flags(ros),
@@ -217,21 +266,23 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
     from abhm_cli import pipeline
     from abhm_cli import predict as prediction
     from abhm_cli.atomic import check_writable
-    from abhm_cli.errors import UsageError
     from abhm_cli.formats.csv_points import read_query_points, write_predictions
 
-    loaded = pipeline.open_model(model_path)
+    # Options first, before any input is read.
+    if not (math.isfinite(resolution) and resolution > 0):
+        raise UsageError("--resolution", f"must be a finite number of metres > 0, not {resolution!r}")
+    given_bounds = _bounds(bounds)
     if points_file is not None:
         check_writable(out, force)
+    loaded = pipeline.open_model(model_path)
+    if points_file is not None:
         xy = read_query_points(points_file)
         p, v = prediction.predict_points(loaded.model, xy)
         write_predictions(out, xy, p, v)
         _info(f"{len(xy)} points")
         click.echo(str(out))
         return
-    if resolution <= 0:
-        raise UsageError(None, "--resolution must be positive")
-    box = _bounds(bounds) or tuple(loaded.meta.get("data_bounds", loaded.meta["bounds"]))
+    box = given_bounds or tuple(loaded.meta.get("data_bounds", loaded.meta["bounds"]))
     grid = prediction.RasterGrid(box, resolution)  # type: ignore[arg-type]
     outputs = prediction.predict_raster(loaded.model, out, grid, nav2_mode=nav2_mode, force=force)
     _info(f"raster {outputs.shape[1]} x {outputs.shape[0]} cells at {resolution:g} m")
@@ -262,10 +313,11 @@ def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_tru
     from abhm_cli import evaluate as evaluation
     from abhm_cli import pipeline
 
-    loaded = pipeline.open_model(model_path)
     options = evaluation.EvaluateOptions(seed=seed, baselines=[b.strip() for b in baselines.split(",") if b.strip()],
                                          ogm_resolution=ogm_resolution, baseline_lengthscale=baseline_lengthscale,
                                          ros_overrides=_ros_flags(ros))
+    options.validate()  # before any input is read
+    loaded = pipeline.open_model(model_path)
     report = evaluation.evaluate(loaded, list(logs), out_dir, ground_truth=ground_truth, options=options, force=force)
     for r in report.data["results"]:
         secs = "" if r["build_seconds"] is None else f"  build {r['build_seconds']:.1f} s"
@@ -320,3 +372,14 @@ def inspect(logs: tuple[Path, ...], as_json: bool, config: Path | None, **ros: A
 
     report = pipeline.inspect(list(logs), _settings(config, _ros_flags(ros)))
     click.echo(json.dumps(report, indent=2, default=str) if as_json else pipeline.format_inspection(report), )
+
+
+def run() -> None:
+    """The console entry point (``abhm``, ``python -m abhm_cli``): the SIGINT policy holds for the
+    whole process, so a Ctrl-C at any moment after start-up ends it with exit 130 or lets it
+    finish, never by the signal."""
+    interrupts.install_for_process()
+    try:
+        main()
+    finally:
+        interrupts.ignore_from_now()  # through interpreter shutdown, which would reset a Python handler

@@ -8,11 +8,14 @@ Environment variables are named ``ABHM_<SECTION>_<FIELD>`` in upper case, e.g.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import math
 import os
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Any, Mapping
 
 import yaml
@@ -116,39 +119,124 @@ class Settings:
         settings.validate(source)
         return settings
 
-    def validate(self, source: str = "settings") -> None:
-        def bad(message: str) -> None:
-            raise UsageError(source, message)
+    def validate(self, source: str | None = "settings", labels: Mapping[str, str] | None = None) -> None:
+        """Every setting in range (``RULES``) and every number finite; UsageError (exit 2) naming
+        the first setting that is not (``labels``: how the user gave it, e.g. ``--max-range``).
+        Runs before any input is read."""
+        def label(dotted: str) -> str:
+            return f"{labels[dotted]} ({dotted})" if labels and dotted in labels else dotted
 
-        if self.model.placement not in PLACEMENTS:
-            bad(f"model.placement must be one of {', '.join(PLACEMENTS)}, not {self.model.placement!r}")
-        if self.model.hinge_spacing <= 0:
-            bad("model.hinge_spacing must be positive")
-        if self.model.cutoff <= 0:
-            bad("model.cutoff must be positive")
-        if any(l <= 0 for l in self.model.aggregation_lengthscales):
-            bad("model.aggregation_lengthscales must be positive")
-        if self.samples.max_range <= 0 or self.samples.free_per_metre < 0 or self.samples.hit_margin < 0:
-            bad("samples.max_range must be positive, free_per_metre and hit_margin not negative")
-        if self.train.iterations < 0 or self.train.batch_size <= 0 or self.train.learning_rate <= 0:
-            bad("train.iterations must be >= 0, batch_size and learning_rate positive")
-        if self.train.checkpoint_every <= 0:
-            bad("train.checkpoint_every must be positive")
-        if self.input.flaser_angles not in ("auto", "ramos-ott", "inclusive"):
-            bad("input.flaser_angles must be auto, ramos-ott or inclusive")
-        p = self.model.priors
-        if p.weight_var <= 0 or p.gamma_shape <= 0:
-            bad("model.priors.weight_var and gamma_shape must be positive")
-        if (p.lengthscale is not None and p.lengthscale <= 0) or (p.position_var is not None and p.position_var <= 0):
-            bad("model.priors.lengthscale and position_var must be positive")
+        for dotted, rule in RULES.items():
+            rule.check(label(dotted), _get(self, dotted), source)
+        for dotted, value in _numbers(self):
+            if isinstance(value, float) and not math.isfinite(value):
+                raise UsageError(source, f"{label(dotted)} must be a finite number, not {value!r}")
+        spacing = self.model.hinge_spacing
+        lengthscale = self.model.priors.lengthscale if self.model.priors.lengthscale is not None \
+            else LENGTHSCALE_PER_SPACING * spacing
+        radius = self.model.cutoff * max([lengthscale, *self.model.aggregation_lengthscales])
+        if radius < spacing / 2:
+            raise UsageError(source, f"model.cutoff x lengthscale (the kernel radius, {radius:.3g} m) must reach half "
+                                     f"the hinge spacing ({spacing / 2:g} m), or the map has holes between hinges: "
+                                     f"raise model.cutoff or model.priors.lengthscale")
         parse_holdout(self.holdout.spec, source)
-        if self.ros.pose_source not in ("auto", "tf", "odom", "pose"):
-            bad("ros.pose_source must be auto, tf, odom or pose")
         if self.ros.cloud_z_min > self.ros.cloud_z_max:
-            bad("ros.cloud_z_min must not exceed ros.cloud_z_max")
+            raise UsageError(source, "ros.cloud_z_min must not exceed ros.cloud_z_max")
 
 
-def parse_holdout(spec: str, source: str = "--holdout") -> tuple[float, int] | None:
+# The prior lengthscale's default is this many hinge spacings (model/priors.py uses the same value).
+LENGTHSCALE_PER_SPACING = 0.7
+MAX_SEED = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class Rule:
+    """The range of one setting: ``low <= v`` (``low < v`` with ``open_low``), ``v <= high``, or one
+    of ``choices``; None is allowed only where ``optional``; lists are checked element by element."""
+
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = False
+    choices: tuple[str, ...] = ()
+    optional: bool = False
+    text: str = ""   # how the range reads in a message, when not "> low and <= high"
+
+    def check(self, dotted: str, value: Any, source: str | None) -> None:
+        if value is None:
+            if not self.optional:
+                raise UsageError(source, f"{dotted} must be set")
+            return
+        for item in value if isinstance(value, list) else [value]:
+            if self.choices:
+                if item not in self.choices:
+                    raise UsageError(source, f"{dotted} must be one of {', '.join(self.choices)}, not {item!r}")
+                continue
+            if isinstance(item, float) and not math.isfinite(item):
+                raise UsageError(source, f"{dotted} must be a finite number, not {item!r}")
+            too_low = self.low is not None and (item <= self.low if self.open_low else item < self.low)
+            too_high = self.high is not None and item > self.high
+            if too_low or too_high:
+                raise UsageError(source, f"{dotted} must be {self.describe()}, not {item!r}")
+
+    def describe(self) -> str:
+        if self.text:
+            return self.text
+        low = "" if self.low is None else f"{'>' if self.open_low else '>='} {self.low:g}"
+        high = "" if self.high is None else f"<= {self.high:g}"
+        return " and ".join(p for p in (low, high) if p)
+
+
+POSITIVE = Rule(low=0, open_low=True)
+NOT_NEGATIVE = Rule(low=0)
+RULES: dict[str, Rule] = {
+    "input.flaser_angles": Rule(choices=("auto", "ramos-ott", "inclusive")),
+    "input.flaser_fov_deg": Rule(low=0, open_low=True, high=360),
+    "ros.pose_source": Rule(choices=("auto", "tf", "odom", "pose")),
+    "samples.max_range": POSITIVE,
+    "samples.free_per_metre": NOT_NEGATIVE,
+    "samples.hit_margin": NOT_NEGATIVE,
+    "samples.no_return_free_cap": NOT_NEGATIVE,
+    "samples.min_free_per_beam": NOT_NEGATIVE,
+    "model.hinge_spacing": POSITIVE,
+    "model.placement": Rule(choices=PLACEMENTS),
+    "model.aggregation_lengthscales": POSITIVE,
+    "model.cutoff": Rule(low=0, open_low=True, high=10),  # exp(-50): nothing is left beyond 10 lengthscales
+    "model.bounds_margin": NOT_NEGATIVE,
+    "model.priors.weight_var": POSITIVE,
+    "model.priors.lengthscale": Rule(low=0, open_low=True, optional=True),
+    "model.priors.gamma_shape": POSITIVE,
+    "model.priors.position_var": Rule(low=0, open_low=True, optional=True),
+    "train.iterations": NOT_NEGATIVE,
+    "train.batch_size": Rule(low=1),
+    "train.learning_rate": POSITIVE,
+    "train.checkpoint_every": Rule(low=1),
+    "train.warmup_fraction": Rule(low=0, high=1),
+    "train.neighbour_refresh": Rule(low=1),
+    "train.seed": Rule(low=0, high=MAX_SEED, text="an integer in [0, 2**63 - 1]"),
+    "train.threads": Rule(low=0, high=1024, text="an integer in [0, 1024] (0: torch's default)"),
+}
+
+
+def _get(settings: Any, dotted: str) -> Any:
+    value = settings
+    for part in dotted.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def _numbers(obj: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """(dotted name, value) of every number in the settings, list items included."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _numbers(value, f"{prefix}{f.name}.")
+        elif isinstance(value, list):
+            yield from ((f"{prefix}{f.name}", v) for v in value if isinstance(v, (int, float)))
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            yield f"{prefix}{f.name}", value
+
+
+def parse_holdout(spec: str, source: str | None = "--holdout") -> tuple[float, int] | None:
     """``none`` -> None; ``blocks:PCT:LEN`` -> (fraction, block length). PCT is 0.1 or 10 (%)."""
     if spec in ("", "none"):
         return None
@@ -196,14 +284,18 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
                 return bool(value)
             raise ValueError
         if annotation is int:
-            if isinstance(value, float) and not value.is_integer():
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
                 raise ValueError
             return int(value)
         if annotation is float:
+            if isinstance(value, bool):
+                raise ValueError
             return float(value)
         if annotation is str:
+            if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+                raise ValueError
             return str(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise UsageError(where, f"{value!r} is not a valid {getattr(annotation, '__name__', annotation)}") from None
     return value
 
@@ -215,7 +307,9 @@ def _merge(target: Any, data: Mapping[str, Any], source: str, prefix: str) -> No
     for key, value in data.items():
         where = f"{prefix}{key}"
         if key not in names:
-            raise UsageError(source, f"unknown setting {where!r}")
+            near = difflib.get_close_matches(str(key), sorted(names), n=1)
+            hint = f" (did you mean '{prefix}{near[0]}'?)" if near else f"; known: {', '.join(sorted(names))}"
+            raise UsageError(source, f"unknown setting {where!r}{hint}")
         current = getattr(target, key)
         if dataclasses.is_dataclass(current):
             _merge(current, value, source, prefix=f"{where}.")
@@ -227,10 +321,10 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     try:
         data = yaml.safe_load(p.read_text()) or {}
-    except FileNotFoundError:
-        raise InputError(p, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(p, f"cannot read: {exc}") from None
+    except OSError as exc:
+        raise InputError.from_os_error(p, exc) from None
+    except UnicodeDecodeError as exc:
+        raise InputError(p, f"not UTF-8 text: {exc.reason}") from None
     except yaml.YAMLError as exc:
         raise InputError(p, f"not valid YAML: {str(exc).splitlines()[0]}") from None
     if not isinstance(data, dict):
@@ -259,11 +353,42 @@ def environment_overrides(environ: Mapping[str, str] | None = None) -> dict[str,
     return out
 
 
+KNOWN_VARIABLES = ("ABHM_DEBUG", "ABHM_MEMORY_LIMIT")
+
+
+def environment_keys() -> list[str]:
+    """Every ``ABHM_*`` variable abhm reads."""
+    keys = list(KNOWN_VARIABLES)
+    defaults = Settings()
+    for section in dataclasses.fields(defaults):
+        obj = getattr(defaults, section.name)
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                keys += [f"ABHM_{f.name}_{g.name}".upper() for g in dataclasses.fields(value)]
+            else:
+                keys.append(f"ABHM_{section.name}_{f.name}".upper())
+    return keys
+
+
+def unknown_environment(environ: Mapping[str, str] | None = None) -> list[str]:
+    """A warning for each ``ABHM_*`` variable abhm does not read, naming the nearest known one."""
+    environ = os.environ if environ is None else environ
+    known = environment_keys()
+    warnings = []
+    for name in sorted(k for k in environ if k.startswith("ABHM_") and k not in known):
+        near = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        hint = f" (did you mean {near[0]}?)" if near else ""
+        warnings.append(f"environment variable {name} is not an abhm setting and is ignored{hint}")
+    return warnings
+
+
 def resolve_settings(
     config_file: str | Path | None = None,
     flags: Mapping[str, Any] | None = None,
     environ: Mapping[str, str] | None = None,
     base: Mapping[str, Any] | None = None,
+    labels: Mapping[str, str] | None = None,
 ) -> Settings:
     """defaults < base (e.g. a resumed run's settings) < YAML < environment < flags (dotted keys)."""
     settings = Settings()
@@ -282,8 +407,26 @@ def resolve_settings(
             node = node.setdefault(h, {})
         node[last] = value
     _merge(settings, nested, "command line", prefix="")
-    settings.validate(str(config_file) if config_file else "settings")
+    given = {k: v for k, v in (labels or {}).items() if (flags or {}).get(k) is not None}
+    settings.validate(str(config_file) if config_file else None, given)
     return settings
+
+
+def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            out.update(flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def changed_settings(old: Settings, new: Settings) -> list[tuple[str, Any, Any]]:
+    """(dotted name, old value, new value) of every setting that differs."""
+    a, b = flatten(old.to_dict()), flatten(new.to_dict())
+    return [(k, a[k], b[k]) for k in a if a[k] != b[k]]
 
 
 def dump_yaml(settings: Settings) -> str:

@@ -20,15 +20,17 @@ from typing import Any
 import numpy as np
 
 from abhm_cli import metrics, render
-from abhm_cli.atomic import atomic_open, check_writable
+from abhm_cli.atomic import OutputSet, atomic_open, check_writable
 from abhm_cli.baselines.bhm import BayesianHilbertMap, BayesianHilbertMapSettings
 from abhm_cli.baselines.hm import HilbertMap, HilbertMapSettings
 from abhm_cli.baselines.ogm import OccupancyGrid, OccupancyGridSettings
 from abhm_cli.baselines.validation import SPACING_MULTIPLES, LengthscaleChoice, choose_lengthscale, validation_mask
-from abhm_cli.config import Settings, resolve_settings
+from abhm_cli.config import MAX_SEED, Settings, resolve_settings
 from abhm_cli.errors import InputError, UsageError
 from abhm_cli.formats.csv_points import read_points
 from abhm_cli.formats.ground_truth import load_ground_truth
+from abhm_cli.limits import require_memory
+from abhm_cli.model.hinges import grid_shape
 from abhm_cli.pipeline import InputFile, LoadedModel, describe_inputs, iter_scans, load_samples
 from abhm_cli.predict import predict_points
 from abhm_cli.samples import SampleStats, evaluation_points
@@ -54,6 +56,41 @@ class EvaluateOptions:
     hm_iterations: int = 100            # L-BFGS iterations
     bhm_iterations: int = 40            # EM iterations
     bhm_cg_iterations: int = 5          # conjugate-gradient steps per BHM mean update
+
+    def validate(self) -> None:
+        """Every option in range (UsageError naming it); runs before any input is read."""
+        unknown = [b for b in self.baselines if b not in BASELINES]
+        if unknown:
+            raise UsageError("--baselines", f"unknown baseline {unknown[0]!r}; choose from {', '.join(BASELINES)}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise UsageError("--seed", f"must be in [0, 2**63 - 1], not {self.seed}")
+        if not (math.isfinite(self.ogm_resolution) and self.ogm_resolution > 0):
+            raise UsageError("--ogm-resolution", f"must be a finite number of metres > 0, not {self.ogm_resolution!r}")
+        if self.ground_truth_points < 1 or self.reliability_bins < 1:
+            raise UsageError(None, "ground_truth_points and reliability_bins must be at least 1")
+        _check_baseline_options(self)
+
+    def check_memory(self, loaded: LoadedModel) -> None:
+        """Refuse, before anything is allocated, baselines that would not fit in memory (the
+        grid's cells, the HM / BHM design matrix over the model's bounds and training points)."""
+        bounds = tuple(loaded.meta["bounds"])
+        if "ogm" in self.baselines:
+            cells = OccupancyGrid.cells(self.ogm_resolution, bounds)  # type: ignore[arg-type]
+            require_memory(cells * OccupancyGrid.BYTES_PER_CELL, f"an occupancy grid of {cells:.3g} cells at "
+                           f"--ogm-resolution {self.ogm_resolution:g}", "use a coarser --ogm-resolution",
+                           path="--ogm-resolution")
+        if "hm" in self.baselines or "bhm" in self.baselines:
+            model = loaded.settings.model
+            spacing = model.hinge_spacing
+            lengthscale = self.baseline_lengthscale or max(SPACING_MULTIPLES) * spacing
+            nx, ny = grid_shape(bounds, spacing)  # type: ignore[arg-type]
+            per_point = (2 * model.cutoff * lengthscale / spacing + 1) ** 2
+            points = int(loaded.meta["training"].get("train_samples") or 0)
+            # Phi and Phi^T (CSR: value + column index), their squares for BHM, the points.
+            need = points * per_point * 32 + points * 40 + nx * ny * 64
+            require_memory(need, f"the hm / bhm baselines ({points} training points, {nx * ny} hinges, about "
+                           f"{per_point:.0f} per point)", "use a smaller --baseline-lengthscale or leave them out",
+                           path="--baselines")
 
 
 def reading_settings(loaded: LoadedModel, options: EvaluateOptions) -> Settings:
@@ -248,10 +285,8 @@ class Report:
 def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_truth: Path | None = None,
              options: EvaluateOptions | None = None, force: bool = False) -> Report:
     options = options or EvaluateOptions()
-    unknown = [b for b in options.baselines if b not in BASELINES]
-    if unknown:
-        raise UsageError(None, f"unknown baseline {unknown[0]!r}; choose from {', '.join(BASELINES)}")
-    _check_baseline_options(options)
+    options.validate()
+    options.check_memory(loaded)
     files = [out_dir / "report.json", out_dir / "report.md", out_dir / "roc.png"]
     for path in files:
         check_writable(path, force)
@@ -296,12 +331,12 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
     }
     if data_for_baselines is not None:
         data["baselines"] = _baselines_description(options, data_for_baselines)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with atomic_open(files[0]) as handle:
-        json.dump(data, handle, indent=2, default=_json_default)
-    with atomic_open(files[1]) as handle:
-        handle.write(markdown_report(data))
-    render.save_image(render.roc_image(curves), files[2])
+    with OutputSet():  # report.json, report.md and roc.png appear together
+        with atomic_open(files[0]) as handle:
+            json.dump(data, handle, indent=2, default=_json_default)
+        with atomic_open(files[1]) as handle:
+            handle.write(markdown_report(data))
+        render.save_image(render.roc_image(curves), files[2])
     return Report(data, files)
 
 

@@ -6,10 +6,10 @@ anything a user must fix. Nothing here prints; progress goes through ``Progress`
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
-import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -20,14 +20,15 @@ import numpy as np
 import torch
 
 from abhm_cli import __version__, render
-from abhm_cli.atomic import atomic_open, check_writable
-from abhm_cli.config import Settings, dump_yaml, load_yaml, parse_holdout
-from abhm_cli.errors import InputError, UsageError
-from abhm_cli.formats.carmen import read_carmen
+from abhm_cli.atomic import OutputSet, atomic_open, check_writable, is_temporary, remove_stale_temporaries
+from abhm_cli.config import Settings, changed_settings, dump_yaml, load_yaml, parse_holdout
+from abhm_cli.errors import InputError, OutputError, TrainingInterrupted, UsageError
+from abhm_cli.formats.carmen import CarmenReader
 from abhm_cli.formats.csv_points import read_points, write_points
-from abhm_cli.formats.csv_scans import read_csv_scans
+from abhm_cli.formats.csv_scans import CsvScansReader
+from abhm_cli.formats.checkpoint import OLD_FORMAT as OLD_CHECKPOINT_FORMAT
 from abhm_cli.formats.detect import detect_format
-from abhm_cli.formats.model_npz import load_model, save_model
+from abhm_cli.formats.model_npz import SCHEMA_VERSION, check_model, load_model, save_model
 from abhm_cli.formats.ros import RosOptions, RosStats, is_ros_log, read_ros_scans
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model
@@ -35,7 +36,8 @@ from abhm_cli.model.priors import Priors
 from abhm_cli.progress import Progress
 from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks
 from abhm_cli.scan import Samples, Scan
-from abhm_cli.train import Trainer, TrainResult, history_array
+from abhm_cli.locking import LOCK_FILE, directory_lock
+from abhm_cli.train import Trainer, TrainingDiverged, TrainResult, history_array, likely_setting
 
 if TYPE_CHECKING:
     from abhm_cli.simulate import SimulationSettings
@@ -68,12 +70,18 @@ def sha256_of(path: Path) -> str:
 
 
 def describe_inputs(paths: list[Path]) -> list[InputFile]:
+    """Format and hash of every input; the first place an input is opened, so an unreadable one is
+    refused here (exit 3) before anything else is done."""
     files = []
     for path in paths:
         if not path.exists():
             raise InputError(path, "no such file")
-        fmt = "ros" if is_ros_log(path) else detect_format(path)
-        files.append(InputFile(path, fmt, sha256_of(path)))
+        try:
+            fmt = "ros" if is_ros_log(path) else detect_format(path)
+            digest = sha256_of(path)
+        except OSError as exc:
+            raise InputError.from_os_error(exc.filename or path, exc) from None
+        files.append(InputFile(path, fmt, digest))
     return files
 
 
@@ -83,15 +91,18 @@ def ros_options(settings: Settings) -> RosOptions:
     return options
 
 
-def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats | None = None) -> Iterator[Scan]:
+def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats | None = None,
+               warnings: list[str] | None = None) -> Iterator[Scan]:
     """Scans of every log, re-indexed 0.. across files: CARMEN / CSV logs in the order given, then
-    all ROS logs merged in time."""
+    all ROS logs merged in time. Recoverable damage (a text log cut mid-line) goes to ``warnings``."""
     def sources() -> Iterator[Scan]:
         for item in inputs:
-            if item.format == "carmen":
-                yield from read_carmen(item.path, settings.input)
-            elif item.format == "csv-scans":
-                yield from read_csv_scans(item.path)
+            if item.format in ("carmen", "csv-scans"):
+                reader = CarmenReader(item.path, settings.input) if item.format == "carmen" \
+                    else CsvScansReader(item.path)
+                yield from reader
+                if warnings is not None:
+                    warnings.extend(reader.warnings)
         ros = [i.path for i in inputs if i.format == "ros"]
         if ros:
             yield from read_ros_scans(ros, ros_options(settings), ros_stats)
@@ -106,7 +117,8 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
     parts = []
     if any(i.format != "csv-points" for i in inputs):
         ros_stats = RosStats()
-        scans = iter_scans(inputs, settings, ros_stats)
+        text_warnings: list[str] = []
+        scans = iter_scans(inputs, settings, ros_stats, text_warnings)
         built = build_samples(scans, settings.samples, stats)
         count_free(built, stats)
         parts.append(built)
@@ -114,6 +126,7 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
             stats.reader = ros_stats.summary()
             stats.scans_skipped = dict(ros_stats.skipped)
             stats.warnings = list(ros_stats.warnings)
+        stats.warnings = text_warnings + stats.warnings
     offset = stats.scans_read
     for item in inputs:
         if item.format == "csv-points":
@@ -133,11 +146,15 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
 
 # -- build -------------------------------------------------------------------------------------
 MODEL_FILE = "model.npz"
-CHECKPOINT_FILE = "checkpoint.pt"
+CHECKPOINT_FILE = "checkpoint.npz"
+OLD_CHECKPOINT_FILE = "checkpoint.pt"   # torch pickles of abhm < 0.2: refused, never loaded
 CONFIG_FILE = "config.yaml"
 ELBO_FILE = "elbo.csv"
 ELBO_IMAGE = "elbo.png"
 STATE_FILE = "build.json"
+BUILD_FILES = (CONFIG_FILE, STATE_FILE, CHECKPOINT_FILE, ELBO_FILE, ELBO_IMAGE, MODEL_FILE)
+# What --resume may change: how long to train and how, not what is trained.
+RESUMABLE = ("train.iterations", "train.threads", "train.checkpoint_every")
 
 
 @dataclass
@@ -159,14 +176,93 @@ def stored_settings(out_dir: Path) -> dict[str, Any] | None:
     return load_yaml(path) if path.exists() else None
 
 
+def resume_settings(out_dir: Path, given: Settings) -> Settings:
+    """The settings a ``--resume`` continues with: the stored ones, with ``RESUMABLE`` taken from
+    ``given`` (the command line, environment and --config resolved over the stored settings).
+    Anything else that differs is refused: a resumed posterior must be the one the build started."""
+    config = out_dir / CONFIG_FILE
+    if not config.exists():
+        raise UsageError(config, "missing: --resume continues with the stored settings and cannot without "
+                                 "them; start over with --force")
+    stored = Settings.from_dict(load_yaml(config), source=str(config))
+    state = _read_state(out_dir)
+    if state is not None and "settings" in state:
+        recorded = Settings.from_dict(state["settings"], source=str(out_dir / STATE_FILE))
+        edited = [c for c in changed_settings(recorded, stored) if c[0] not in RESUMABLE]
+        if edited:
+            raise UsageError(config, f"was edited after the build started ({edited[0][0]}: {edited[0][1]!r} -> "
+                                     f"{edited[0][2]!r}); restore it, or start over with --force")
+    changed = [c for c in changed_settings(stored, given) if c[0] not in RESUMABLE]
+    if changed:
+        name, old, new = changed[0]
+        more = f" (and {len(changed) - 1} more)" if len(changed) > 1 else ""
+        raise UsageError(out_dir, f"--resume keeps the build's settings, but {name} would change from {old!r} to "
+                                  f"{new!r}{more}; drop it (only {', '.join(RESUMABLE)} may change) or start over "
+                                  f"with --force")
+    for name in RESUMABLE:
+        section, key = name.split(".")
+        setattr(getattr(stored, section), key, getattr(getattr(given, section), key))
+    stored.validate(str(config))
+    return stored
+
+
+def _make_directory(path: Path) -> bool:
+    """Create ``path`` (and its parents); True if this call created it."""
+    if path.exists():
+        if not path.is_dir():
+            raise UsageError(path, "exists and is not a directory")
+        return False
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.mkdir()
+    except FileExistsError:
+        return False
+    except OSError as exc:
+        raise OutputError.from_os_error(path, exc) from None
+    return True
+
+
 def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool = False, resume: bool = False,
           progress: Progress | None = None) -> BuildResult:
+    """Train a model from ``paths`` into ``out_dir`` (see the README for what it holds).
+
+    The directory is locked for the run (a second build into it is refused). A build that fails
+    leaves the directory as it found it (less an older build's files, with --force); one that is
+    interrupted leaves its settings and last checkpoint, which ``--resume`` continues.
+    """
+    if resume and force:
+        raise UsageError(out_dir, "--resume and --force exclude each other (continue, or start over)")
+    ros_options(settings)  # every setting is checked before any input is read
+    created = _make_directory(out_dir)
+    try:
+        with directory_lock(out_dir):
+            for name in (*BUILD_FILES, OLD_CHECKPOINT_FILE):
+                remove_stale_temporaries(out_dir / name)  # left by a killed run
+            return _build(paths, out_dir, settings, force=force, resume=resume, progress=progress)
+    except BaseException:
+        if created:
+            with contextlib.suppress(OSError):
+                out_dir.rmdir()  # only if empty: what this run made and nothing else
+        raise
+
+
+def _own_files(out_dir: Path) -> list[Path]:
+    return [p for p in out_dir.iterdir() if p.name != LOCK_FILE and not is_temporary(p.name)]
+
+
+def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool, resume: bool,
+           progress: Progress | None) -> BuildResult:
     started = time.monotonic()
     model_path = out_dir / MODEL_FILE
     checkpoint = out_dir / CHECKPOINT_FILE
-    if resume and not checkpoint.exists():
-        raise UsageError(checkpoint, "no checkpoint to resume from")
-    if not resume and not force and out_dir.exists() and any(out_dir.iterdir()):
+    if resume:
+        settings = resume_settings(out_dir, settings)
+        if not checkpoint.exists() and (out_dir / OLD_CHECKPOINT_FILE).exists():
+            raise InputError(out_dir / OLD_CHECKPOINT_FILE, OLD_CHECKPOINT_FORMAT)
+    elif not force and _own_files(out_dir):
+        if (out_dir / CONFIG_FILE).exists() and not model_path.exists():
+            raise UsageError(out_dir, "holds an unfinished build (no model.npz yet): continue it with --resume, "
+                                      "or start over with --force")
         raise UsageError(out_dir, "output directory is not empty (use --force to overwrite, --resume to continue)")
     inputs = describe_inputs(paths)
     if resume:
@@ -177,18 +273,42 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     holdout = parse_holdout(settings.holdout.spec)
     held = np.zeros(0, dtype=np.int64)
     if holdout is not None:
+        scans = int(np.unique(samples.scan_indices()).shape[0])
+        if scans <= holdout[1]:
+            raise UsageError("holdout.spec", f"{settings.holdout.spec!r}: blocks of {holdout[1]} scans hold out the "
+                                             f"whole log ({scans} scans); use a shorter LEN")
         held = holdout_blocks(samples.scan_indices(), holdout[0], holdout[1], settings.train.seed)
     train = samples.without_scans(held)
 
-    if force and not resume and out_dir.exists():
-        for name in (MODEL_FILE, CHECKPOINT_FILE, ELBO_FILE, ELBO_IMAGE, STATE_FILE):
-            (out_dir / name).unlink(missing_ok=True)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with atomic_open(out_dir / CONFIG_FILE) as handle:
-        handle.write(dump_yaml(settings))
-    with atomic_open(out_dir / STATE_FILE) as handle:
-        json.dump({"inputs": [i.to_dict() for i in inputs]}, handle, indent=2)
+    written = False
+    try:
+        if not resume:
+            for name in (*BUILD_FILES, OLD_CHECKPOINT_FILE):  # only abhm's own files, never the rest
+                (out_dir / name).unlink(missing_ok=True)
+            with atomic_open(out_dir / CONFIG_FILE) as handle:
+                handle.write(dump_yaml(settings))
+            written = True
+            with atomic_open(out_dir / STATE_FILE) as handle:
+                json.dump({"inputs": [i.to_dict() for i in inputs], "settings": settings.to_dict()}, handle, indent=2)
+        return _train_and_save(out_dir, inputs, settings, samples, train, held, stats, resume, progress, started)
+    except TrainingInterrupted:
+        raise  # the settings and the last checkpoint stay: --resume continues
+    except KeyboardInterrupt:
+        if written or resume:
+            raise TrainingInterrupted(None, out_dir / CHECKPOINT_FILE) from None
+        raise
+    except BaseException:
+        if written:  # a fresh build that failed: leave nothing of it behind
+            for name in BUILD_FILES:
+                (out_dir / name).unlink(missing_ok=True)
+        raise
 
+
+def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, samples: Samples, train: Samples,
+                    held: np.ndarray, stats: SampleStats, resume: bool, progress: Progress | None,
+                    started: float) -> BuildResult:
+    model_path = out_dir / MODEL_FILE
+    checkpoint = out_dir / CHECKPOINT_FILE
     extent = train.extent_points()
     bounds = hinge_bounds(extent, settings.model.bounds_margin)
     torch.manual_seed(settings.train.seed)
@@ -199,13 +319,6 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     result = trainer.train(progress, resume=resume)
 
     elbo = history_array(result.history)
-    with atomic_open(out_dir / ELBO_FILE) as handle:
-        handle.write("step,elbo_per_point,nll_per_point,kl_per_point\n")
-        for row in elbo:
-            handle.write(f"{int(row[0])},{row[1]:.6g},{row[2]:.6g},{row[3]:.6g}\n")
-    if len(elbo) > 1:
-        render.save_image(render.line_plot(elbo[:, 0], elbo[:, 1], "ELBO per training point", "step", "ELBO / N"),
-                          out_dir / ELBO_IMAGE)
     data_bounds = hinge_bounds(extent, 0.0)
     meta = {
         "abhm_version": __version__,
@@ -239,18 +352,46 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     arrays = posterior_arrays(model)
     arrays["held_out_scans"] = held
     arrays["elbo"] = elbo
-    save_model(model_path, arrays, meta)
+    try:
+        check_model(arrays, {"schema_version": SCHEMA_VERSION, **meta})  # never write a model predict refuses
+    except ValueError as exc:
+        raise TrainingDiverged(None, f"training ended with a model abhm cannot use ({exc}); "
+                                     f"{likely_setting(settings.train)}. No model was written.") from None
+    with OutputSet():  # the curve and the model appear together
+        with atomic_open(out_dir / ELBO_FILE) as handle:
+            handle.write("step,elbo_per_point,nll_per_point,kl_per_point\n")
+            for row in elbo:
+                handle.write(f"{int(row[0])},{row[1]:.6g},{row[2]:.6g},{row[3]:.6g}\n")
+        if len(elbo) > 1:
+            render.save_image(render.line_plot(elbo[:, 0], elbo[:, 1], "ELBO per training point", "step", "ELBO / N"),
+                              out_dir / ELBO_IMAGE)
+        save_model(model_path, arrays, meta)
     files = [model_path, out_dir / CONFIG_FILE, out_dir / ELBO_FILE, checkpoint]
     return BuildResult(out_dir, model_path, len(samples), len(train), int(held.shape[0]), model.hinges,
                        result, time.monotonic() - started, stats, files)
 
 
+def _read_state(out_dir: Path) -> dict[str, Any] | None:
+    path = out_dir / STATE_FILE
+    if not path.exists():
+        return None
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError.from_os_error(path, exc) from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        raise InputError(path, "corrupt build state (not the JSON abhm wrote); start over with --force") from None
+    if not isinstance(state, dict) or not isinstance(state.get("inputs"), list) or \
+            not all(isinstance(i, dict) and isinstance(i.get("sha256"), str) for i in state["inputs"]):
+        raise InputError(path, "corrupt build state (no list of inputs); start over with --force")
+    return state
+
+
 def _check_same_inputs(out_dir: Path, inputs: list[InputFile]) -> None:
-    state = out_dir / STATE_FILE
-    if not state.exists():
+    state = _read_state(out_dir)
+    if state is None:
         return
-    stored = json.loads(state.read_text())["inputs"]
-    if [s["sha256"] for s in stored] != [i.sha256 for i in inputs]:
+    if [s["sha256"] for s in state["inputs"]] != [i.sha256 for i in inputs]:
         raise UsageError(out_dir, "--resume with different input files than the interrupted build")
 
 
@@ -320,20 +461,25 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
         raise UsageError(out, f"--message {message} needs a ROS format, not {fmt}")
     truth_file = truth_path_for(out)
     truth_image = truth_file.with_suffix(".png")
+    settings.validate()
+    directory = fmt in ("ros2-sqlite3", "ros2-mcap")
+    if out.exists() and out.is_dir() != directory:
+        what = "a directory; a {} log is a file" if out.is_dir() else "a file; a {} log is a directory"
+        raise UsageError(out, f"exists and is {what.format(fmt)} (--force replaces only abhm's own outputs)")
     for path in (out, truth_file, truth_image):
         check_writable(path, force)
-    settings.validate()
     sim = simulate(settings)
-    if out.is_dir() and force:
-        shutil.rmtree(out)
-    if fmt == "carmen":
-        write_carmen(out, sim.scans, kind="ROBOTLASER1")
-    elif fmt == "csv":
-        write_csv_scans(out, sim.scans)
-    else:
-        write_ros_log(out, sim.scans, container=fmt, message=message)
-    save_ground_truth(truth_file, sim.truth)
-    render.save_image(render.grey_image(sim.truth.occupied.astype(np.float64)), truth_image)
+    # One set: the log and its ground truth appear together or not at all. Over an existing
+    # rosbag2 directory only the bag's own files are replaced (formats.ros_write).
+    with OutputSet():
+        if fmt == "carmen":
+            write_carmen(out, sim.scans, kind="ROBOTLASER1")
+        elif fmt == "csv":
+            write_csv_scans(out, sim.scans)
+        else:
+            write_ros_log(out, sim.scans, container=fmt, message=message)
+        save_ground_truth(truth_file, sim.truth)
+        render.save_image(render.grey_image(sim.truth.occupied.astype(np.float64)), truth_image)
     return [out, truth_file, truth_image]
 
 

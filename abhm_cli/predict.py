@@ -1,27 +1,32 @@
 """Query a trained model: rasters at any resolution (computed in tiles) and arbitrary points.
 
 Raster convention: cell (row i, column j) covers [xmin + j*res, xmin + (j+1)*res) x [ymin + i*res, ...);
-row 0 is the lowest y. Probabilities and variances go to float32 ``.npy`` files written through
-memory maps, tile by tile, so memory stays bounded by the tile size plus the 8-bit images.
+row 0 is the lowest y. Every output is streamed tile by tile, highest rows first (the order of the
+images' rows): probabilities and variances to float32 ``.npy`` files by plain writes at each row's
+offset, the PNGs and the nav2 image row by row (formats.png), so memory is bounded by one tile
+whatever the raster's size. The files are staged and committed together (atomic.OutputSet).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import shutil
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import torch
-from PIL import Image
 
 from abhm_cli import render
-from abhm_cli.atomic import atomic_open, atomic_path, check_writable
+from abhm_cli.atomic import OutputSet, atomic_open, atomic_path, check_writable, named_handle
 from abhm_cli.errors import UsageError
-from abhm_cli.formats.nav2 import write_nav2_map
+from abhm_cli.formats.nav2 import Nav2ImageWriter, nav2_image_path, write_nav2_yaml
+from abhm_cli.formats.png import PngWriter
+from abhm_cli.limits import format_bytes, require_memory
 from abhm_cli.model.abhm import ABHM
 from abhm_cli.model.neighbours import CellTable
 
@@ -63,13 +68,15 @@ def predict_points(model: ABHM, xy: np.ndarray, table: CellTable | None = None) 
     return p.numpy().astype(np.float64), v.numpy().astype(np.float64)
 
 
-def raster_tiles(model: ABHM, grid: RasterGrid) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
-    """(rows, occupancy, variance) tiles of about TILE_CELLS cells, lowest rows first. The raster is
-    a grid, so each tile is computed by ``ABHM.predict_grid`` (separable features, matrix products)."""
+def raster_tiles(model: ABHM, grid: RasterGrid, *, top_down: bool = False) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
+    """(rows, occupancy, variance) tiles of about TILE_CELLS cells, lowest rows first (``top_down``:
+    highest first; each tile's own rows stay lowest y first). The raster is a grid, so each tile is
+    computed by ``ABHM.predict_grid`` (separable features, matrix products)."""
     h, w = grid.shape
     rows_per_tile = max(1, TILE_CELLS // w)
     xs, ys = (torch.as_tensor(a, dtype=torch.float32) for a in grid.axis_centres())
-    for r0 in range(0, h, rows_per_tile):
+    starts = list(range(0, h, rows_per_tile))
+    for r0 in reversed(starts) if top_down else starts:
         rows = slice(r0, min(h, r0 + rows_per_tile))
         p, v = model.predict_grid(xs, ys[rows])
         yield rows, p.numpy().astype(np.float32, copy=False), v.numpy().astype(np.float32, copy=False)
@@ -99,55 +106,125 @@ def output_paths(prefix: Path, nav2_mode: str) -> dict[str, Path]:
     }
 
 
+class NpyWriter:
+    """A float32 (H, W) ``.npy`` written by rows at their offsets (plain writes, no memory map:
+    a full disk is an error naming the file, never a SIGBUS)."""
+
+    def __init__(self, handle: BinaryIO, shape: tuple[int, int]) -> None:
+        self.handle = handle
+        self.shape = shape
+        self.dtype = np.dtype("<f4")
+        np.lib.format.write_array_header_1_0(handle, {"descr": np.lib.format.dtype_to_descr(self.dtype),
+                                                      "fortran_order": False, "shape": shape})
+        self.offset = handle.tell()
+        self.row_bytes = shape[1] * self.dtype.itemsize
+        self.rows = 0
+
+    def write_rows(self, start: int, rows: np.ndarray) -> None:
+        self.handle.seek(self.offset + start * self.row_bytes)
+        self.handle.write(np.ascontiguousarray(rows, dtype=self.dtype).tobytes())
+        self.rows += rows.shape[0]
+
+    def read_rows(self, path: Path, start: int, count: int) -> np.ndarray:
+        with open(path, "rb") as source:
+            source.seek(self.offset + start * self.row_bytes)
+            return np.fromfile(source, dtype=self.dtype, count=count * self.shape[1]).reshape(count, self.shape[1])
+
+
+@contextlib.contextmanager
+def _staged(path: Path) -> Iterator[tuple[Path, BinaryIO]]:
+    """A staged output and its open (binary) temporary: its errors name the temporary."""
+    with atomic_path(path) as tmp, named_handle(open(tmp, "wb"), tmp) as handle:
+        yield tmp, handle
+
+
+# Peak bytes per cell of a tile in flight: the model's grid evaluation (24 Gauss-Hermite nodes in
+# float32 over a column block), float64 copies and the pixels of every output; measured peak of
+# about 60 B per tile cell (benchmarks/results/predict_memory.md), with a margin.
+BYTES_PER_TILE_CELL = 128
+# Bytes a predict writes per cell (two float32 rasters; the images compress to far less).
+DISK_BYTES_PER_CELL = 8
+
+
 def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: str = "trinary",
                    force: bool = False, on_tile: Callable[[int, int], None] | None = None) -> PredictOutputs:
+    """Every raster output of ``predict``, computed and written tile by tile (memory bounded by the
+    tile, whatever the raster's size) and committed together: all the files appear, or none."""
     h, w = grid.shape
     if h * w > MAX_CELLS:
-        raise UsageError(None, f"raster of {h} x {w} cells is too large; use a coarser --resolution or smaller --bounds")
+        raise UsageError("--resolution", f"a raster of {w} x {h} cells is more than {MAX_CELLS:,}; use a coarser "
+                                         f"--resolution or smaller --bounds")
+    rows_per_tile = max(1, TILE_CELLS // w)
+    require_memory(rows_per_tile * w * BYTES_PER_TILE_CELL, f"predicting a raster {w} cells wide (tiles of "
+                   f"{rows_per_tile} x {w} cells)", "use smaller --bounds or a coarser --resolution", path="--resolution")
     paths = output_paths(prefix, nav2_mode)
+    nav2_image_path(paths["nav2_yaml"], nav2_mode, grid.resolution, grid.origin)  # the map's parameters first
     for path in paths.values():
         check_writable(path, force)
-    with atomic_path(paths["occupancy_npy"]) as occ_tmp, atomic_path(paths["variance_npy"]) as var_tmp:
-        occ = np.lib.format.open_memmap(occ_tmp, mode="w+", dtype=np.float32, shape=(h, w))
-        var = np.lib.format.open_memmap(var_tmp, mode="w+", dtype=np.float32, shape=(h, w))
-        grey = Image.new("L", (w, h))
-        colour = Image.new("RGB", (w, h))
-        for rows, p, v in raster_tiles(model, grid):
-            occ[rows] = p
-            var[rows] = v
-            top = h - rows.stop  # images have the highest y on top
-            grey.paste(render.grey_image(p), (0, top))
-            colour.paste(render.colour_image(p), (0, top))
-            if on_tile:
-                on_tile(rows.stop, h)
-        occ.flush()
-        var.flush()
-        vmax = float(np.nanpercentile(np.asarray(var[:: max(1, h // 512), :: max(1, w // 512)]), 99)) or 1e-12
-        variance = Image.new("RGB", (w, h))
-        rows_per_tile = max(1, TILE_CELLS // w)
-        for r0 in range(0, h, rows_per_tile):
-            r1 = min(h, r0 + rows_per_tile)
-            variance.paste(render.variance_image(np.asarray(var[r0:r1]), vmax=vmax), (0, h - r1))
-        # Pillow's encoders release the GIL: the images are compressed side by side.
-        with ThreadPoolExecutor(max_workers=4) as pool:
-            jobs = [pool.submit(render.save_image, grey, paths["grey"]),
-                    pool.submit(render.save_image, colour, paths["colour"]),
-                    pool.submit(render.save_image, variance, paths["variance_image"]),
-                    pool.submit(write_nav2_map, paths["nav2_yaml"], occ, grid.resolution, grid.origin, mode=nav2_mode)]
-            for job in jobs:
-                job.result()
-        del occ, var
-    with torch.no_grad():
-        positions = model.position_mean.numpy().copy()
-    lengthscales = model.lengthscales().mean(axis=1)
-    background = np.load(paths["occupancy_npy"], mmap_mode="r")
-    step = max(1, max(h, w) // 800)
-    render.save_image(
-        render.hinge_image(positions, lengthscales, grid.bounds, pixels_per_metre=min(40.0, 800 / max(
-            grid.bounds[2] - grid.bounds[0], grid.bounds[3] - grid.bounds[1])), background=np.asarray(background[::step, ::step])),
-        paths["hinges"],
-    )
-    with atomic_open(paths["raster_json"]) as handle:
-        json.dump({"bounds": list(grid.bounds), "resolution": grid.resolution, "origin": list(grid.origin),
-                   "shape": [h, w], "row0": "lowest y", "files": {k: p.name for k, p in paths.items()}}, handle, indent=2)
+    _require_disk(paths["occupancy_npy"].parent, h * w * DISK_BYTES_PER_CELL, f"two float32 rasters of {w} x {h} cells")
+    sample = (max(1, h // 512), max(1, w // 512))     # for the variance colour scale
+    step = max(1, max(h, w) // 800)                    # background of the hinge image
+    variance_sample: list[np.ndarray] = []
+    background: list[tuple[int, np.ndarray]] = []
+    with OutputSet():
+        with _staged(paths["occupancy_npy"]) as (_, occ_file), _staged(paths["variance_npy"]) as (var_tmp, var_file), \
+                _staged(paths["grey"]) as (_, grey_file), _staged(paths["colour"]) as (_, colour_file), \
+                _staged(paths["nav2_image"]) as (_, nav2_file):
+            occ, var = NpyWriter(occ_file, (h, w)), NpyWriter(var_file, (h, w))
+            grey, colour = PngWriter(grey_file, w, h, "L"), PngWriter(colour_file, w, h, "RGB")
+            nav2 = Nav2ImageWriter(nav2_file, w, h, nav2_mode)
+            done = 0
+            for rows, p, v in raster_tiles(model, grid, top_down=True):  # images have the highest y on top
+                occ.write_rows(rows.start, p)
+                var.write_rows(rows.start, v)
+                grey.write_rows(render.grey_pixels(p)[::-1])
+                colour.write_rows(render.colour_pixels(p)[::-1])
+                nav2.write_tile(p)
+                index = np.arange(rows.start, rows.stop)
+                variance_sample.append(v[index % sample[0] == 0][:, :: sample[1]])
+                background.append((rows.start, p[index % step == 0][:, ::step]))
+                done += rows.stop - rows.start
+                if on_tile:
+                    on_tile(done, h)
+            grey.close()
+            colour.close()
+            nav2.close()
+            var_file.flush()
+            vmax = float(np.nanpercentile(np.concatenate([a.ravel() for a in variance_sample]), 99)) or 1e-12
+            if not math.isfinite(vmax):
+                vmax = 1.0
+            with _staged(paths["variance_image"]) as (_, image_file):
+                image = PngWriter(image_file, w, h, "RGB")
+                for r0 in reversed(range(0, h, rows_per_tile)):
+                    r1 = min(h, r0 + rows_per_tile)
+                    image.write_rows(render.variance_pixels(var.read_rows(var_tmp, r0, r1 - r0), vmax)[::-1])
+                image.close()
+        write_nav2_yaml(paths["nav2_yaml"], paths["nav2_image"].name, nav2_mode, grid.resolution, grid.origin)
+        with torch.no_grad():
+            positions = model.position_mean.numpy().copy()
+        lengthscales = model.lengthscales().mean(axis=1)
+        faint = np.concatenate([rows for _, rows in sorted(background, key=lambda item: item[0])])
+        render.save_image(
+            render.hinge_image(positions, lengthscales, grid.bounds, pixels_per_metre=min(40.0, 800 / max(
+                grid.bounds[2] - grid.bounds[0], grid.bounds[3] - grid.bounds[1])), background=faint),
+            paths["hinges"],
+        )
+        with atomic_open(paths["raster_json"]) as handle:
+            json.dump({"bounds": list(grid.bounds), "resolution": grid.resolution, "origin": list(grid.origin),
+                       "shape": [h, w], "row0": "lowest y", "files": {k: p.name for k, p in paths.items()}},
+                      handle, indent=2)
     return PredictOutputs(list(paths.values()), (h, w), h * w)
+
+
+def _require_disk(directory: Path, need: int, what: str) -> None:
+    """Refuse before writing when the disk holding ``directory`` lacks room for ``need`` bytes."""
+    probe = directory
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    try:
+        free = shutil.disk_usage(probe).free
+    except OSError:
+        return
+    if need > free:
+        raise UsageError(directory, f"would write {format_bytes(need)} ({what}) but only {format_bytes(free)} are "
+                                    f"free there; use a coarser --resolution, smaller --bounds or another -o")

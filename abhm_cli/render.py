@@ -15,12 +15,17 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from abhm_cli.atomic import atomic_path
+from abhm_cli.formats.png import PNG_COMPRESS_LEVEL
 from abhm_cli.errors import UsageError
 
 __all__ = [
     "grey_image",
     "colour_image",
     "variance_image",
+    "grey_pixels",
+    "colour_pixels",
+    "variance_pixels",
+    "variance_scale",
     "hinge_image",
     "roc_image",
     "line_plot",
@@ -80,33 +85,58 @@ def _apply_lut(unit: np.ndarray, lut: np.ndarray) -> np.ndarray:
     return rgb
 
 
-def grey_image(prob: np.ndarray) -> Image.Image:
-    """Greyscale map: 255 * (1 - p), occupied black, free white, NaN grey 205; top row = highest y."""
+def grey_pixels(prob: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 255 * (1 - p), occupied black, free white, NaN grey 205; rows as given."""
     p = _raster(prob, "prob")
     nan = np.isnan(p)
     grey = np.rint(255.0 * (1.0 - np.clip(np.where(nan, 0.0, p), 0.0, 1.0))).astype(np.uint8)
     grey[nan] = UNKNOWN_GREY
-    return Image.fromarray(np.ascontiguousarray(grey[::-1]))
+    return grey
+
+
+def colour_pixels(prob: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8: blue free -> pale yellow uncertain -> red occupied; rows as given."""
+    return _apply_lut(_raster(prob, "prob"), OCCUPANCY_LUT)
+
+
+def variance_scale(var: np.ndarray) -> float:
+    """The top of the variance colour scale: the 99th percentile of the finite values (else their
+    largest positive value, else 1)."""
+    v = np.asarray(var, dtype=np.float64)
+    finite = v[np.isfinite(v)]
+    vmax = float(np.percentile(finite, 99)) if finite.size else 1.0
+    if not math.isfinite(vmax) or vmax <= 0:
+        positive = finite[finite > 0]
+        vmax = float(positive.max()) if positive.size else 1.0
+    return vmax
+
+
+def variance_pixels(var: np.ndarray, vmax: float) -> np.ndarray:
+    """(H, W, 3) uint8 viridis from 0 to ``vmax``; rows as given."""
+    v = _raster(var, "var")
+    unit = np.where(np.isfinite(v), v / vmax, np.nan)
+    return _apply_lut(unit, VIRIDIS_LUT)
+
+
+def grey_image(prob: np.ndarray) -> Image.Image:
+    """Greyscale map: 255 * (1 - p), occupied black, free white, NaN grey 205; top row = highest y."""
+    return Image.fromarray(np.ascontiguousarray(grey_pixels(prob)[::-1]))
 
 
 def colour_image(prob: np.ndarray) -> Image.Image:
     """Occupancy in colour: blue free -> pale yellow uncertain -> red occupied (RGB)."""
-    rgb = _apply_lut(_raster(prob, "prob"), OCCUPANCY_LUT)
-    return Image.fromarray(np.ascontiguousarray(rgb[::-1]))
+    return Image.fromarray(np.ascontiguousarray(colour_pixels(prob)[::-1]))
 
 
 def variance_image(var: np.ndarray, vmax: float | None = None) -> Image.Image:
     """Variance (or any non-negative field) on viridis from 0 to ``vmax`` (default: 99th percentile)."""
     v = _raster(var, "var")
-    finite = v[np.isfinite(v)]
     if vmax is None:
-        vmax = float(np.percentile(finite, 99)) if finite.size else 1.0
-    if not math.isfinite(vmax) or vmax <= 0:
-        positive = finite[finite > 0]
+        vmax = variance_scale(v)
+    elif not math.isfinite(vmax) or vmax <= 0:
+        positive = v[np.isfinite(v) & (v > 0)]
         vmax = float(positive.max()) if positive.size else 1.0
-    unit = np.where(np.isfinite(v), v / vmax, np.nan)
-    rgb = _apply_lut(unit, VIRIDIS_LUT)
-    return Image.fromarray(np.ascontiguousarray(rgb[::-1]))
+    return Image.fromarray(np.ascontiguousarray(variance_pixels(v, vmax)[::-1]))
 
 
 @functools.lru_cache(maxsize=8)
@@ -375,9 +405,6 @@ def _colour_bar(image: Image.Image, draw: ImageDraw.ImageDraw, box: tuple[int, i
         label = f"{value:.3g} m"
         _, h = _text_size(draw, label, font_size)
         draw.text((x1 + 7, y - h / 2 - 2), label, fill=(0, 0, 0), font=_font(font_size))
-
-
-PNG_COMPRESS_LEVEL = 3  # zlib level: 6 (Pillow's default) took 2.5x as long on a 4 Mpixel map for 20 % smaller files
 
 
 def save_image(image: Image.Image, path: Path) -> None:

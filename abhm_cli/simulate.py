@@ -26,6 +26,7 @@ import numpy as np
 
 from abhm_cli.errors import UsageError
 from abhm_cli.formats.ground_truth import GroundTruth
+from abhm_cli.limits import require_memory
 from abhm_cli.scan import Scan
 
 WORLDS = ("rooms", "corridors", "clutter")
@@ -50,6 +51,7 @@ DISC_TRAVEL = (3.0, 8.0)         # metres of straight segment (shortened to fit 
 DISC_TRIES = 200
 MIN_PLACES = 4                   # tour targets: random free spots are added up to this many
 MAX_CELLS = 25_000_000
+MAX_MOVING_OBJECTS = 1000
 _EPS = 1e-9
 _RAY_CHUNK = 8192
 _BLOCK = 32                      # ray-marching samples evaluated per round
@@ -76,6 +78,13 @@ class SimulationSettings:
 
         if self.world not in WORLDS:
             bad(f"world must be one of {', '.join(WORLDS)}, not {self.world!r}")
+        for name in ("width", "height", "resolution", "fov_deg", "max_range", "range_noise", "dropout"):
+            if not math.isfinite(getattr(self, name)):
+                bad(f"{name} must be a finite number, not {getattr(self, name)!r}")
+        if not 0 <= self.seed <= 2**63 - 1:
+            bad(f"seed must be in [0, 2**63 - 1], not {self.seed}")
+        if self.moving_objects > MAX_MOVING_OBJECTS:
+            bad(f"moving_objects must be at most {MAX_MOVING_OBJECTS}")
         if not 0 < self.resolution <= 0.1:   # coarser, doorways get too narrow for the robot
             bad("resolution must be in (0, 0.1] metres")
         if self.width < 3 or self.height < 3:
@@ -84,6 +93,9 @@ class SimulationSettings:
             bad(f"the raster would exceed {MAX_CELLS} cells: use a coarser resolution or a smaller world")
         if self.scans < 1 or self.beams < 1:
             bad("scans and beams must be at least 1")
+        # The scans are held in memory (ranges, angles: 16 bytes a beam, ray casting about 10x that).
+        require_memory(self.scans * self.beams * 16 * 10, f"simulating {self.scans} scans of {self.beams} beams",
+                       "use fewer --scans or --beams", path=source)
         if not 0 < self.fov_deg <= 360:
             bad("fov_deg must be in (0, 360]")
         if not self.max_range > 0:

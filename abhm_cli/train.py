@@ -9,7 +9,6 @@ positions, and a resumed run ends with the same posterior as an uninterrupted on
 from __future__ import annotations
 
 import math
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -19,8 +18,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from abhm_cli.atomic import atomic_path
+from abhm_cli import interrupts
 from abhm_cli.config import TrainSettings
+from abhm_cli.errors import AbhmError, InputError, TrainingInterrupted
+from abhm_cli.formats.checkpoint import load_checkpoint, save_checkpoint
+from abhm_cli.formats.model_npz import MAX_DRIFT, MAX_LOG_GAMMA
 from abhm_cli.model.abhm import ABHM
 from abhm_cli.model.neighbours import CellTable
 from abhm_cli.progress import Progress
@@ -29,15 +31,6 @@ from abhm_cli.scan import Samples
 HISTORY_EVERY = 10
 _EPOCH_STREAM = 0x5EED0001
 _NOISE_STREAM = 0x5EED0002
-
-
-class TrainingInterrupted(Exception):
-    """Ctrl-C during training: a checkpoint was written at ``step``."""
-
-    def __init__(self, step: int, checkpoint: Path) -> None:
-        super().__init__(f"interrupted at step {step}; checkpoint {checkpoint}")
-        self.step = step
-        self.checkpoint = checkpoint
 
 
 @dataclass
@@ -98,26 +91,54 @@ class Trainer:
 
     # -- checkpoints ---------------------------------------------------------------------------
     def save_checkpoint(self) -> None:
+        """Write the training state (formats/checkpoint.md: plain arrays, no pickle), atomically
+        and with Ctrl-C held off, so the checkpoint on disk is always a whole one."""
         state = {
             "step": self.step,
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "table_positions": self.table_positions,
-            "history": self.history,
+            "history": history_array(self.history),
             "n": self.n,
         }
-        with atomic_path(self.checkpoint) as tmp:
-            torch.save(state, tmp)
+        with interrupts.deferred():
+            save_checkpoint(self.checkpoint, state)
+
+    def _checkpoint_budget(self) -> int:
+        """The most bytes a checkpoint of this model can hold: parameters, Adam's two moments per
+        parameter, the table positions, and room for a long loss history."""
+        params = sum(t.numel() * t.element_size() for t in self.model.state_dict().values())
+        return 4 * params + self.table_positions.numel() * 8 + (64 << 20)
 
     def load_checkpoint(self) -> None:
-        state = torch.load(self.checkpoint, weights_only=False)
+        """Restore the state; a checkpoint that is not one of this model's is bad input (exit 3)."""
+        state = load_checkpoint(self.checkpoint, max_bytes=self._checkpoint_budget())
+
+        def bad(why: str) -> InputError:
+            return InputError(self.checkpoint, f"does not belong to this build ({why}); start over with --force")
+
+        if not isinstance(state, dict) or not {"step", "model", "optimizer", "table_positions", "history", "n"} <= set(state):
+            raise bad("it lacks the training state")
         if state["n"] != self.n:
-            raise ValueError(f"checkpoint was trained on {state['n']} points, these are {self.n}")
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.step = int(state["step"])
-        self.history = list(state["history"])
-        self.table_positions = state["table_positions"]
+            raise bad(f"it was trained on {state['n']} points, these are {self.n}")
+        step = state["step"]
+        if not (isinstance(step, int) and not isinstance(step, bool) and step >= 0):
+            raise bad(f"step {step!r}")
+        history = np.asarray(state["history"]) if isinstance(state["history"], np.ndarray) else None
+        if history is None or history.dtype != np.float64 or history.ndim != 2 or history.shape[1] != 4:
+            raise bad("its loss history is malformed")
+        positions = state["table_positions"]
+        if not (isinstance(positions, torch.Tensor) and positions.shape == self.table_positions.shape
+                and positions.dtype == self.table_positions.dtype):
+            raise bad("its neighbour table does not match the hinges")
+        try:
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+        except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as exc:
+            raise bad(str(exc).splitlines()[0]) from None
+        self.step = step
+        self.history = [dict(zip(("step", "elbo", "nll", "kl"), map(float, row))) for row in history]
+        self.table_positions = positions
         self.table = CellTable(self.table_positions, self.model.radius)
 
     # -- one step ------------------------------------------------------------------------------
@@ -182,33 +203,79 @@ class Trainer:
         # kernels make a run bit-reproducible for a given seed (and a resume exact).
         was_deterministic = torch.are_deterministic_algorithms_enabled()
         torch.use_deterministic_algorithms(True)
-        # Ctrl-C only raises a flag: the step in flight completes, so the checkpoint is consistent.
+        # The first Ctrl-C only raises a flag: the step in flight completes, so the checkpoint is
+        # consistent; a second one stops at once (abhm_cli.interrupts).
         interrupted = threading.Event()
-        previous = None
-        if threading.current_thread() is threading.main_thread():
-            previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
         try:
-            while self.step < self.settings.iterations and not interrupted.is_set():
-                record = self.run_step()
-                if self.step % HISTORY_EVERY == 0 or self.step == self.settings.iterations:
-                    self.history.append(record)
-                if progress:
-                    progress.update(self.step, record["elbo"], self.batch)
-                if self.step % self.settings.checkpoint_every == 0:
-                    self.save_checkpoint()
+            with interrupts.soft(interrupted.set):
+                while self.step < self.settings.iterations and not interrupted.is_set():
+                    record = self.run_step()
+                    check_divergence(self, record)
+                    if self.step % HISTORY_EVERY == 0 or self.step == self.settings.iterations:
+                        self.history.append(record)
+                    if progress:
+                        progress.update(self.step, record["elbo"], self.batch)
+                    if self.step % self.settings.checkpoint_every == 0:
+                        self.save_checkpoint()
         finally:
             torch.use_deterministic_algorithms(was_deterministic)
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)
-        if interrupted.is_set():
-            self.save_checkpoint()
             if progress:
                 progress.close()
-            raise TrainingInterrupted(self.step, self.checkpoint)
         self.save_checkpoint()
-        if progress:
-            progress.close()
+        if interrupted.is_set():
+            raise TrainingInterrupted(self.step, self.checkpoint)
         return TrainResult(self.step, time.monotonic() - start, self.history, resumed_from)
+
+
+# -- divergence ------------------------------------------------------------------------------------
+# Beyond these the optimisation has run away: no sensible posterior has weights of a million or
+# hinges tens of kernel radii from where they started (see formats/model_npz.py, which refuses the same).
+MAX_WEIGHT = 1e6
+
+
+class TrainingDiverged(AbhmError):
+    """The optimisation ran away (non-finite loss or parameters, runaway magnitudes): exit 1."""
+
+
+def likely_setting(settings: TrainSettings) -> str:
+    """What to change, as a user would be told: the learning rate first, then the priors."""
+    lr = settings.learning_rate
+    if lr > 0.5:
+        return f"train.learning_rate {lr:g} is far above the default 0.05: lower it"
+    return (f"lower train.learning_rate (now {lr:g}), or check model.priors (weight_var, lengthscale, "
+            f"gamma_shape, position_var)")
+
+
+def check_divergence(trainer: Trainer, record: dict[str, float]) -> None:
+    """Stop training that diverged, before it is checkpointed or written as a model."""
+    model = trainer.model
+    step = trainer.step
+
+    def stop(what: str, advice: str | None = None) -> None:
+        raise TrainingDiverged(None, f"training diverged at step {step}: {what}; "
+                                     f"{advice or likely_setting(trainer.settings)}. No model was written.")
+
+    if not all(math.isfinite(record[k]) for k in ("elbo", "nll", "kl")):
+        stop(f"the ELBO became {record['elbo']:g}")
+    with torch.no_grad():
+        for name, param in model.named_parameters():
+            if not bool(torch.isfinite(param).all()):
+                stop(f"{name} holds non-finite values")
+        if float(model.weight_mean.abs().max()) > MAX_WEIGHT or float(model.bias_mean.abs()) > MAX_WEIGHT:
+            stop(f"weights grew beyond {MAX_WEIGHT:g}",
+                 f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or model.priors.weight_var "
+                 f"(now {model.priors.weight_var:g})")
+        if model.learn_positions:
+            drift = float((model.position_mean - model.prior_positions).abs().max())
+            allowed = MAX_DRIFT * (math.sqrt(model.priors.position_var) + model.radius)
+            if drift > allowed:
+                stop(f"hinges flew apart (up to {drift:.3g} m from where they started)",
+                     f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or model.priors.position_var, "
+                     f"or use --freeze-positions")
+        if model.learn_lengthscales and float(model.log_gamma_mean.max()) > MAX_LOG_GAMMA:
+            stop("lengthscales collapsed towards zero",
+                 f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or check "
+                 f"model.priors.lengthscale and gamma_shape")
 
 
 def history_array(history: list[dict[str, float]]) -> np.ndarray:

@@ -38,3 +38,36 @@ def baseline_world() -> dict:
     return {"xy": points.xy, "y": points.occupied, "scan": points.scan,
             "bounds": hinge_bounds(samples.extent_points(), 1.0),
             "test_xy": test_xy, "test_y": test_y.astype("int64")}
+
+
+# -- the fault-injection suite (tests/test_faults_*.py) ---------------------------------------
+# A tiny world and a model of it, made once per session: 6 x 5 m, 20 scans of 61 beams, a
+# 1 m hinge grid, 20 training steps. Small enough that every abhm run on it is dominated by imports.
+FAULT_FAST = ["--iterations", "20", "--hinge-spacing", "1.0", "--batch-size", "256", "--threads", "1"]
+
+
+@pytest.fixture(scope="session")
+def fault_world(tmp_path_factory) -> Path:
+    from click.testing import CliRunner
+
+    from abhm_cli.cli import main
+
+    out = tmp_path_factory.mktemp("fault_world") / "w.log"
+    result = CliRunner().invoke(main, ["simulate", "-o", str(out), "--width", "6", "--height", "5", "--scans", "20",
+                                       "--beams", "61", "--seed", "4"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@pytest.fixture(scope="session")
+def fault_model(fault_world: Path, tmp_path_factory) -> Path:
+    """model.npz of a build of ``fault_world`` with a hold-out (so every meta field is set)."""
+    from click.testing import CliRunner
+
+    from abhm_cli.cli import main
+
+    out = tmp_path_factory.mktemp("fault_model") / "m"
+    result = CliRunner().invoke(main, ["build", str(fault_world), "-o", str(out), *FAULT_FAST,
+                                       "--holdout", "blocks:0.2:5"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    return out / "model.npz"

@@ -41,7 +41,7 @@ def test_simulate_writes_log_and_ground_truth(world: Path) -> None:
 
 
 def test_build_writes_model_config_and_elbo(built: Path, world: Path) -> None:
-    for name in ("model.npz", "config.yaml", "elbo.csv", "checkpoint.pt"):
+    for name in ("model.npz", "config.yaml", "elbo.csv", "checkpoint.npz"):
         assert (built / name).exists(), name
     with np.load(built / "model.npz", allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))

@@ -61,5 +61,5 @@ def test_raster_outputs_are_oriented_and_complete(model: ABHM, tmp_path, monkeyp
 
 
 def test_too_large_raster_is_refused(model: ABHM, tmp_path) -> None:
-    with pytest.raises(UsageError, match="too large"):
+    with pytest.raises(UsageError, match="coarser --resolution"):
         predict.predict_raster(model, tmp_path / "m", predict.RasterGrid((0, 0, 1e5, 1e5), 0.001))

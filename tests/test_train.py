@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from abhm_cli.config import ModelSettings, TrainSettings
+from abhm_cli.formats.checkpoint import load_checkpoint
 from abhm_cli.metrics import roc_auc
 from abhm_cli.model.build import make_model
 from abhm_cli.model.abhm import posterior_arrays
@@ -40,14 +41,14 @@ def trainer(tmp_path, points: LabelledPoints | Samples, iterations: int = 60, **
     torch.manual_seed(0)
     model = make_model((-1.2, -1.2, 1.6, 1.2), settings, samples.occupied_fraction, 0)
     train = TrainSettings(iterations=iterations, batch_size=256, checkpoint_every=25, neighbour_refresh=10)
-    return Trainer(model, samples, train, tmp_path / "checkpoint.pt")
+    return Trainer(model, samples, train, tmp_path / "checkpoint.npz")
 
 
 def test_training_separates_the_wall_from_free_space(tmp_path) -> None:
     points = wall_points()
     t = trainer(tmp_path, points, iterations=150)
     result = t.train()
-    assert result.steps == 150 and (tmp_path / "checkpoint.pt").exists()
+    assert result.steps == 150 and (tmp_path / "checkpoint.npz").exists()
     assert result.history[-1]["elbo"] > result.history[0]["elbo"]
     test = wall_points(seed=1)
     p, _ = t.model.predict(torch.as_tensor(test.xy, dtype=torch.float32), t.model.table())
@@ -121,7 +122,7 @@ def test_sigint_stops_after_the_step_and_checkpoints(tmp_path) -> None:
     with pytest.raises(TrainingInterrupted) as info:
         t.train()
     assert info.value.step == 12
-    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    state = load_checkpoint(tmp_path / "checkpoint.npz")
     assert state["step"] == 12
 
 

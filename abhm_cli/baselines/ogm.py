@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from abhm_cli.errors import UsageError
+from abhm_cli.limits import require_memory
 from abhm_cli.scan import Scan
 
 __all__ = ["OccupancyGridSettings", "OccupancyGrid"]
@@ -46,11 +47,23 @@ class OccupancyGridSettings:
 class OccupancyGrid:
     """A log-odds grid over ``bounds`` = (xmin, ymin, xmax, ymax); cell (row, col) = (y, x) index."""
 
+    # The log-odds (float64) plus the probabilities a raster or a query makes of them.
+    BYTES_PER_CELL = 24
+
+    @staticmethod
+    def cells(resolution: float, bounds: tuple[float, float, float, float]) -> float:
+        """How many cells a grid at ``resolution`` over ``bounds`` has (a float: it may be huge)."""
+        xmin, ymin, xmax, ymax = (float(b) for b in bounds)
+        return max(1.0, math.ceil((xmax - xmin) / resolution - 1e-9)) * max(1.0, math.ceil((ymax - ymin) / resolution - 1e-9))
+
     def __init__(self, settings: OccupancyGridSettings, bounds: tuple[float, float, float, float]) -> None:
         settings.validate()
         xmin, ymin, xmax, ymax = (float(b) for b in bounds)
         if not (math.isfinite(xmin + ymin + xmax + ymax) and xmax > xmin and ymax > ymin):
             raise UsageError(None, f"ogm bounds must be finite (xmin, ymin, xmax, ymax), got {bounds}")
+        cells = self.cells(settings.resolution, bounds)
+        require_memory(cells * self.BYTES_PER_CELL, f"an occupancy grid of {cells:.3g} cells at {settings.resolution:g} m",
+                       "use a coarser resolution")
         self.settings = settings
         self._xmin, self._ymin = xmin, ymin
         self.width = max(1, math.ceil((xmax - xmin) / settings.resolution - 1e-9))

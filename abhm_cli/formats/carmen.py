@@ -98,22 +98,32 @@ class CarmenReader:
             raise ValueError(f"unknown FLASER angle convention {self.settings.flaser_angles!r}")
         self.lines_ignored: Counter[str] = Counter()
         self.scans_read = 0
+        self.warnings: list[str] = []
         self._flaser_cache: dict[int, np.ndarray] = {}
 
     def __iter__(self) -> Iterator[Scan]:
         self.lines_ignored.clear()
         self.scans_read = 0
+        self.warnings = []
         with open_text(self.path) as handle:
             for lineno, line in enumerate(handle, 1):
                 tokens = line.split()
                 kind = tokens[0] if tokens else ""
-                if kind == FLASER:
-                    scan = self._flaser(tokens, lineno)
-                elif kind == ROBOTLASER1:
-                    scan = self._robotlaser1(tokens, lineno)
-                else:
-                    self.lines_ignored[_ignored_key(kind)] += 1
-                    continue
+                try:
+                    if kind == FLASER:
+                        scan = self._flaser(tokens, lineno)
+                    elif kind == ROBOTLASER1:
+                        scan = self._robotlaser1(tokens, lineno)
+                    else:
+                        self.lines_ignored[_ignored_key(kind)] += 1
+                        continue
+                except InputError as exc:
+                    if line.endswith("\n"):
+                        raise
+                    # The last line, without its newline: the log was cut (a copy or a recording
+                    # that stopped), as a cut bag is. Read to the cut, as the ROS readers do.
+                    self.warnings.append(cut_warning(self.path, lineno, exc.message))
+                    return
                 self.scans_read += 1
                 yield scan
 
@@ -182,6 +192,12 @@ class CarmenReader:
         if not np.all(np.isfinite(values)):
             raise InputError(self.path, f"line {lineno}: {what} is not finite: {' '.join(tokens[start:start + count])}")
         return values.tolist()
+
+
+def cut_warning(path: Path, lineno: int, problem: str) -> str:
+    """The warning of a text log whose last line was cut short (shared by the text readers)."""
+    return (f"{path}: ends in the middle of line {lineno} (the file was cut short?); read up to the cut, "
+            f"line {lineno} ignored ({problem})")
 
 
 def read_carmen(path: Path, settings: InputSettings | None = None) -> Iterator[Scan]:

@@ -18,7 +18,7 @@ import numpy as np
 
 from abhm_cli.atomic import atomic_open
 from abhm_cli.errors import InputError
-from abhm_cli.formats.carmen import fit_angle_grid, grid_angles
+from abhm_cli.formats.carmen import cut_warning, fit_angle_grid, grid_angles
 from abhm_cli.formats.detect import is_ignorable, open_text, require_file
 from abhm_cli.scan import Scan
 
@@ -33,22 +33,31 @@ class CsvScansReader:
         self.path = require_file(Path(path))
         self.lines_ignored: Counter[str] = Counter()
         self.scans_read = 0
+        self.warnings: list[str] = []
 
     def __iter__(self) -> Iterator[Scan]:
         self.lines_ignored.clear()
         self.scans_read = 0
+        self.warnings = []
         header_seen = False
         with open_text(self.path) as handle:
             for lineno, line in enumerate(handle, 1):
                 if is_ignorable(line):
                     self.lines_ignored["blank" if not line.strip() else "comment"] += 1
                     continue
+                complete = line.endswith("\n")
                 line = line.rstrip("\r\n")
                 if not header_seen:
                     self._check_header(line, lineno)
                     header_seen = True
                     continue
-                scan = self._row(line, lineno)
+                try:
+                    scan = self._row(line, lineno)
+                except InputError as exc:
+                    if complete:
+                        raise
+                    self.warnings.append(cut_warning(self.path, lineno, exc.message))  # a cut last line
+                    return
                 self.scans_read += 1
                 yield scan
         if not header_seen:

@@ -57,10 +57,8 @@ def open_text(path: Path) -> IO[str]:
     """Open an input for reading as text; undecodable bytes become U+FFFD rather than failing."""
     try:
         return open(path, encoding="utf-8-sig", errors="replace", newline=None)
-    except FileNotFoundError:
-        raise InputError(path, "no such file") from None
     except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
+        raise InputError.from_os_error(path, exc) from None
 
 
 def is_ignorable(line: str) -> bool:
@@ -80,7 +78,7 @@ def detect_format(path: Path) -> str:
         with open(path, "rb") as handle:
             head = handle.read(SNIFF_BYTES)
     except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
+        raise InputError.from_os_error(path, exc) from None
     if not head:
         raise InputError(path, "empty file")
     text = _decode(path, head)

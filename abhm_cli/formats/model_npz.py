@@ -1,13 +1,19 @@
 """The model file: ``model.npz`` with posterior arrays and a JSON metadata entry (spec: formats/model-npz.md).
 
-Loads with ``numpy.load(path, allow_pickle=False)``: every entry is a plain numeric array, and the
-metadata is a 0-d unicode array holding JSON.
+Written with ``numpy.savez_compressed``: every entry is a plain numeric array, and the metadata is a
+0-d unicode array holding JSON, so it loads with ``numpy.load(path, allow_pickle=False)``.
+
+Reading is bounded (``formats.npz_reader``): only the entries the spec names are read, the metadata
+first (at most ``MAX_META_CHARS`` characters, ``MAX_META_DEPTH`` levels) and validated strictly;
+its hinge and kernel counts then fix every array's dtype and shape, which are checked against the
+zip and ``.npy`` headers before anything is decompressed. ``check_model`` is the one validation,
+run by the writer too, so abhm never writes a model it would refuse to read.
 """
 
 from __future__ import annotations
 
 import json
-import zipfile
+import math
 from pathlib import Path
 from typing import Any
 
@@ -15,46 +21,235 @@ import numpy as np
 
 from abhm_cli.atomic import atomic_path
 from abhm_cli.errors import InputError
+from abhm_cli.formats.npz_reader import NpzError, NpzReader
+from abhm_cli.limits import require_memory
 from abhm_cli.model.abhm import POSTERIOR_ARRAYS
 
 SCHEMA_VERSION = 1
-REQUIRED_META = ("schema_version", "abhm_version", "settings", "priors", "radius", "bounds", "inputs", "seed")
+REQUIRED_META = ("schema_version", "abhm_version", "settings", "priors", "radius", "bounds", "inputs", "seed",
+                 "model", "training")
+PRIOR_KEYS = ("weight_mean", "weight_var", "gamma_shape", "gamma_rate", "position_var", "lengthscale")
+MAX_META_CHARS = 1 << 20
+MAX_META_DEPTH = 32
+MAX_ELBO_ROWS = 10_000_000
+# Means and standard deviations beyond these overflow float32 arithmetic in predict (std^2, exp).
+MAX_MAGNITUDE = 1e15
+MAX_LOG_GAMMA = 80.0
+# Hinges further than this many (prior position std + radius) from where they started flew apart.
+MAX_DRIFT = 20.0
+# Bytes held per stored byte while a model is loaded and rebuilt (arrays, parameters, tables).
+LOAD_FACTOR = 4
 
 
 def save_model(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     entries = {name: np.asarray(value) for name, value in arrays.items()}
-    entries["meta"] = np.array(json.dumps({"schema_version": SCHEMA_VERSION, **meta}, sort_keys=True))
+    meta = {"schema_version": SCHEMA_VERSION, **meta}
+    check_model(entries, meta)
+    entries["meta"] = np.array(json.dumps(meta, sort_keys=True))
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
             np.savez_compressed(handle, **entries)
 
 
 def load_model(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    path = Path(path)
     if not path.exists():
         raise InputError(path, "no such file")
     if path.is_dir():
         raise InputError(path, "is a directory, expected a model.npz file")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {name: data[name] for name in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise InputError(path, f"not a readable model file ({exc.__class__.__name__}: {exc})") from None
-    if "meta" not in arrays:
+        with NpzReader(path) as npz:
+            return _read(npz, path)
+    except OSError as exc:
+        raise InputError.from_os_error(path, exc) from None
+    except NpzError as exc:
+        raise InputError(path, f"corrupt model: {exc}") from None
+    except ValueError as exc:
+        raise InputError(path, f"corrupt model: {exc}") from None
+
+
+def _read(npz: NpzReader, path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    if not npz.has("meta"):
         raise InputError(path, "not an abhm model: no 'meta' entry")
-    try:
-        meta = json.loads(str(arrays.pop("meta")))
-    except json.JSONDecodeError as exc:
-        raise InputError(path, f"corrupt metadata: {exc}") from None
-    if not isinstance(meta, dict) or any(k not in meta for k in REQUIRED_META):
-        raise InputError(path, "corrupt metadata: missing fields")
+    meta = npz.read_json("meta", max_chars=MAX_META_CHARS, max_depth=MAX_META_DEPTH)
+    check_meta(meta)
     if meta["schema_version"] > SCHEMA_VERSION:
         raise InputError(path, f"model schema {meta['schema_version']} is newer than this abhm reads ({SCHEMA_VERSION})")
-    missing = [name for name in POSTERIOR_ARRAYS if name not in arrays]
+    expected = expected_arrays(meta)
+    missing = [name for name in expected if not npz.has(name) and name not in OPTIONAL_ARRAYS]
     if missing:
-        raise InputError(path, f"corrupt model: missing arrays {', '.join(missing)}")
-    m = arrays["position_mean"].shape
-    if len(m) != 2 or m[1] != 2 or arrays["weight_mean"].shape[0] != m[0] or arrays["log_gamma_mean"].shape[0] != m[0]:
-        raise InputError(path, "corrupt model: array shapes disagree")
-    if not all(np.all(np.isfinite(arrays[name])) for name in POSTERIOR_ARRAYS):
-        raise InputError(path, "corrupt model: non-finite posterior values")
+        raise ValueError(f"missing arrays {', '.join(missing)}")
+    present = [name for name in expected if npz.has(name)]
+    headers = {name: npz.header(name) for name in present}
+    for name in present:  # shapes and dtypes first, before any data is decompressed
+        dtype, shape = expected[name]
+        header = headers[name]
+        if header.dtype != np.dtype(dtype):
+            raise ValueError(f"array {name!r} is {header.dtype}, the spec says {np.dtype(dtype)}")
+        if len(shape) != len(header.shape) or any(e is not None and e != s for e, s in zip(shape, header.shape)):
+            raise ValueError(f"array {name!r} has shape {header.shape}, but the model has "
+                             f"{meta['model']['hinges']} hinges x {meta['model']['kernels_per_hinge']} kernels "
+                             f"(expected {_shape_text(shape)})")
+    if "elbo" in headers and headers["elbo"].shape[0] > _max_elbo_rows(meta):
+        raise ValueError(f"array 'elbo' has {headers['elbo'].shape[0]} rows for {meta['training'].get('steps')} steps")
+    total = sum(h.nbytes for h in headers.values())
+    require_memory(total * LOAD_FACTOR, f"loading this model ({meta['model']['hinges']} hinges)",
+                   "use a machine with more memory", path=path, error=InputError)
+    arrays = {name: npz.read(name) for name in present}
+    arrays.setdefault("held_out_scans", np.zeros(0, dtype=np.int64))
+    arrays.setdefault("elbo", np.zeros((0, 4), dtype=np.float64))
+    check_model(arrays, meta)
     return arrays, meta
+
+
+OPTIONAL_ARRAYS = ("held_out_scans", "elbo")
+
+
+def _shape_text(shape: tuple[int | None, ...]) -> str:
+    return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def _max_elbo_rows(meta: dict[str, Any]) -> int:
+    steps = meta["training"].get("steps")
+    return int(steps) + 1 if _is_int(steps) and steps >= 0 else MAX_ELBO_ROWS
+
+
+def expected_arrays(meta: dict[str, Any]) -> dict[str, tuple[str, tuple[int | None, ...]]]:
+    """dtype and shape of every array the spec names, from the model's own dimensions."""
+    m, r = meta["model"]["hinges"], meta["model"]["kernels_per_hinge"]
+    out: dict[str, tuple[str, tuple[int | None, ...]]] = {
+        "position_mean": ("float32", (m, 2)),
+        "position_std": ("float32", (m, 2)),
+        "prior_positions": ("float32", (m, 2)),
+        "log_gamma_mean": ("float32", (m, r, 2)),
+        "log_gamma_std": ("float32", (m, r, 2)),
+        "weight_mean": ("float32", (m, r)),
+        "weight_std": ("float32", (m, r)),
+        "bias": ("float32", (2,)),
+        "held_out_scans": ("int64", (meta["holdout"]["scans"],) if "holdout" in meta else (None,)),
+        "elbo": ("float64", (None, 4)),
+    }
+    assert set(POSTERIOR_ARRAYS) <= set(out)
+    return out
+
+
+# -- validation --------------------------------------------------------------------------------
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _finite(value: Any) -> bool:
+    return _is_number(value) and math.isfinite(value)
+
+
+def _box(value: Any, name: str, strict: bool) -> None:
+    if not (isinstance(value, list) and len(value) == 4 and all(_finite(v) for v in value)):
+        raise ValueError(f"{name} must be four finite numbers [xmin, ymin, xmax, ymax], not {_brief(value)}")
+    xmin, ymin, xmax, ymax = value
+    if (xmin >= xmax or ymin >= ymax) if strict else (xmin > xmax or ymin > ymax):
+        raise ValueError(f"{name} {value} are not ordered (xmin < xmax, ymin < ymax)")
+
+
+def _brief(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def check_meta(meta: Any) -> None:
+    """Raise ValueError naming the first field of the metadata that is missing or malformed."""
+    if not isinstance(meta, dict):
+        raise ValueError("metadata is not a JSON object")
+    missing = [k for k in REQUIRED_META if k not in meta]
+    if missing:
+        raise ValueError(f"metadata lacks {', '.join(missing)}")
+    version = meta["schema_version"]
+    if not _is_int(version) or version < 1:
+        raise ValueError(f"schema_version must be an integer >= 1, not {_brief(version)}")
+    if not isinstance(meta["abhm_version"], str):
+        raise ValueError("abhm_version must be a string")
+    if not isinstance(meta["settings"], dict):
+        raise ValueError("settings must be a mapping")
+    from abhm_cli.config import Settings
+    from abhm_cli.errors import AbhmError
+
+    try:
+        Settings.from_dict(meta["settings"], source="settings")
+    except AbhmError as exc:
+        raise ValueError(f"stored {exc.line()}") from None
+    priors = meta["priors"]
+    if not isinstance(priors, dict) or any(k not in priors or not _finite(priors[k]) for k in PRIOR_KEYS):
+        raise ValueError(f"priors must hold finite {', '.join(PRIOR_KEYS)}")
+    for key in ("weight_var", "gamma_shape", "gamma_rate", "position_var", "lengthscale"):
+        if priors[key] <= 0:
+            raise ValueError(f"priors.{key} must be positive, not {priors[key]!r}")
+    if not (_finite(meta["radius"]) and meta["radius"] > 0):
+        raise ValueError(f"radius must be a finite number > 0, not {_brief(meta['radius'])}")
+    _box(meta["bounds"], "bounds", strict=True)
+    if "data_bounds" in meta:
+        _box(meta["data_bounds"], "data_bounds", strict=False)
+    if not (isinstance(meta["inputs"], list)
+            and all(isinstance(i, dict) and all(isinstance(i.get(k), str) for k in ("name", "path", "format", "sha256"))
+                    for i in meta["inputs"])):
+        raise ValueError("inputs must be a list of {name, path, format, sha256} strings")
+    if not (_is_int(meta["seed"]) and meta["seed"] >= 0):
+        raise ValueError(f"seed must be an integer >= 0, not {_brief(meta['seed'])}")
+    holdout = meta.get("holdout", {"spec": "none", "scans": 0})
+    if not (isinstance(holdout, dict) and isinstance(holdout.get("spec"), str) and _is_int(holdout.get("scans"))
+            and holdout["scans"] >= 0):
+        raise ValueError("holdout must hold a spec string and a count of scans >= 0")
+    model = meta["model"]
+    if not isinstance(model, dict):
+        raise ValueError("model must be a mapping")
+    for key in ("hinges", "kernels_per_hinge"):
+        if not (_is_int(model.get(key)) and model[key] >= 1):
+            raise ValueError(f"model.{key} must be an integer >= 1, not {_brief(model.get(key))}")
+    for key in ("aggregated", "learn_positions", "learn_lengthscales"):
+        if not isinstance(model.get(key), bool):
+            raise ValueError(f"model.{key} must be true or false, not {_brief(model.get(key))}")
+    training = meta["training"]
+    if not isinstance(training, dict):
+        raise ValueError("training must be a mapping")
+    for key in ("steps", "samples", "train_samples"):
+        if key in training and not (_is_int(training[key]) and training[key] >= 0):
+            raise ValueError(f"training.{key} must be an integer >= 0, not {_brief(training[key])}")
+    if training.get("seconds") is not None and not (_finite(training["seconds"]) and training["seconds"] >= 0):
+        raise ValueError(f"training.seconds must be a number >= 0, not {_brief(training['seconds'])}")
+
+
+def check_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    """Raise ValueError naming what makes ``arrays`` + ``meta`` a model abhm must not use."""
+    check_meta(meta)
+    for name, (dtype, shape) in expected_arrays(meta).items():
+        if name not in arrays:
+            if name in OPTIONAL_ARRAYS:
+                continue
+            raise ValueError(f"missing array {name!r}")
+        a = np.asarray(arrays[name])
+        if a.dtype != np.dtype(dtype):
+            raise ValueError(f"array {name!r} is {a.dtype}, the spec says {np.dtype(dtype)}")
+        if len(shape) != a.ndim or any(e is not None and e != s for e, s in zip(shape, a.shape)):
+            raise ValueError(f"array {name!r} has shape {a.shape}, expected {_shape_text(shape)}")
+    for name in POSTERIOR_ARRAYS:
+        a = arrays[name]
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"non-finite values in {name}")
+        if float(np.max(np.abs(a), initial=0.0)) > MAX_MAGNITUDE:
+            raise ValueError(f"{name} holds values beyond {MAX_MAGNITUDE:g}")
+    for name in ("position_std", "log_gamma_std", "weight_std"):
+        if np.any(arrays[name] < 0):
+            raise ValueError(f"negative standard deviations in {name}")
+    if arrays["bias"][1] < 0:
+        raise ValueError("negative standard deviation of the bias")
+    if float(np.max(arrays["log_gamma_mean"], initial=0.0)) > MAX_LOG_GAMMA:
+        raise ValueError(f"log_gamma_mean beyond {MAX_LOG_GAMMA:g} (lengthscales of less than 1e-17 m)")
+    drift = float(np.max(np.abs(arrays["position_mean"].astype(np.float64) - arrays["prior_positions"]), initial=0.0))
+    allowed = MAX_DRIFT * (math.sqrt(meta["priors"]["position_var"]) + meta["radius"])
+    if drift > allowed:
+        raise ValueError(f"hinges moved up to {drift:.3g} m from where they started (more than {allowed:.3g} m)")
+    held = arrays.get("held_out_scans")
+    if held is not None and held.size and int(held.min()) < 0:
+        raise ValueError("negative held-out scan indices")

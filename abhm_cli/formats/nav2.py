@@ -8,20 +8,23 @@ of a map, so a written map can be checked the way a robot will load it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import yaml
 from PIL import Image, UnidentifiedImageError
 
-from abhm_cli.atomic import atomic_open, atomic_path
+from abhm_cli.atomic import OutputSet, atomic_open, atomic_path, output_set_active
 from abhm_cli.errors import InputError, UsageError
+from abhm_cli.formats.png import PngWriter
 
-__all__ = ["write_nav2_map", "read_nav2_map", "MODES", "MAX_TRINARY_FREE_THRESH"]
+__all__ = ["write_nav2_map", "read_nav2_map", "Nav2ImageWriter", "nav2_image_path", "write_nav2_yaml", "MODES",
+           "MAX_TRINARY_FREE_THRESH"]
 
 MODES = ("trinary", "scale", "raw")
 OCCUPIED_PIXEL = 0
@@ -47,24 +50,70 @@ def write_nav2_map(yaml_path: Path, prob: np.ndarray, resolution: float, origin:
     trinary (PGM): p >= occupied_thresh -> 0, p <= free_thresh -> 254, otherwise 205; raw (PGM):
     round(100 p), the occupancy percent map_server passes through, 255 unknown; scale (RGBA PNG):
     grey round(255 (1 - p)), alpha 0 where unknown. NaN or ``unknown`` cells are unknown.
-    The image is written before the YAML, each atomically, so a YAML never names a missing image.
+    The image and the YAML are committed together (atomic.OutputSet), so a YAML never names a
+    missing image. ``Nav2ImageWriter`` writes the image tile by tile for rasters of any size.
     """
     yaml_path = Path(yaml_path)
     p = _check_raster(prob)
-    unknown_mask = np.isnan(p) if unknown is None else np.isnan(p) | _check_mask(unknown, p.shape)
+    image_path = nav2_image_path(yaml_path, mode, resolution, origin, occupied_thresh, free_thresh)
+    with OutputSet() if not output_set_active() else contextlib.nullcontext():
+        with atomic_path(image_path) as tmp, open(tmp, "wb") as handle:
+            writer = Nav2ImageWriter(handle, p.shape[1], p.shape[0], mode, occupied_thresh, free_thresh)
+            writer.write_tile(p, unknown)
+            writer.close()
+        write_nav2_yaml(yaml_path, image_path.name, mode, resolution, origin, occupied_thresh, free_thresh)
+    return image_path
+
+
+def nav2_image_path(yaml_path: Path, mode: str, resolution: float, origin: tuple[float, float],
+                    occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> Path:
+    """The image beside ``yaml_path`` (.pgm, or .png in scale mode), after checking the map's
+    parameters as map_server would read them (UsageError)."""
+    yaml_path = Path(yaml_path)
     _check_parameters(yaml_path, resolution, origin, mode, occupied_thresh, free_thresh)
     image_path = yaml_path.with_suffix(".png" if mode == "scale" else ".pgm")
     if image_path == yaml_path:
         raise UsageError(yaml_path, "the map YAML needs its own name (e.g. map.yaml), not the image's")
-    if mode == "scale":
-        _write_png(image_path, _scale_pixels(p, unknown_mask))
-    else:
-        pixels = _trinary_pixels(p, unknown_mask, occupied_thresh, free_thresh) if mode == "trinary" \
-            else _raw_pixels(p, unknown_mask)
-        _write_pgm(image_path, pixels)
-    with atomic_open(yaml_path, "w", encoding="utf-8") as handle:
-        handle.write(_yaml_text(image_path.name, mode, resolution, origin, occupied_thresh, free_thresh))
     return image_path
+
+
+def write_nav2_yaml(yaml_path: Path, image_name: str, mode: str, resolution: float, origin: tuple[float, float],
+                    occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> None:
+    with atomic_open(yaml_path, "w", encoding="utf-8") as handle:
+        handle.write(_yaml_text(image_name, mode, resolution, origin, occupied_thresh, free_thresh))
+
+
+class Nav2ImageWriter:
+    """The map image, written tile by tile: tiles come top (highest y) first, each with its rows
+    lowest y first like every raster here; PGM for trinary and raw, RGBA PNG for scale."""
+
+    def __init__(self, handle: BinaryIO, width: int, height: int, mode: str, occupied_thresh: float = 0.65,
+                 free_thresh: float = 0.196) -> None:
+        self.mode, self.occupied, self.free = mode, occupied_thresh, free_thresh
+        self.width, self.height, self.rows = width, height, 0
+        self.handle = handle
+        self._png = PngWriter(handle, width, height, "RGBA") if mode == "scale" else None
+        if self._png is None:
+            handle.write(f"P5\n{width} {height}\n255\n".encode("ascii"))
+
+    def write_tile(self, prob: np.ndarray, unknown: np.ndarray | None = None) -> None:
+        p = _check_raster(prob)
+        if p.shape[1] != self.width:
+            raise ValueError(f"tile of width {p.shape[1]} for a map {self.width} wide")
+        mask = np.isnan(p) if unknown is None else np.isnan(p) | _check_mask(unknown, p.shape)
+        if self._png is not None:
+            self._png.write_rows(_scale_pixels(p, mask))
+        else:
+            pixels = _trinary_pixels(p, mask, self.occupied, self.free) if self.mode == "trinary" \
+                else _raw_pixels(p, mask)
+            self.handle.write(np.ascontiguousarray(pixels, dtype=np.uint8).tobytes())
+        self.rows += p.shape[0]
+
+    def close(self) -> None:
+        if self._png is not None:
+            self._png.close()
+        elif self.rows != self.height:
+            raise ValueError(f"{self.rows} of {self.height} map rows written")
 
 
 def _check_raster(prob: np.ndarray) -> np.ndarray:
@@ -129,18 +178,6 @@ def _scale_pixels(p: np.ndarray, unknown: np.ndarray) -> np.ndarray:
     rgba[..., :3] = grey[..., None]
     rgba[..., 3] = np.where(unknown, 0, 255)
     return rgba[::-1]
-
-
-def _write_pgm(path: Path, pixels: np.ndarray) -> None:
-    height, width = pixels.shape
-    with atomic_open(path, "wb") as handle:
-        handle.write(f"P5\n{width} {height}\n255\n".encode("ascii"))
-        handle.write(np.ascontiguousarray(pixels, dtype=np.uint8).tobytes())
-
-
-def _write_png(path: Path, rgba: np.ndarray) -> None:
-    with atomic_path(path) as tmp:
-        Image.fromarray(np.ascontiguousarray(rgba)).save(tmp, format="PNG")
 
 
 def _yaml_float(value: float) -> str:

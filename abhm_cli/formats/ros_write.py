@@ -9,17 +9,15 @@ so that reading the log back through tf gives the laser poses again. See formats
 from __future__ import annotations
 
 import math
-import os
-import shutil
-import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
-from abhm_cli.atomic import atomic_path
+from abhm_cli.atomic import atomic_directory, atomic_path
 from abhm_cli.scan import Scan
 
 CONTAINERS = ("ros1", "ros2-sqlite3", "ros2-mcap", "mcap", "mcap-ros1")
@@ -256,30 +254,31 @@ def _write_bare_mcap(path: Path, store: Any, topics: list[tuple[str, str]], reco
 
 @contextmanager
 def _atomic_file(path: Path) -> Iterator[Path]:
-    """atomic_path, with the placeholder removed: the rosbags writers refuse an existing file."""
-    with atomic_path(path) as tmp:
-        tmp.unlink()
+    """atomic_path with a path that does not exist yet: the rosbags writers refuse an existing file."""
+    with atomic_path(path, create=False) as tmp:
         yield tmp
+
+
+def rosbag2_files(directory: Path) -> list[str]:
+    """What a rosbag2 directory's ``metadata.yaml`` says belongs to the bag (plain file names)."""
+    try:
+        meta = yaml.safe_load((directory / "metadata.yaml").read_text(encoding="utf-8"))
+        names = meta["rosbag2_bagfile_information"]["relative_file_paths"]
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+        return []
+    if not isinstance(names, list):
+        return []
+    return ["metadata.yaml", *(n for n in names if isinstance(n, str) and n and "/" not in n and n not in (".", ".."))]
 
 
 @contextmanager
 def _atomic_dir(path: Path) -> Iterator[Path]:
-    """Build a rosbag2 directory under a hidden temporary folder beside ``path``, then rename it.
+    """Build a rosbag2 directory under a hidden temporary folder beside ``path``, then move it in.
 
     The bag is created with its final name inside the temporary folder so that its storage file
-    (named after the directory by rosbags) carries the right name. An existing directory at
-    ``path`` is replaced only once the new one is complete.
+    (named after the directory by rosbags) carries the right name. Over an existing directory only
+    the bag's own files are replaced (``metadata.yaml`` and the storage files it lists); anything
+    else in the directory stays.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    holder = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
-        bag = holder / path.name
+    with atomic_directory(path, owned=rosbag2_files) as bag:
         yield bag
-        if path.is_dir():
-            old = holder / ".replaced"
-            os.replace(path, old)
-        elif path.exists():
-            path.unlink()
-        os.replace(bag, path)
-    finally:
-        shutil.rmtree(holder, ignore_errors=True)

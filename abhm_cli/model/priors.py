@@ -13,9 +13,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from abhm_cli.config import PriorSettings
+from abhm_cli.config import LENGTHSCALE_PER_SPACING, PriorSettings
 
-LENGTHSCALE_PER_SPACING = 0.7
+__all__ = ["LENGTHSCALE_PER_SPACING", "Priors", "derive_priors"]
 
 
 @dataclass(frozen=True)
