@@ -387,3 +387,24 @@ def test_permission_denied_inputs_are_exit_3(fault_model: Path, fault_world: Pat
         assert error_line(result) == f"Error: {denied}: permission denied"
         assert not (tmp_path / "p").exists() and not (tmp_path / "b").exists()
     _ = os, copy
+
+
+def test_a_model_written_before_this_release_still_loads_and_predicts(golden: Path, tmp_path: Path) -> None:
+    model = golden / "model_v0.1_tiny.npz"  # written by abhm 0.1.0 at commit ead0196
+    arrays, meta = load_model(model)
+    assert meta["schema_version"] == 1 and arrays["position_mean"].shape == (meta["model"]["hinges"], 2)
+    result = invoke("predict", model, "-o", tmp_path / "map", "--resolution", "0.25")
+    assert result.exit_code == 0, result.output
+    assert len(listing(tmp_path)) == 9
+
+
+def test_a_real_old_checkpoint_is_refused_not_unpickled(interrupted_build: Path, fault_world: Path,
+                                                        golden: Path) -> None:
+    (interrupted_build / "checkpoint.npz").unlink()
+    shutil.copy(golden / "checkpoint_v0.1_torch.pt", interrupted_build / "checkpoint.pt")
+    result = invoke("build", fault_world, "-o", interrupted_build, "--resume")
+    assert result.exit_code == 3
+    assert error_line(result) == (f"Error: {interrupted_build / 'checkpoint.pt'}: an old-format checkpoint (a torch "
+                                  "pickle); abhm never unpickles, which could run code: start over with --force")
+    with pytest.raises(InputError, match="old-format checkpoint"):
+        load_checkpoint(golden / "checkpoint_v0.1_torch.pt")

@@ -9,16 +9,16 @@ from __future__ import annotations
 
 import json
 import math
-import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 
 from abhm_cli.atomic import atomic_path
 from abhm_cli.errors import InputError
+from abhm_cli.formats.npz_reader import NpzError, NpzReader, PickledArrayError, json_depth
+from abhm_cli.limits import require_memory
 
 SCHEMA = 1
 ARRAYS = ("occupied", "observed", "meta")
@@ -160,43 +160,52 @@ def load_ground_truth(path: Path) -> GroundTruth:
     return GroundTruth(occupied, observed, meta["resolution"], meta["origin"], meta["world"], meta["seed"])
 
 
+MAX_META_CHARS = 1 << 16
+BYTES_PER_CELL = 8  # both rasters as stored, and as booleans, while they are checked
+
+
 def _read_arrays(path: Path) -> dict[str, np.ndarray]:
+    """The three arrays, read boundedly (formats.npz_reader): headers and sizes first, nothing
+    decompressed that the file does not name, nothing allocated beyond the memory budget."""
     try:
-        # Our own handle: np.load leaks the one it opens when the archive is corrupt.
         with open(path, "rb") as handle:
-            return _read_open(path, handle)
+            magic = handle.read(6)
     except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror or exc}") from exc
-
-
-def _read_open(path: Path, handle: BinaryIO) -> dict[str, np.ndarray]:
-    magic = handle.read(6)
+        raise InputError.from_os_error(path, exc) from None
     if magic.startswith(b"\x93NUMPY"):
         raise InputError(path, "not an .npz archive: a bare .npy array")
     if not magic.startswith(b"PK"):
         raise InputError(path, "not an .npz archive (not a zip file)")
-    handle.seek(0)
     try:
-        with np.load(handle, allow_pickle=False) as data:
-            missing = [name for name in ARRAYS if name not in data.files]
+        with NpzReader(path) as npz:
+            missing = [name for name in ARRAYS if not npz.has(name)]
             if missing:
                 raise InputError(path, f"not a ground-truth file: missing array(s) {', '.join(missing)}")
-            return {name: data[name] for name in ARRAYS}
-    except InputError:
-        raise
-    except ValueError as exc:
-        if "pickle" in str(exc):
-            raise InputError(path, "holds pickled (object) arrays, which are never loaded") from exc
-        raise InputError(path, f"corrupt .npz archive ({exc})") from exc
-    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError, NotImplementedError, RuntimeError) as exc:
-        raise InputError(path, f"corrupt .npz archive ({type(exc).__name__}: {exc})") from exc
+            headers = {name: npz.header(name) for name in ARRAYS}
+            meta = headers["meta"]
+            if meta.shape != () or meta.dtype.kind != "U" or meta.dtype.itemsize // 4 > MAX_META_CHARS:
+                raise InputError(path, "meta must be a 0-d unicode array holding a JSON object (at most "
+                                       f"{MAX_META_CHARS} characters)")
+            cells = sum(math.prod(headers[n].shape) for n in ("occupied", "observed"))
+            require_memory(cells * BYTES_PER_CELL, f"loading this ground truth ({cells} cells)",
+                           "use a machine with more memory", path=path, error=InputError)
+            return {name: npz.read(name) for name in ARRAYS}
+    except PickledArrayError:
+        raise InputError(path, "holds pickled (object) arrays, which are never loaded") from None
+    except NpzError as exc:
+        raise InputError(path, f"corrupt .npz archive ({exc})") from None
+    except OSError as exc:
+        raise InputError.from_os_error(path, exc) from None
 
 
 def _parse_meta(path: Path, raw: np.ndarray) -> dict[str, Any]:
     if raw.ndim != 0 or raw.dtype.kind != "U":
         raise InputError(path, "meta must be a 0-d unicode array holding a JSON object")
+    text = str(raw[()])
+    if json_depth(text) > 8:
+        raise InputError(path, "meta is nested too deeply for a ground-truth file")
     try:
-        meta = json.loads(str(raw[()]))
+        meta = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(path, f"meta is not valid JSON: {exc}") from exc
     if not isinstance(meta, dict):

@@ -34,6 +34,10 @@ class NpzError(Exception):
     """Something in the archive is not what a well-formed file would hold."""
 
 
+class PickledArrayError(NpzError):
+    """An entry holds an object array: loading it would unpickle, which abhm never does."""
+
+
 @dataclass(frozen=True)
 class ArrayHeader:
     name: str
@@ -178,7 +182,9 @@ def _read_header(fp: IO[bytes], name: str) -> ArrayHeader:
     except (ValueError, TypeError, SyntaxError, OSError, EOFError, zlib.error) as exc:
         raise NpzError(f"array {name!r} has a malformed .npy header ({exc})") from None
     dtype = np.dtype(dtype)
-    if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None or dtype.kind not in ALLOWED_KINDS:
+    if dtype.hasobject:
+        raise PickledArrayError(f"array {name!r} holds pickled (object) data, which abhm never loads")
+    if dtype.fields is not None or dtype.subdtype is not None or dtype.kind not in ALLOWED_KINDS:
         raise NpzError(f"array {name!r} has dtype {dtype}, which abhm files never hold")
     if not all(isinstance(s, int) and s >= 0 for s in shape):
         raise NpzError(f"array {name!r} has a malformed shape {shape}")
