@@ -136,8 +136,8 @@ class _Temporary:
     def __init__(self, target: Path, directory: bool) -> None:
         self.target = target
         parent = target.parent
+        self.created = make_directories(parent)
         try:
-            parent.mkdir(parents=True, exist_ok=True)
             if directory:
                 self.path = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=parent))
                 self.fd = os.open(self.path, os.O_RDONLY | os.O_DIRECTORY)
@@ -148,10 +148,36 @@ class _Temporary:
             raise OutputError.from_os_error(target, exc) from None
         _lock(self.fd)
 
-    def release(self) -> None:
+    def release(self, failed: bool = False) -> None:
+        """Remove the temporary; after a failure also the directories made for it, if empty."""
         _remove(self.path)
         with contextlib.suppress(OSError):
             os.close(self.fd)
+        if failed:
+            remove_directories(self.created)
+
+
+def make_directories(path: Path) -> list[Path]:
+    """Create ``path`` and its missing parents; the ones this call made, deepest first."""
+    missing = []
+    probe = path
+    while not probe.exists() and probe != probe.parent:
+        missing.append(probe)
+        probe = probe.parent
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError.from_os_error(path, exc) from None
+    return missing
+
+
+def remove_directories(created: list[Path]) -> None:
+    """Undo ``make_directories`` as far as the directories are still empty."""
+    for directory in created:
+        try:
+            directory.rmdir()
+        except OSError:
+            return
 
 
 class _Backup:
@@ -267,7 +293,7 @@ def _commit(items: list[_Staged]) -> None:
             for item in reversed(done):
                 item.undo()
             for item in items:
-                item.temporary.release()
+                item.temporary.release(failed=True)
             raise
         for item in items:
             item.finish()
@@ -298,7 +324,7 @@ class OutputSet:
             _active = None
         if kind is not None:
             for item in self.items:
-                item.temporary.release()
+                item.temporary.release(failed=True)
             return
         _commit(self.items)
 
@@ -327,12 +353,12 @@ def _writing(target: Path, temporary: _Temporary) -> Iterator[None]:
     try:
         yield
     except OSError as exc:
-        temporary.release()
+        temporary.release(failed=True)
         if exc.filename is None or str(exc.filename).startswith(str(temporary.path)):
             raise OutputError.from_os_error(target, exc) from None
         raise
     except BaseException:
-        temporary.release()
+        temporary.release(failed=True)
         raise
 
 

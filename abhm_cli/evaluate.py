@@ -68,6 +68,10 @@ class EvaluateOptions:
             raise UsageError("--ogm-resolution", f"must be a finite number of metres > 0, not {self.ogm_resolution!r}")
         if self.ground_truth_points < 1 or self.reliability_bins < 1:
             raise UsageError(None, "ground_truth_points and reliability_bins must be at least 1")
+        overrides = {k: v for k, v in self.ros_overrides.items() if v is not None}
+        if overrides:  # the ROS options' values, checked as every setting is
+            resolve_settings(None, overrides, environ={}, labels={k: f"--{k.split('.')[-1].replace('_', '-')}"
+                                                                  for k in overrides})
         _check_baseline_options(self)
 
     def check_memory(self, loaded: LoadedModel) -> None:

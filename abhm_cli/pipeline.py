@@ -6,7 +6,6 @@ anything a user must fix. Nothing here prints; progress goes through ``Progress`
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
@@ -20,9 +19,10 @@ import numpy as np
 import torch
 
 from abhm_cli import __version__, render
-from abhm_cli.atomic import OutputSet, atomic_open, check_writable, is_temporary, remove_stale_temporaries
+from abhm_cli.atomic import (OutputSet, atomic_open, check_writable, is_temporary, make_directories,
+                             remove_directories, remove_stale_temporaries)
 from abhm_cli.config import Settings, changed_settings, dump_yaml, load_yaml, parse_holdout
-from abhm_cli.errors import InputError, OutputError, TrainingInterrupted, UsageError
+from abhm_cli.errors import InputError, TrainingInterrupted, UsageError
 from abhm_cli.formats.carmen import CarmenReader
 from abhm_cli.formats.csv_points import read_points, write_points
 from abhm_cli.formats.csv_scans import CsvScansReader
@@ -206,20 +206,11 @@ def resume_settings(out_dir: Path, given: Settings) -> Settings:
     return stored
 
 
-def _make_directory(path: Path) -> bool:
-    """Create ``path`` (and its parents); True if this call created it."""
-    if path.exists():
-        if not path.is_dir():
-            raise UsageError(path, "exists and is not a directory")
-        return False
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.mkdir()
-    except FileExistsError:
-        return False
-    except OSError as exc:
-        raise OutputError.from_os_error(path, exc) from None
-    return True
+def _make_directory(path: Path) -> list[Path]:
+    """Create ``path`` (and its parents); the directories this call made, deepest first."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(path, "exists and is not a directory")
+    return make_directories(path)
 
 
 def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool = False, resume: bool = False,
@@ -240,9 +231,7 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
                 remove_stale_temporaries(out_dir / name)  # left by a killed run
             return _build(paths, out_dir, settings, force=force, resume=resume, progress=progress)
     except BaseException:
-        if created:
-            with contextlib.suppress(OSError):
-                out_dir.rmdir()  # only if empty: what this run made and nothing else
+        remove_directories(created)  # only if empty: what this run made and nothing else
         raise
 
 
@@ -397,6 +386,7 @@ def _check_same_inputs(out_dir: Path, inputs: list[InputFile]) -> None:
 
 # -- samples -----------------------------------------------------------------------------------
 def write_samples(paths: list[Path], out: Path, settings: Settings, *, force: bool = False) -> SampleStats:
+    ros_options(settings)  # every setting is checked before any input is read
     check_writable(out, force)
     stats = SampleStats()
     samples = load_samples(describe_inputs(paths), settings, stats)
@@ -489,6 +479,7 @@ def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
     for CARMEN / CSV logs and the point counts of labelled-point files."""
     from abhm_cli.inspect import inspect_logs
 
+    ros_options(settings)  # every setting is checked before any input is read
     inputs = describe_inputs(paths)
     report: dict[str, Any] = {"files": []}
     ros = [i.path for i in inputs if i.format == "ros"]

@@ -91,7 +91,7 @@ def test_predict_failing_on_one_output_leaves_none(fault_model: Path, tmp_path: 
     monkeypatch.setattr(render, "variance_pixels", broken)
     result = invoke("predict", fault_model, "-o", tmp_path / "out" / "map", "--resolution", "0.1")
     assert result.exit_code == 1 and "variance colouring failed" in error_line(result)
-    assert listing(tmp_path / "out") == []
+    assert not (tmp_path / "out").exists()  # not even the directory it made
 
 
 def test_predict_with_force_keeps_the_old_set_when_it_fails(fault_model: Path, tmp_path: Path,
