@@ -11,7 +11,8 @@ Every output abhm writes goes through ``atomic_path`` / ``atomic_open`` / ``atom
 - An OSError while writing becomes ``OutputError`` naming the target ("the disk is full").
 - Inside ``OutputSet()`` the renames are held back and made together when the block succeeds, with
   Ctrl-C deferred while they run, and undone if one fails; on an exception nothing is renamed and
-  every temporary is removed. ``predict``, ``simulate`` and the end of ``build`` write their files so.
+  every temporary is removed. ``predict``, ``evaluate``, ``simulate`` and the end of ``build`` write
+  their files so.
 """
 
 from __future__ import annotations

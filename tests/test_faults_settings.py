@@ -181,3 +181,29 @@ def test_divergence_stops_training_names_the_setting_and_writes_no_model(
     line = error_line(result)
     assert line.startswith("Error: training diverged at step ") and named in line and "No model was written" in line
     assert not out.exists()  # the failed build leaves nothing: the same command works once fixed
+
+
+def test_hm_and_bhm_over_a_budget_are_refused_before_allocating(fault_model: Path, fault_world: Path,
+                                                                tmp_path: Path) -> None:
+    result = invoke("evaluate", fault_model, fault_world, "-o", tmp_path / "r", "--baselines", "hm,bhm",
+                    env={"ABHM_MEMORY_LIMIT": "100K"})
+    assert result.exit_code == 2, result.output
+    line = error_line(result)
+    assert line.startswith("Error: --baselines: the hm / bhm baselines (") and "would need" in line
+    assert not (tmp_path / "r").exists()
+
+
+def test_click_usage_errors_raised_inside_a_command_are_exit_2() -> None:
+    import click
+    from click.testing import CliRunner
+
+    from abhm_cli.cli import handle_errors
+
+    @click.command()
+    @handle_errors
+    def command() -> None:
+        raise click.BadParameter("expected XMIN,YMIN,XMAX,YMAX", param_hint="'--bounds'")
+
+    result = CliRunner().invoke(command, [])
+    assert result.exit_code == 2
+    assert result.output.strip() == "Error: Invalid value for '--bounds': expected XMIN,YMIN,XMAX,YMAX"
