@@ -186,7 +186,10 @@ def resume_settings(out_dir: Path, given: Settings) -> Settings:
                                  "them; start over with --force")
     stored = Settings.from_dict(load_yaml(config), source=str(config))
     state = _read_state(out_dir)
-    if state is not None and "settings" in state:
+    if state is None:
+        raise UsageError(out_dir / STATE_FILE, "missing: --resume checks the inputs against it and cannot "
+                                               "without it; start over with --force")
+    if "settings" in state:
         recorded = Settings.from_dict(state["settings"], source=str(out_dir / STATE_FILE))
         edited = [c for c in changed_settings(recorded, stored) if c[0] not in RESUMABLE]
         if edited:

@@ -192,6 +192,10 @@ def test_resume_uses_the_stored_settings_and_refuses_changes(fault_world: Path, 
     assert result.exit_code == 0, result.output
     assert "resumed from step 20" in result.output
     (out / "model.npz").unlink()
+    (out / "build.json").rename(out / "build.json.bak")
+    result = invoke("build", fault_world, "-o", out, "--resume")
+    assert result.exit_code == 2 and error_line(result).startswith(f"Error: {out / 'build.json'}: missing")
+    (out / "build.json.bak").rename(out / "build.json")
     (out / "config.yaml").unlink()
     result = invoke("build", fault_world, "-o", out, "--resume")
     assert result.exit_code == 2 and error_line(result).startswith(f"Error: {out / 'config.yaml'}: missing")
