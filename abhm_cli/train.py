@@ -255,8 +255,10 @@ def check_divergence(trainer: Trainer, record: dict[str, float]) -> None:
         raise TrainingDiverged(None, f"training diverged at step {step}: {what}; "
                                      f"{advice or likely_setting(trainer.settings)}. No model was written.")
 
-    if not all(math.isfinite(record[k]) for k in ("elbo", "nll", "kl")):
-        stop(f"the ELBO became {record['elbo']:g}")
+    bad = {k: v for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)}
+    if bad:  # whatever the step reports (ELBO, NLL, KL, ...), all of it must stay finite
+        name, value = next(iter(bad.items()))
+        stop(f"the {'ELBO' if name == 'elbo' else name} became {value:g}")
     with torch.no_grad():
         for name, param in model.named_parameters():
             if not bool(torch.isfinite(param).all()):

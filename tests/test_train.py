@@ -139,3 +139,28 @@ def test_stationary_variants_keep_frozen_parameters(tmp_path, kwargs) -> None:
     if not t.model.learn_lengthscales:
         np.testing.assert_array_equal(before["log_gamma_mean"], after["log_gamma_mean"])
     assert not np.array_equal(before["weight_mean"], after["weight_mean"])
+
+
+@pytest.mark.parametrize("tamper,fragment", [
+    (lambda m: m.weight_mean.data.__setitem__((0, 0), float("nan")), "weight_mean holds non-finite values"),
+    (lambda m: m.weight_mean.data.mul_(0).add_(1e7), "weights grew beyond"),
+    (lambda m: m.position_mean.data.add_(1e3), "hinges flew apart"),
+    (lambda m: m.log_gamma_mean.data.add_(100.0), "lengthscales collapsed"),
+])
+def test_divergence_is_detected_after_the_step_before_any_checkpoint(tmp_path, tamper, fragment) -> None:
+    from abhm_cli.train import TrainingDiverged
+
+    t = trainer(tmp_path, wall_points(), iterations=50)
+    original = t.run_step
+
+    def step_then_tamper() -> dict[str, float]:
+        record = original()
+        if t.step == 7:
+            tamper(t.model)
+        return record
+
+    t.run_step = step_then_tamper  # type: ignore[method-assign]
+    with pytest.raises(TrainingDiverged, match=fragment) as info:
+        t.train()
+    assert "training diverged at step 7" in info.value.line() and "learning_rate" in info.value.line()
+    assert not (tmp_path / "checkpoint.npz").exists()  # checkpoints come every 25 steps: none yet
