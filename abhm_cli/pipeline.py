@@ -147,7 +147,7 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
 # -- build -------------------------------------------------------------------------------------
 MODEL_FILE = "model.npz"
 CHECKPOINT_FILE = "checkpoint.npz"
-OLD_CHECKPOINT_FILE = "checkpoint.pt"   # torch pickles of abhm < 0.2: refused, never loaded
+OLD_CHECKPOINT_FILE = "checkpoint.pt"   # the torch pickles of earlier abhm: refused, never loaded
 CONFIG_FILE = "config.yaml"
 ELBO_FILE = "elbo.csv"
 ELBO_IMAGE = "elbo.png"

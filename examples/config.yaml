@@ -1,6 +1,7 @@
 # Every abhm setting with its default. Copy, edit, and pass with --config FILE.yaml.
 # Precedence: defaults < this file < ABHM_* environment < command-line flags.
 # null means 'derived from the hinge spacing' (see the README's priors table).
+# Every value is checked (finite, in its range: RULES in abhm_cli/config.py) before any input is read.
 input:
   flaser_angles: auto
   flaser_fov_deg: 180.0
