@@ -22,7 +22,7 @@ from abhm_cli import __version__, render
 from abhm_cli.atomic import (OutputSet, atomic_open, check_writable, is_temporary, make_directories,
                              remove_directories, remove_stale_temporaries)
 from abhm_cli.config import Settings, changed_settings, dump_yaml, load_yaml, parse_holdout
-from abhm_cli.errors import InputError, TrainingInterrupted, UsageError
+from abhm_cli.errors import InputError, OutputError, TrainingInterrupted, UsageError
 from abhm_cli.formats.carmen import CarmenReader
 from abhm_cli.formats.csv_points import read_points, write_points
 from abhm_cli.formats.csv_scans import CsvScansReader
@@ -289,11 +289,24 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
         if written or resume:
             raise TrainingInterrupted(None, out_dir / CHECKPOINT_FILE) from None
         raise
-    except BaseException:
-        if written:  # a fresh build that failed: leave nothing of it behind
-            for name in BUILD_FILES:
-                (out_dir / name).unlink(missing_ok=True)
+    except OutputError as exc:
+        if (written or resume) and (out_dir / CHECKPOINT_FILE).exists():
+            # The training state is sound, only an output could not be written (a full disk):
+            # keep it, so that --resume finishes without training again.
+            raise OutputError(exc.path, f"{exc.message}; the training state is kept: make room and continue "
+                                        "with --resume") from None
+        _remove_build_files(out_dir, written)
         raise
+    except BaseException:
+        _remove_build_files(out_dir, written)
+        raise
+
+
+def _remove_build_files(out_dir: Path, written: bool) -> None:
+    """What a fresh build that failed leaves: nothing of its own."""
+    if written:
+        for name in BUILD_FILES:
+            (out_dir / name).unlink(missing_ok=True)
 
 
 def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, samples: Samples, train: Samples,

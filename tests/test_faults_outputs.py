@@ -133,13 +133,28 @@ def test_predict_streams_the_same_rasters_as_a_whole_array(fault_model: Path, tm
 
 
 # -- build ----------------------------------------------------------------------------------------
-def test_disk_full_during_a_build_names_the_file_and_leaves_nothing(fault_world: Path, tmp_path: Path,
-                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
-    FullDisk.install(monkeypatch, lambda name: name.startswith(".model.npz."))
+def test_disk_full_during_a_build_names_the_file_and_keeps_what_resume_needs(
+        fault_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "out"
+    with monkeypatch.context() as patch:
+        FullDisk.install(patch, lambda name: name.startswith(".model.npz."))
+        result = invoke("build", fault_world, "-o", out, *FAULT_FAST)
+    assert result.exit_code == 1
+    assert error_line(result) == (f"Error: {out / 'model.npz'}: cannot write: the disk is full (no space left on "
+                                  "device); the training state is kept: make room and continue with --resume")
+    assert listing(out) == ["build.json", "checkpoint.npz", "config.yaml"]  # no elbo.csv without its model
+    result = invoke("build", fault_world, "-o", out, "--resume")
+    assert result.exit_code == 0 and "resumed from step 20" in result.output
+    assert listing(out) == ["build.json", "checkpoint.npz", "config.yaml", "elbo.csv", "elbo.png", "model.npz"]
+
+
+def test_disk_full_before_any_checkpoint_leaves_nothing(fault_world: Path, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    FullDisk.install(monkeypatch, lambda name: name.startswith(".checkpoint.npz."))
     out = tmp_path / "out"
     result = invoke("build", fault_world, "-o", out, *FAULT_FAST)
     assert result.exit_code == 1
-    assert error_line(result) == f"Error: {out / 'model.npz'}: cannot write: the disk is full (no space left on device)"
+    assert error_line(result) == f"Error: {out / 'checkpoint.npz'}: cannot write: the disk is full (no space left on device)"
     assert not out.exists()
 
 
