@@ -136,6 +136,17 @@ class Trainer:
             self.optimizer.load_state_dict(state["optimizer"])
         except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as exc:
             raise bad(str(exc).splitlines()[0]) from None
+        # load_state_dict checks the parameters' shapes, not the optimiser moments': check them here,
+        # and that everything is finite, so a tampered file fails now and not in the first step.
+        for param, moments in self.optimizer.state.items():
+            for key, value in moments.items():
+                if not isinstance(value, torch.Tensor) or (key != "step" and value.shape != param.shape):
+                    raise bad(f"optimiser state {key!r} does not fit its parameter")
+                if not bool(torch.isfinite(value).all()):
+                    raise bad(f"non-finite optimiser state {key!r}")
+        if not all(bool(torch.isfinite(t).all()) for t in self.model.state_dict().values()) \
+                or not np.all(np.isfinite(history)) or not bool(torch.isfinite(positions).all()):
+            raise bad("non-finite values")
         self.step = step
         self.history = [dict(zip(("step", "elbo", "nll", "kl"), map(float, row))) for row in history]
         self.table_positions = positions
