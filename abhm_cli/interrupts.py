@@ -88,10 +88,10 @@ def _installed() -> Iterator[None]:
 
 @contextlib.contextmanager
 def installed() -> Iterator[None]:
-    """The policy for a whole command (cli.py). Once an interrupt is being handled the handler
-    stays (ignoring SIGINT) after the block: the process is exiting, and a late Ctrl-C must not
-    turn exit 130 into death by the signal. Otherwise the previous handler and a fresh state come
-    back for the next command in this process."""
+    """The policy for a whole command (cli.py). In the console process (``install_for_process``)
+    it stays after the block, ignoring SIGINT: the process is exiting, and a late Ctrl-C must not
+    turn its exit code into death by the signal. Called in-process (tests, other programs), the
+    previous handler and a fresh state come back for the next command."""
     global _state
     if not _main_thread():
         yield
@@ -106,9 +106,8 @@ def installed() -> Iterator[None]:
     try:
         yield
     finally:
-        if not _state.exiting:
-            signal.signal(signal.SIGINT, previous)
-            _state = _State()
+        signal.signal(signal.SIGINT, previous)
+        _state = _State()
 
 
 def ignore_from_now() -> None:

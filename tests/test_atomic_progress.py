@@ -53,3 +53,19 @@ def test_progress_draws_only_when_enabled() -> None:
     bar.close()
     text = stream.getvalue()
     assert "50/100" in text and "ELBO/pt -0.2500" in text and "pts/s" in text and "ETA" in text
+
+
+def test_an_interrupted_command_in_process_leaves_the_sigint_handler_as_it_was() -> None:
+    import signal
+
+    from abhm_cli import interrupts
+
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts.installed():
+            interrupts._dispatch()  # what a Ctrl-C does
+    assert signal.getsignal(signal.SIGINT) is before
+    fired = []
+    with interrupts.installed(), interrupts.soft(lambda: fired.append(1)):
+        interrupts._dispatch()  # the next command's first Ctrl-C is soft again
+    assert fired == [1]
