@@ -377,9 +377,26 @@ def inspect(logs: tuple[Path, ...], as_json: bool, config: Path | None, **ros: A
 def run() -> None:
     """The console entry point (``abhm``, ``python -m abhm_cli``): the SIGINT policy holds for the
     whole process, so a Ctrl-C at any moment after start-up ends it with exit 130 or lets it
-    finish, never by the signal."""
+    finish, never by the signal. The command's exit code is final: the process then leaves with
+    ``os._exit``, so no late Ctrl-C during interpreter shutdown (which hands SIGINT back to the
+    default action) can turn it into death by the signal. Every output is committed by then."""
     interrupts.install_for_process()
+    code: int = 0
     try:
         main()
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        if isinstance(exc.code, str):
+            click.echo(exc.code, err=True)
+    except KeyboardInterrupt:
+        interrupts.ignore_from_now()
+        click.echo("Error: interrupted", err=True)
+        code = EXIT_INTERRUPTED
     finally:
-        interrupts.ignore_from_now()  # through interpreter shutdown, which would reset a Python handler
+        interrupts.ignore_from_now()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can be said
+            pass
+    os._exit(code)
