@@ -41,7 +41,7 @@ def test_simulate_writes_log_and_ground_truth(world: Path) -> None:
 
 
 def test_build_writes_model_config_and_elbo(built: Path, world: Path) -> None:
-    for name in ("model.npz", "config.yaml", "elbo.csv", "checkpoint.pt"):
+    for name in ("model.npz", "config.yaml", "elbo.csv", "checkpoint.npz"):
         assert (built / name).exists(), name
     with np.load(built / "model.npz", allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))
@@ -129,7 +129,7 @@ def test_evaluate_map_options(built: Path, world: Path, tmp_path: Path) -> None:
     assert result.exit_code == 0 and " map at " not in result.output
     assert "map" not in json.loads((tmp_path / "b" / "report.json").read_text())
     bad = invoke("evaluate", built / "model.npz", world, "-o", tmp_path / "c", "--map-resolution", "0")
-    assert bad.exit_code == 2 and "Error: --map-resolution must be positive" in bad.output
+    assert bad.exit_code == 2 and "Error: --map-resolution: must be a finite number of metres > 0" in bad.output
 
 
 def test_evaluate_with_every_baseline(built: Path, world: Path, tmp_path: Path) -> None:

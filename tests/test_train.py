@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from abhm_cli.config import ModelSettings, TrainSettings
+from abhm_cli.formats.checkpoint import load_checkpoint
 from abhm_cli.metrics import roc_auc
 from abhm_cli.model.build import make_model
 from abhm_cli.model.abhm import posterior_arrays
@@ -40,14 +41,14 @@ def trainer(tmp_path, points: LabelledPoints | Samples, iterations: int = 60, **
     torch.manual_seed(0)
     model = make_model((-1.2, -1.2, 1.6, 1.2), settings, samples.occupied_fraction, 0)
     train = TrainSettings(iterations=iterations, batch_size=256, checkpoint_every=25, neighbour_refresh=10)
-    return Trainer(model, samples, train, tmp_path / "checkpoint.pt")
+    return Trainer(model, samples, train, tmp_path / "checkpoint.npz")
 
 
 def test_training_separates_the_wall_from_free_space(tmp_path) -> None:
     points = wall_points()
     t = trainer(tmp_path, points, iterations=150)
     result = t.train()
-    assert result.steps == 150 and (tmp_path / "checkpoint.pt").exists()
+    assert result.steps == 150 and (tmp_path / "checkpoint.npz").exists()
     assert result.history[-1]["elbo"] > result.history[0]["elbo"]
     test = wall_points(seed=1)
     p, _ = t.model.predict(torch.as_tensor(test.xy, dtype=torch.float32), t.model.table())
@@ -121,7 +122,7 @@ def test_sigint_stops_after_the_step_and_checkpoints(tmp_path) -> None:
     with pytest.raises(TrainingInterrupted) as info:
         t.train()
     assert info.value.step == 12
-    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    state = load_checkpoint(tmp_path / "checkpoint.npz")
     assert state["step"] == 12
 
 
@@ -138,3 +139,28 @@ def test_stationary_variants_keep_frozen_parameters(tmp_path, kwargs) -> None:
     if not t.model.learn_lengthscales:
         np.testing.assert_array_equal(before["log_gamma_mean"], after["log_gamma_mean"])
     assert not np.array_equal(before["weight_mean"], after["weight_mean"])
+
+
+@pytest.mark.parametrize("tamper,fragment", [
+    (lambda m: m.weight_mean.data.__setitem__((0, 0), float("nan")), "weight_mean holds non-finite values"),
+    (lambda m: m.weight_mean.data.mul_(0).add_(1e7), "weights grew beyond"),
+    (lambda m: m.position_mean.data.add_(1e3), "hinges flew apart"),
+    (lambda m: m.log_gamma_mean.data.add_(100.0), "lengthscales collapsed"),
+])
+def test_divergence_is_detected_after_the_step_before_any_checkpoint(tmp_path, tamper, fragment) -> None:
+    from abhm_cli.train import TrainingDiverged
+
+    t = trainer(tmp_path, wall_points(), iterations=50)
+    original = t.run_step
+
+    def step_then_tamper() -> dict[str, float]:
+        record = original()
+        if t.step == 7:
+            tamper(t.model)
+        return record
+
+    t.run_step = step_then_tamper  # type: ignore[method-assign]
+    with pytest.raises(TrainingDiverged, match=fragment) as info:
+        t.train()
+    assert "training diverged at step 7" in info.value.line() and "learning_rate" in info.value.line()
+    assert not (tmp_path / "checkpoint.npz").exists()  # checkpoints come every 25 steps: none yet
