@@ -304,7 +304,7 @@ def check_divergence(trainer: Trainer, record: dict[str, float]) -> None:
                  f"(now {model.priors.weight_var:g})")
         if model.learn_positions:
             drift = float((model.position_mean - model.prior_positions).abs().max())
-            allowed = MAX_DRIFT * (math.sqrt(model.priors.position_var) + model.radius)
+            allowed = MAX_DRIFT * (math.sqrt(float(model.prior_position_var.max())) + model.radius)
             if drift > allowed:
                 stop(f"hinges flew apart (up to {drift:.3g} m from where they started)",
                      f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or model.priors.position_var, "

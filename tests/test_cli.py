@@ -47,7 +47,7 @@ def test_build_writes_model_config_and_elbo(built: Path, world: Path) -> None:
         meta = json.loads(str(data["meta"]))
         assert data["held_out_scans"].size == 10  # round(0.2 * 60 / 10) = 1 block of 10
         assert data["position_mean"].shape[1] == 2
-    assert meta["schema_version"] == 1 and meta["seed"] == 3
+    assert meta["schema_version"] == 2 and meta["seed"] == 3
     assert meta["inputs"][0]["name"] == "world.log" and len(meta["inputs"][0]["sha256"]) == 64
     assert meta["training"]["steps"] == 40 and meta["holdout"]["spec"] == "blocks:0.2:10"
     assert meta["settings"]["model"]["hinge_spacing"] == 0.8

@@ -206,7 +206,8 @@ def test_declared_sizes_that_disagree_are_refused_before_allocating(fault_model:
     m = 10**6
     meta["model"]["hinges"] = m
     zeros = {"position_mean": (m, 2), "position_std": (m, 2), "prior_positions": (m, 2), "log_gamma_mean": (m, 1, 2),
-             "log_gamma_std": (m, 1, 2), "weight_mean": (m, 1), "weight_std": (m, 1)}
+             "log_gamma_std": (m, 1, 2), "weight_mean": (m, 1), "weight_std": (m, 1), "hinge_radius": (m,),
+             "hinge_spacing": (m,)}
     bomb = tampered(fault_model, tmp_path / "bomb.npz", meta=meta,
                     arrays={name: np.zeros(shape, np.float32) for name, shape in zeros.items()})
     assert bomb.stat().st_size < 1 << 20

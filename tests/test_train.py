@@ -144,7 +144,7 @@ def test_stationary_variants_keep_frozen_parameters(tmp_path, kwargs) -> None:
 @pytest.mark.parametrize("tamper,fragment", [
     (lambda m: m.weight_mean.data.__setitem__((0, 0), float("nan")), "weight_mean holds non-finite values"),
     (lambda m: m.weight_mean.data.mul_(0).add_(1e7), "weights grew beyond"),
-    (lambda m: m.position_mean.data.add_(1e3), "hinges flew apart"),
+    (lambda m: m.position_offset.data.add_(1e4), "hinges flew apart"),
     (lambda m: m.log_gamma_mean.data.add_(100.0), "lengthscales collapsed"),
 ])
 def test_divergence_is_detected_after_the_step_before_any_checkpoint(tmp_path, tamper, fragment) -> None:

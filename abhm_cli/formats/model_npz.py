@@ -25,7 +25,7 @@ from abhm_cli.formats.npz_reader import NpzError, NpzReader
 from abhm_cli.limits import require_memory
 from abhm_cli.model.abhm import POSTERIOR_ARRAYS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: per-hinge hinge_radius and hinge_spacing, meta priors_spacing
 REQUIRED_META = ("schema_version", "abhm_version", "settings", "priors", "radius", "bounds", "inputs", "seed",
                  "model", "training")
 PRIOR_KEYS = ("weight_mean", "weight_var", "gamma_shape", "gamma_rate", "position_var", "lengthscale")
@@ -105,6 +105,14 @@ def _read(npz: NpzReader, path: Path) -> tuple[dict[str, np.ndarray], dict[str, 
 OPTIONAL_ARRAYS = ("held_out_scans", "elbo")
 
 
+def _largest_position_std(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> float:
+    """The largest prior position std of any hinge: the priors scale with each hinge's spacing."""
+    std = math.sqrt(meta["priors"]["position_var"])
+    if "hinge_spacing" in arrays and arrays["hinge_spacing"].size:
+        std *= float(arrays["hinge_spacing"].max()) / float(meta["priors_spacing"])
+    return std
+
+
 def _shape_text(shape: tuple[int | None, ...]) -> str:
     return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
 
@@ -129,6 +137,9 @@ def expected_arrays(meta: dict[str, Any]) -> dict[str, tuple[str, tuple[int | No
         "held_out_scans": ("int64", (meta["holdout"]["scans"],) if "holdout" in meta else (None,)),
         "elbo": ("float64", (None, 4)),
     }
+    if meta["schema_version"] >= 2:
+        out["hinge_radius"] = ("float32", (m,))
+        out["hinge_spacing"] = ("float32", (m,))
     assert set(POSTERIOR_ARRAYS) <= set(out)
     return out
 
@@ -188,6 +199,8 @@ def check_meta(meta: Any) -> None:
             raise ValueError(f"priors.{key} must be positive, not {priors[key]!r}")
     if not (_finite(meta["radius"]) and meta["radius"] > 0):
         raise ValueError(f"radius must be a finite number > 0, not {_brief(meta['radius'])}")
+    if version >= 2 and not (_finite(meta.get("priors_spacing")) and meta["priors_spacing"] > 0):
+        raise ValueError(f"priors_spacing must be a finite number > 0, not {_brief(meta.get('priors_spacing'))}")
     _box(meta["bounds"], "bounds", strict=True)
     if "data_bounds" in meta:
         _box(meta["data_bounds"], "data_bounds", strict=False)
@@ -242,12 +255,16 @@ def check_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     for name in ("position_std", "log_gamma_std", "weight_std"):
         if np.any(arrays[name] < 0):
             raise ValueError(f"negative standard deviations in {name}")
+    for name in ("hinge_radius", "hinge_spacing"):
+        if name in arrays and not (np.all(np.isfinite(arrays[name])) and np.all(arrays[name] > 0)
+                                   and float(arrays[name].max(initial=0.0)) <= MAX_MAGNITUDE):
+            raise ValueError(f"{name} must hold finite lengths > 0")
     if arrays["bias"][1] < 0:
         raise ValueError("negative standard deviation of the bias")
     if float(np.max(arrays["log_gamma_mean"], initial=0.0)) > MAX_LOG_GAMMA:
         raise ValueError(f"log_gamma_mean beyond {MAX_LOG_GAMMA:g} (lengthscales of less than 1e-17 m)")
     drift = float(np.max(np.abs(arrays["position_mean"].astype(np.float64) - arrays["prior_positions"]), initial=0.0))
-    allowed = MAX_DRIFT * (math.sqrt(meta["priors"]["position_var"]) + meta["radius"])
+    allowed = MAX_DRIFT * (_largest_position_std(arrays, meta) + meta["radius"])
     if drift > allowed:
         raise ValueError(f"hinges moved up to {drift:.3g} m from where they started (more than {allowed:.3g} m)")
     held = arrays.get("held_out_scans")
