@@ -56,11 +56,6 @@ class SampleSettings:
     hit_margin: float = 0.1          # free samples stop this far before the hit
     no_return_free_cap: float = 10.0  # a no-return beam gives free points up to this distance
     min_free_per_beam: int = 1
-    # Extra free samples in the last ``near_free_length`` metres before each hit's margin, where a wall's
-    # free side is decided (0: none)
-    near_free_per_metre: float = 0.0
-    near_free_length: float = 0.0
-    crossing_free: float = 0.0         # research: cell size of the pass-through free points in hit cells (0: none)
 
 
 @dataclass
@@ -83,9 +78,6 @@ class ModelSettings:
     surface_min_scans: int = 1        # ... of at least this many scans
     learn_positions: bool = True
     learn_lengthscales: bool = True
-    learn_kernel_std: bool = True     # research: learn the posterior stds of positions and log-gammas
-    label_noise: bool = False         # research: robust likelihood with learned label-noise rates
-    learn_bias: bool = True           # research: learn the bias (False: fixed at the occupied fraction)
     # Kernel aggregation (paper section 3.1): fixed lengthscales hinged on every hinge. Empty: one
     # learned SE kernel per hinge (ABHM).
     aggregation_lengthscales: list[float] = field(default_factory=list)

@@ -121,9 +121,6 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
         scans = iter_scans(inputs, settings, ros_stats, text_warnings)
         built = build_samples(scans, settings.samples, stats)
         count_free(built, stats)
-        if settings.samples.crossing_free > 0 and built.beams is not None:
-            from abhm_cli.samples import crossing_free_points
-            built = Samples(crossing_free_points(built.beams, settings.samples.crossing_free), beams=built.beams)
         parts.append(built)
         if ros_stats.scan_topic:
             stats.reader = ros_stats.summary()

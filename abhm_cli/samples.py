@@ -221,7 +221,6 @@ def build_samples(scans: Iterable[Scan], settings: SampleSettings, stats: Sample
         *(join([p[i] for p in per_scan]) for i in range(3)),
         hit_margin=settings.hit_margin, no_return_free_cap=settings.no_return_free_cap,
         free_per_metre=settings.free_per_metre, min_free_per_beam=settings.min_free_per_beam,
-        near_free_per_metre=settings.near_free_per_metre, near_free_length=settings.near_free_length,
     )
     return Samples(beams=beams)
 
@@ -324,50 +323,3 @@ def count_free(samples: Samples, stats: SampleStats) -> None:
     """Add the free samples the beams stand for to ``stats`` (derives the free segments)."""
     stats.free_points += samples.free.points
 
-
-def crossing_free_points(beams: "Beams", cell: float, chunk: int = 1 << 21) -> LabelledPoints:
-    """Free points where beams cross cells that other beams ended in (research).
-
-    Every beam is sampled each half ``cell`` up to half a cell before its hit (as the counting grid
-    visits cells); one free point per (beam, cell) where the cell holds a hit of another beam, at the
-    first sample inside it. This is the pass-through evidence a counting grid weighs against a cell's
-    hits, which uniform free sampling at a fraction of a point per metre does not provide.
-    """
-    hits = beams.hits()
-    if len(hits) == 0:
-        return LabelledPoints.concatenate([])
-    hk = np.unique(_keys(hits.x, hits.y, cell))
-    scan, dx, dy, r, hit = beams.scan, beams.dx, beams.dy, beams.r, beams.hit
-    ox, oy = beams.scan_x[scan], beams.scan_y[scan]
-    step = cell / 2
-    reach = np.where(hit, r - step, 0.0)
-    n = np.where(reach >= 0, np.floor(reach / step).astype(np.int64) + 1, 0)
-    n[~hit] = 0
-    own = _keys(ox + r * dx, oy + r * dy, cell)
-    ends = np.cumsum(n)
-    parts: list[LabelledPoints] = []
-    start = 0
-    while start < r.shape[0]:
-        before = ends[start - 1] if start else 0
-        stop = max(start + 1, int(np.searchsorted(ends, before + chunk, side="right")))
-        cnt = n[start:stop]
-        beam = np.repeat(np.arange(start, stop), cnt)
-        k = np.arange(beam.shape[0]) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        d = k * step
-        px, py = ox[beam] + d * dx[beam], oy[beam] + d * dy[beam]
-        key = _keys(px, py, cell)
-        first = np.ones(key.shape[0], bool)
-        first[1:] = (key[1:] != key[:-1]) | (k[1:] == 0)
-        at = np.searchsorted(hk, key).clamp(max=hk.shape[0] - 1) if False else np.minimum(np.searchsorted(hk, key), hk.shape[0] - 1)
-        sel = first & (hk[at] == key) & (key != own[beam])
-        b = beam[sel]
-        parts.append(LabelledPoints(beams.scan_t[scan[b]], px[sel], py[sel], np.zeros(int(sel.sum()), np.uint8),
-                                    scan[b].astype(np.int64)))
-        start = stop
-    return LabelledPoints.concatenate(parts)
-
-
-def _keys(x: np.ndarray, y: np.ndarray, cell: float) -> np.ndarray:
-    ix = np.floor(np.asarray(x, dtype=np.float64) / cell).astype(np.int64) + (1 << 30)
-    iy = np.floor(np.asarray(y, dtype=np.float64) / cell).astype(np.int64) + (1 << 30)
-    return ix * (1 << 31) + iy

@@ -86,10 +86,10 @@ class LabelledPoints:
 class FreeSegments:
     """Free space along beams, kept as segments rather than points.
 
-    Segment i lies on the beam from the laser position of scan ``scan[i]`` (``scan_x``, ``scan_y``,
-    indexed by scan index) and stands for ``count[i]`` free samples drawn uniformly on
-    origin + d * (dx, dy), d in [start, start + length). Training draws fresh points every epoch;
-    ``draw`` materialises one seeded set (for ``abhm samples``). 24 bytes a segment plus 24 a scan.
+    Segment i starts at the laser position of scan ``scan[i]`` (``scan_x``, ``scan_y``, indexed by
+    scan index) and stands for ``count[i]`` free samples drawn uniformly on origin + d * (dx, dy),
+    d in [0, length). Training draws fresh points every epoch; ``draw`` materialises one seeded set
+    (for ``abhm samples``). 20 bytes a segment plus 24 a scan.
     """
 
     scan: np.ndarray       # (S,) int32 scan index
@@ -100,11 +100,6 @@ class FreeSegments:
     scan_t: np.ndarray     # (n_scans,) float64 time of each scan index
     scan_x: np.ndarray     # (n_scans,) float64 laser position of each scan index
     scan_y: np.ndarray
-    start: np.ndarray | None = None  # (S,) float32 metres from the laser; None: every segment starts there
-
-    def __post_init__(self) -> None:
-        if self.start is None:
-            self.start = np.zeros(self.scan.shape[0], np.float32)
 
     def __len__(self) -> int:
         return int(self.scan.shape[0])
@@ -123,7 +118,7 @@ class FreeSegments:
 
     def select(self, mask: np.ndarray) -> "FreeSegments":
         return FreeSegments(self.scan[mask], self.dx[mask], self.dy[mask], self.length[mask], self.count[mask],
-                            self.scan_t, self.scan_x, self.scan_y, self.start[mask])
+                            self.scan_t, self.scan_x, self.scan_y)
 
     @staticmethod
     def empty() -> "FreeSegments":
@@ -133,24 +128,22 @@ class FreeSegments:
     @staticmethod
     def from_chunks(chunks: list[tuple[np.ndarray, ...]], scan_t: np.ndarray, scan_x: np.ndarray,
                     scan_y: np.ndarray) -> "FreeSegments":
-        """From per-batch (scan, dx, dy, length, count[, start]) arrays, concatenated once."""
+        """From per-batch (scan, dx, dy, length, count) arrays, concatenated once."""
         if not chunks:
             empty = FreeSegments.empty()
             return FreeSegments(empty.scan, empty.dx, empty.dy, empty.length, empty.count, scan_t, scan_x, scan_y)
         columns = [np.concatenate([c[i] for c in chunks]) for i in range(5)]
-        start = np.concatenate([c[5] if len(c) > 5 else np.zeros(c[0].shape[0], np.float32) for c in chunks])
-        return FreeSegments(*columns, scan_t, scan_x, scan_y, start)
+        return FreeSegments(*columns, scan_t, scan_x, scan_y)
 
     def draw(self, rng: np.random.Generator) -> LabelledPoints:
         owner = np.repeat(np.arange(len(self)), self.count)
-        d = self.start[owner] + rng.random(owner.shape[0]) * self.length[owner]
+        d = rng.random(owner.shape[0]) * self.length[owner]
         scan = self.scan[owner]
         return LabelledPoints(self.scan_t[scan], self.scan_x[scan] + d * self.dx[owner],
                               self.scan_y[scan] + d * self.dy[owner], np.zeros(owner.shape[0], np.uint8), scan)
 
     def far_ends(self) -> np.ndarray:
-        d = self.start + self.length
-        return np.stack([self.ox + d * self.dx, self.oy + d * self.dy], axis=1)
+        return np.stack([self.ox + self.length * self.dx, self.oy + self.length * self.dy], axis=1)
 
 
 class Beams:
@@ -170,20 +163,13 @@ class Beams:
                  dy: np.ndarray | list[np.ndarray], r: np.ndarray | list[np.ndarray],
                  hit: np.ndarray | list[np.ndarray], scan_t: np.ndarray, scan_x: np.ndarray, scan_y: np.ndarray,
                  *, hit_margin: float, no_return_free_cap: float, free_per_metre: float,
-                 min_free_per_beam: int, near_free_per_metre: float = 0.0, near_free_length: float = 0.0) -> None:
+                 min_free_per_beam: int) -> None:
         self._columns: dict[str, np.ndarray | list[np.ndarray]] = dict(zip(self.COLUMNS, (scan, dx, dy, r, hit)))
         self.scan_t, self.scan_x, self.scan_y = scan_t, scan_x, scan_y
         self.hit_margin = hit_margin
         self.no_return_free_cap = no_return_free_cap
         self.free_per_metre = free_per_metre
         self.min_free_per_beam = min_free_per_beam
-        self.near_free_per_metre = near_free_per_metre
-        self.near_free_length = near_free_length
-
-    def _settings(self) -> dict[str, float]:
-        return dict(hit_margin=self.hit_margin, no_return_free_cap=self.no_return_free_cap,
-                    free_per_metre=self.free_per_metre, min_free_per_beam=self.min_free_per_beam,
-                    near_free_per_metre=self.near_free_per_metre, near_free_length=self.near_free_length)
 
     def _column(self, name: str) -> np.ndarray:
         value = self._columns[name]
@@ -204,7 +190,8 @@ class Beams:
 
     def select(self, mask: np.ndarray) -> "Beams":
         return Beams(self.scan[mask], self.dx[mask], self.dy[mask], self.r[mask], self.hit[mask], self.scan_t,
-                     self.scan_x, self.scan_y, **self._settings())
+                     self.scan_x, self.scan_y, hit_margin=self.hit_margin, no_return_free_cap=self.no_return_free_cap,
+                     free_per_metre=self.free_per_metre, min_free_per_beam=self.min_free_per_beam)
 
     def free_lengths(self) -> tuple[np.ndarray, np.ndarray]:
         """(length, count) of every beam's free segment, float32 and int32."""
@@ -216,22 +203,9 @@ class Beams:
         count[length <= 0] = 0
         return length.astype(np.float32, copy=False), count
 
-    def near_lengths(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(start, length, count) of the extra free segment before each hit: the last
-        ``near_free_length`` metres before the margin, at ``near_free_per_metre``."""
-        end = np.maximum(self.r - np.float32(self.hit_margin), 0)
-        start = np.maximum(end - np.float32(self.near_free_length), 0)
-        length = (end - start).astype(np.float32, copy=False)
-        count = np.rint(length * np.float32(self.near_free_per_metre)).astype(np.int32)
-        count[~self.hit | (length <= 0)] = 0
-        return start.astype(np.float32, copy=False), length, count
-
     @property
     def free_points(self) -> int:
-        total = int(self.free_lengths()[1].sum(dtype=np.int64))
-        if self.near_free_per_metre > 0 and self.near_free_length > 0:
-            total += int(self.near_lengths()[2].sum(dtype=np.int64))
-        return total
+        return int(self.free_lengths()[1].sum(dtype=np.int64))
 
     def hits(self) -> LabelledPoints:
         scan = self.scan[self.hit]
@@ -243,14 +217,8 @@ class Beams:
     def free(self) -> FreeSegments:
         length, count = self.free_lengths()
         keep = count > 0
-        columns = [(self.scan[keep], self.dx[keep], self.dy[keep], length[keep], count[keep],
-                    np.zeros(int(keep.sum()), np.float32))]
-        if self.near_free_per_metre > 0 and self.near_free_length > 0:
-            start, near_length, near_count = self.near_lengths()
-            near = near_count > 0
-            columns.append((self.scan[near], self.dx[near], self.dy[near], near_length[near], near_count[near],
-                            start[near]))
-        return FreeSegments.from_chunks(columns, self.scan_t, self.scan_x, self.scan_y)
+        return FreeSegments(self.scan[keep], self.dx[keep], self.dy[keep], length[keep], count[keep],
+                            self.scan_t, self.scan_x, self.scan_y)
 
 
 class Samples:

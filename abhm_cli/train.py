@@ -50,7 +50,7 @@ def _generator(stream: int, seed: int, counter: int) -> torch.Generator:
 
 def _param_groups(model: ABHM, lr: float) -> list[dict[str, Any]]:
     kernel = [p for n, p in model.named_parameters() if n.startswith(("position_", "log_gamma_")) and p.requires_grad]
-    weights = [p for n, p in model.named_parameters() if n.startswith(("weight_", "bias_", "noise_")) and p.requires_grad]
+    weights = [p for n, p in model.named_parameters() if n.startswith(("weight_", "bias_")) and p.requires_grad]
     groups: list[dict[str, Any]] = [{"params": weights, "lr": lr, "name": "weights"}]
     if kernel:
         groups.append({"params": kernel, "lr": lr, "name": "kernels"})
@@ -77,7 +77,6 @@ class Trainer:
         self.scan_origin = torch.as_tensor(np.stack([free.scan_x, free.scan_y], axis=1), dtype=torch.float32)
         self.free_direction = torch.as_tensor(np.stack([free.dx, free.dy], axis=1), dtype=torch.float32)
         self.free_length = torch.as_tensor(free.length, dtype=torch.float32)
-        self.free_start = torch.as_tensor(free.start, dtype=torch.float32)
         self.free_ends = torch.cumsum(torch.as_tensor(free.count, dtype=torch.int64), 0)
         self.explicit = int(self.xy.shape[0])
         self.n = len(samples)
@@ -181,7 +180,7 @@ class Trainer:
         xy[explicit] = self.xy[idx[explicit]]
         y[explicit] = self.y[idx[explicit]]
         segment = torch.searchsorted(self.free_ends, idx[~explicit] - self.explicit, right=True)
-        d = self.free_start[segment] + torch.rand(segment.shape[0], generator=generator) * self.free_length[segment]
+        d = torch.rand(segment.shape[0], generator=generator) * self.free_length[segment]
         xy[~explicit] = self.scan_origin[self.free_scan[segment]] + d[:, None] * self.free_direction[segment]
         return xy, y
 
@@ -218,8 +217,7 @@ class Trainer:
         xy, y = self._points(idx, noise)
         mean, var = self.model.logit_moments(xy, self._neighbours().pairs(xy), table=table)
         logits = mean + var.sqrt() * torch.randn(mean.shape, generator=noise)
-        occupied, free = self.model.log_likelihoods(logits)
-        nll = -(y * occupied + (1 - y) * free).mean()
+        nll = torch.nn.functional.binary_cross_entropy_with_logits(logits, y, reduction="mean")
         kl = self.model.kl() / self.n
         loss = nll + kl
         self._set_learning_rates(step)

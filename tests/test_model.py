@@ -137,5 +137,5 @@ def test_frozen_variants_have_no_trainable_kernel_parameters() -> None:
     positions = place_hinges("grid", BOUNDS, 0.5, 0)
     model = make_model(HingePlan(positions, np.full(len(positions), 0.5), len(positions), 0), settings, 0.3)
     trainable = {n for n, p in model.named_parameters() if p.requires_grad}
-    assert trainable == {"weight_mean", "weight_rho", "bias_mean", "bias_rho"}
+    assert trainable == {"weight_mean", "weight_rho"}  # the bias stays at the occupied fraction
     assert model.bias_mean.item() == pytest.approx(math.log(0.3 / 0.7), rel=1e-5)

@@ -27,8 +27,6 @@ from abhm_cli.model.priors import Priors
 _GH_X, _GH_W = np.polynomial.hermite_e.hermegauss(24)
 _GH_W = _GH_W / _GH_W.sum()
 POSITION_NOISE_CAP = 0.1  # of a hinge's radius
-MAX_LABEL_NOISE = 0.25
-INIT_LABEL_NOISE = 0.01
 
 
 def inverse_softplus(value: float) -> float:
@@ -81,9 +79,6 @@ class ABHM(nn.Module):
         init_weight_std: float = 0.1,
         init_position_std: float | None = None,
         init_log_gamma_std: float = 0.05,
-        learn_kernel_std: bool = True,
-        label_noise: bool = False,
-        learn_bias: bool = True,
     ) -> None:
         super().__init__()
         m = positions.shape[0]
@@ -121,25 +116,20 @@ class ABHM(nn.Module):
         # learning rate moves a 0.1 m surface hinge and a 0.35 m open-space hinge alike relative to their
         # neighbours; position_mean / position_std are in metres.
         self.position_offset = nn.Parameter(torch.zeros(m, 2), requires_grad=learn_positions)
-        self.position_rho = nn.Parameter(_inverse_softplus(position_std / spacing[:, None]),
-                                         requires_grad=learn_positions and learn_kernel_std)
+        self.position_rho = nn.Parameter(_inverse_softplus(position_std / spacing[:, None]), requires_grad=learn_positions)
         self.log_gamma_mean = nn.Parameter(log_gamma[:, :, None].expand(m, r, 2).clone(),
                                            requires_grad=self.learn_lengthscales)
         self.log_gamma_rho = nn.Parameter(
-            torch.full((m, r, 2), inverse_softplus(init_log_gamma_std)),
-            requires_grad=self.learn_lengthscales and learn_kernel_std,
+            torch.full((m, r, 2), inverse_softplus(init_log_gamma_std)), requires_grad=self.learn_lengthscales
         )
         self.weight_mean = nn.Parameter(torch.full((m, r), float(priors.weight_mean)))
         self.weight_rho = nn.Parameter(torch.full((m, r), inverse_softplus(init_weight_std)))
-        self.bias_mean = nn.Parameter(torch.tensor(float(bias)), requires_grad=learn_bias)
-        self.bias_rho = nn.Parameter(torch.tensor(inverse_softplus(init_weight_std)), requires_grad=learn_bias)
-        # Label noise (robust likelihood): p(y = 1 | f) = eps_free + (1 - eps_free - eps_occupied) sigmoid(f),
-        # eps_free the share of hits where the map is free (people, spurious returns), eps_occupied the
-        # share of free samples where it is occupied; each at most MAX_LABEL_NOISE, learned by maximum
-        # likelihood. Without it both are 0 (the plain Bernoulli likelihood).
-        self.label_noise = label_noise
-        init = math.log(INIT_LABEL_NOISE / (MAX_LABEL_NOISE - INIT_LABEL_NOISE))
-        self.noise_logit = nn.Parameter(torch.full((2,), init), requires_grad=label_noise)
+        # The bias is the logit where no kernel reaches: space no beam observed. It stays at the given
+        # prior (the training samples' occupied fraction) instead of being learned: learned, it sank
+        # to the logit of free space (sigmoid(b) = 0.02 on Intel), so space first seen in the held-out
+        # scans was predicted free (held-out MNLL 0.122 and ECE 0.020 learned, 0.105 and 0.008 fixed).
+        self.bias_mean = nn.Parameter(torch.tensor(float(bias)), requires_grad=False)
+        self.bias_rho = nn.Parameter(torch.tensor(inverse_softplus(init_weight_std)), requires_grad=False)
 
     @property
     def hinges(self) -> int:
@@ -218,34 +208,9 @@ class ABHM(nn.Module):
         mean, var = kernel_sum_pairs(xy, pairs[0], pairs[1], table, self.kernels_per_hinge)
         return mean + self.bias_mean, var + softplus(self.bias_rho) ** 2
 
-    def noise_rates(self) -> torch.Tensor:
-        """(eps_free, eps_occupied); zeros without label noise."""
-        if not self.label_noise:
-            return torch.zeros(2)
-        return MAX_LABEL_NOISE * torch.sigmoid(self.noise_logit)
-
-    def log_likelihoods(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """log p(y = 1 | f) and log p(y = 0 | f) at sampled logits, under the label-noise likelihood."""
-        if not self.label_noise:
-            return torch.nn.functional.logsigmoid(logits), torch.nn.functional.logsigmoid(-logits)
-        eps = self.noise_rates()
-        keep = torch.log1p(-eps.sum())
-        occupied = torch.logaddexp(torch.log(eps[0]), keep + torch.nn.functional.logsigmoid(logits))
-        free = torch.logaddexp(torch.log(eps[1]), keep + torch.nn.functional.logsigmoid(-logits))
-        return occupied, free
-
-    def observe(self, p: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Predictive occupancy and variance under the label noise, from E[sigmoid(f)] and Var[sigmoid(f)]."""
-        if not self.label_noise:
-            return p, v
-        eps = self.noise_rates().detach()
-        scale = 1.0 - eps.sum()
-        return eps[0] + scale * p, scale * scale * v
-
     def kl(self) -> torch.Tensor:
         p = self.priors
         total = kl_normal(self.weight_mean, self.weight_std(), p.weight_mean, p.weight_var)
-        total = total + kl_normal(self.bias_mean, softplus(self.bias_rho), p.weight_mean, p.weight_var)
         if self.learn_positions:
             total = total + kl_normal(self.position_mean, self.position_std(), self.prior_positions,
                                       self.prior_position_var[:, None])
@@ -260,7 +225,7 @@ class ABHM(nn.Module):
         probs, variances = [], []
         for start in range(0, xy.shape[0], chunk):
             part = xy[start : start + chunk]
-            p, v = self.observe(*gauss_hermite_sigmoid(*self.logit_moments(part, table.pairs(part))))
+            p, v = gauss_hermite_sigmoid(*self.logit_moments(part, table.pairs(part)))
             probs.append(p)
             variances.append(v)
         if not probs:
@@ -303,7 +268,7 @@ class ABHM(nn.Module):
         that only the hinges near each block enter its matrix products."""
         probs, variances = [], []
         for start in range(0, xs.shape[0], block):
-            p, v = self.observe(*gauss_hermite_sigmoid(*self.grid_moments(xs[start : start + block], ys)))
+            p, v = gauss_hermite_sigmoid(*self.grid_moments(xs[start : start + block], ys))
             probs.append(p)
             variances.append(v)
         return torch.cat(probs, dim=1), torch.cat(variances, dim=1)
@@ -348,7 +313,6 @@ def posterior_arrays(model: ABHM) -> dict[str, np.ndarray]:
             "bias": np.array([model.bias_mean.item(), softplus(model.bias_rho).item()], dtype=np.float32),
             "hinge_radius": model.hinge_radius.numpy().copy(),
             "hinge_spacing": model.hinge_spacing.numpy().copy(),
-            "label_noise": model.noise_rates().numpy().astype(np.float32),
         }
 
 
@@ -362,8 +326,7 @@ def model_from_arrays(arrays: dict[str, np.ndarray], priors: Priors, radius: flo
     model = ABHM(arrays["prior_positions"], priors, radius=arrays.get("hinge_radius", radius),
                  hinge_spacing=arrays.get("hinge_spacing"), priors_spacing=priors_spacing,
                  fixed_lengthscales=lengthscales, learn_positions=learn_positions,
-                 learn_lengthscales=learn_lengthscales,
-                 label_noise=bool("label_noise" in arrays and np.any(arrays["label_noise"] > 0)))
+                 learn_lengthscales=learn_lengthscales)
 
     def rho(std: np.ndarray) -> torch.Tensor:
         s = torch.as_tensor(std, dtype=torch.float32).clamp(min=1e-12)
@@ -377,7 +340,4 @@ def model_from_arrays(arrays: dict[str, np.ndarray], priors: Priors, radius: flo
         model.weight_rho.copy_(rho(arrays["weight_std"]))
         model.bias_mean.fill_(float(arrays["bias"][0]))
         model.bias_rho.copy_(rho(np.asarray(arrays["bias"][1:2]))[0])
-        if model.label_noise:
-            eps = torch.as_tensor(arrays["label_noise"], dtype=torch.float32) / MAX_LABEL_NOISE
-            model.noise_logit.copy_(torch.log(eps / (1 - eps)))
     return model

@@ -89,7 +89,4 @@ def make_model(plan: HingePlan, settings: ModelSettings, occupied_fraction: floa
         learn_positions=settings.learn_positions,
         learn_lengthscales=settings.learn_lengthscales,
         bias=math.log(fraction / (1 - fraction)),
-        learn_kernel_std=settings.learn_kernel_std,
-        label_noise=settings.label_noise,
-        learn_bias=settings.learn_bias,
     )
