@@ -3,11 +3,15 @@
 Hinge m is relevant to the points within ``reach[m]`` of it on both axes (its truncation radius plus a
 slack for the movement allowed between rebuilds). Hinges are grouped into levels of similar reach;
 within a level, space is cut into square cells of side ``reach / CELLS_PER_REACH`` and every cell
-that some hinge's window overlaps lists those hinges, padded to the level's widest list. A point's
-candidates are then the one list of its own cell in each level: no 3 x 3 union of cells, so the
-candidates exceed the true neighbours only by the cell's margin. Cells are kept in a sorted hash
-(keys + searchsorted), so memory follows the hinges, never the bounding box of the map. The padding
-index is ``M`` (a dummy hinge the model masks out).
+that some hinge's window overlaps lists those hinges. A point's candidates are then the one list of
+its own cell in each level: no 3 x 3 union of cells, so the candidates exceed the true neighbours only
+by the cell's margin. Cells are kept in a sorted hash (keys + searchsorted), so memory follows the
+hinges, never the bounding box of the map.
+
+The lists are stored unpadded (CSR: one array of members, per-cell offsets), which is all ``pairs``
+needs; the padded (cells, widest list) table of ``candidates`` (padding index ``M``, a dummy hinge
+the model masks out) is built on its first use only. A rebuild is one stable sort of the
+(cell, hinge) keys, in int32 where the level's cells fit.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ CELLS_PER_REACH = 3.0
 # A level holds reaches within this factor of its smallest, so its cell size suits all of them.
 LEVEL_RATIO = 2.0
 BYTES_PER_ENTRY = 40  # key, hinge id and sort temporaries per (cell, hinge) pair while building
+_INT32_CELLS = 2**31 - 1  # levels with fewer cells in their bounding box sort int32 keys (about twice as fast)
 
 
 def index_entries(positions: torch.Tensor, reach: torch.Tensor) -> int:
@@ -46,67 +51,80 @@ def _levels(reach: torch.Tensor) -> list[tuple[torch.Tensor, float]]:
     return out
 
 
+def _entries(lo: torch.Tensor, span: torch.Tensor, stride: int, ids: torch.Tensor,
+             dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """(cell key, hinge id) of every cell in every hinge's window, ``lo`` its first cell (relative to the
+    level's origin) and ``span`` its cells per axis. Generated per window shape (a level holds few:
+    usually one or two), so no per-entry division or mask."""
+    base = (lo[:, 0] * stride + lo[:, 1]).to(dtype)
+    ny = int(span[:, 1].max()) + 1
+    code = span[:, 0] * ny + span[:, 1]
+    keys, owners = [], []
+    for shape in torch.unique(code).tolist():
+        sx, sy = divmod(shape, ny)
+        sel = torch.nonzero(code == shape).squeeze(1)
+        offsets = ((torch.arange(sx, dtype=dtype) * stride)[:, None] + torch.arange(sy, dtype=dtype)).view(-1)
+        keys.append((base.index_select(0, sel)[:, None] + offsets).view(-1))
+        owners.append(ids.index_select(0, sel).repeat_interleave(sx * sy))
+    if len(keys) == 1:
+        return keys[0], owners[0]
+    return torch.cat(keys), torch.cat(owners)
+
+
 class _CellLists:
+    """One level's cell lists: cell ``c`` (row ``c`` of ``keys``) holds ``members[offsets[c]:offsets[c + 1]]``;
+    a last, empty cell stands for every cell no hinge reaches."""
+
     def __init__(self, positions: torch.Tensor, reach: torch.Tensor, ids: torch.Tensor, cell: float,
                  pad: int) -> None:
         self.cell = cell
         self.pad = pad
         lo = torch.floor((positions - reach[:, None]) / cell).to(torch.int64)
         hi = torch.floor((positions + reach[:, None]) / cell).to(torch.int64)
-        span = hi - lo + 1
-        per_hinge = span[:, 0] * span[:, 1]
-        owner = torch.repeat_interleave(torch.arange(ids.shape[0]), per_hinge)
-        rank = torch.arange(owner.shape[0]) - (torch.cumsum(per_hinge, 0) - per_hinge)[owner]
-        ny = span[owner, 1]
-        ix = lo[owner, 0] + torch.div(rank, ny, rounding_mode="floor")
-        iy = lo[owner, 1] + torch.remainder(rank, ny)
-        self.ix0 = int(ix.min()) if ix.numel() else 0
-        self.iy0 = int(iy.min()) if iy.numel() else 0
-        self.stride = (int(iy.max()) - self.iy0 + 1) if iy.numel() else 1
-        key = (ix - self.ix0) * self.stride + (iy - self.iy0)
-        order = torch.argsort(key, stable=True)
-        key, members = key[order], ids[owner[order]]
-        self.keys, counts = torch.unique_consecutive(key, return_counts=True)
-        self.width = int(counts.max()) if counts.numel() else 1
-        starts = torch.cumsum(counts, 0) - counts
-        cell_of = torch.repeat_interleave(torch.arange(self.keys.shape[0]), counts)
-        slot = torch.arange(key.shape[0]) - starts[cell_of]
-        table = torch.full((self.keys.shape[0] + 1, self.width), pad, dtype=torch.int64)
-        table[cell_of, slot] = members
-        self.table = table  # last row: the empty list of cells no hinge reaches
-        # The same lists without padding (CSR): cell c's hinges are members[offsets[c]:offsets[c + 1]].
-        self.members = members
+        self.ix0, self.iy0 = (int(v) for v in lo.min(0).values)
+        self.stride = int(hi[:, 1].max()) - self.iy0 + 1
+        cells = (int(hi[:, 0].max()) - self.ix0 + 1) * self.stride
+        origin = torch.tensor([self.ix0, self.iy0])
+        key, owner = _entries(lo - origin, hi - lo + 1, self.stride, ids,
+                              torch.int32 if cells <= _INT32_CELLS else torch.int64)
+        key, order = torch.sort(key, stable=True)  # stable: within a cell, window shape then hinge order
+        self.members = owner.index_select(0, order)
+        keys, counts = torch.unique_consecutive(key, return_counts=True)
+        self.keys = keys.to(torch.int64)
+        self.width = int(counts.max())
         self.offsets = torch.zeros(self.keys.shape[0] + 2, dtype=torch.int64)
-        self.offsets[1 : self.keys.shape[0] + 1] = torch.cumsum(counts, 0)
+        torch.cumsum(counts, 0, out=self.offsets[1:-1])
         self.offsets[-1] = self.offsets[-2]
+        self._table: torch.Tensor | None = None
+
+    @property
+    def table(self) -> torch.Tensor:
+        """The lists padded to the widest with ``pad``, one row per cell and a last, empty row."""
+        if self._table is None:
+            counts = self.offsets[1:] - self.offsets[:-1]
+            cell_of = torch.repeat_interleave(torch.arange(counts.shape[0]), counts)
+            slot = torch.arange(cell_of.shape[0]) - self.offsets[:-1].index_select(0, cell_of)
+            table = torch.full((counts.shape[0], self.width), self.pad, dtype=torch.int64)
+            table[cell_of, slot] = self.members
+            self._table = table
+        return self._table
 
     def rows(self, xy: torch.Tensor) -> torch.Tensor:
         """The cell (row of ``table``) of each point; the empty last row where no hinge reaches."""
         empty = self.keys.shape[0]
-        if empty == 0:
-            return torch.zeros(xy.shape[0], dtype=torch.int64)
         cells = torch.floor(xy.detach().to(torch.float64) / self.cell).to(torch.int64)
         ix, iy = cells[:, 0] - self.ix0, cells[:, 1] - self.iy0
         key = torch.where((ix >= 0) & (iy >= 0) & (iy < self.stride), ix * self.stride + iy, -1)
-        at = torch.searchsorted(self.keys, key).clamp(max=empty - 1)
-        return torch.where(self.keys[at] == key, at, empty)
+        at = torch.searchsorted(self.keys, key).clamp_(max=empty - 1)
+        return torch.where(self.keys.index_select(0, at) == key, at, empty)
 
     def candidates(self, xy: torch.Tensor) -> torch.Tensor:
         return self.table[self.rows(xy)]
 
-    def pairs(self, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(point, hinge) index pairs, grouped by point: the unpadded ``candidates``."""
-        rows = self.rows(xy)
-        start = self.offsets[rows]
-        count = self.offsets[rows + 1] - start
-        point = torch.repeat_interleave(torch.arange(xy.shape[0]), count)
-        first = torch.cumsum(count, 0) - count
-        at = torch.arange(point.shape[0]) - first[point] + start[point]
-        return point, self.members[at]
-
 
 class HingeIndex:
-    """``candidates(xy)``: (B, K) hinge indices whose window (``reach``) may hold each point."""
+    """``candidates(xy)``: (B, K) hinge indices whose window (``reach``) may hold each point;
+    ``pairs(xy)``: the same without padding, as (point, hinge) pairs."""
 
     def __init__(self, positions: torch.Tensor, reach: torch.Tensor | float) -> None:
         pos = positions.detach().to(torch.float64)
@@ -114,8 +132,15 @@ class HingeIndex:
         r = torch.as_tensor(reach, dtype=torch.float64).expand(self.count).clone()
         self.positions = pos
         self.reach = r
-        self._lists = [_CellLists(pos[members], r[members], members, cell, self.count)
+        self._lists = [_CellLists(pos.index_select(0, members), r.index_select(0, members), members, cell,
+                                  self.count)
                        for members, cell in _levels(r)]
+        # All levels' members in one array (level l's from _bases[l]), so pairs is one gather.
+        self._bases = [0]
+        for lists in self._lists:
+            self._bases.append(self._bases[-1] + lists.members.shape[0])
+        self._members = (torch.cat([lists.members for lists in self._lists]) if len(self._lists) > 1 else
+                         self._lists[0].members if self._lists else torch.zeros(0, dtype=torch.int64))
 
     @property
     def width(self) -> int:
@@ -128,11 +153,23 @@ class HingeIndex:
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
     def pairs(self, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(point, hinge) pairs of every point and each of its candidates, without padding."""
+        """(point, hinge) pairs of every point and each of its candidates, without padding: level by
+        level, within a level grouped by point in point order, each point's hinges in list order."""
+        n = xy.shape[0]
         if not self._lists:
             empty = torch.zeros(0, dtype=torch.int64)
             return empty, empty
-        parts = [lists.pairs(xy) for lists in self._lists]
-        if len(parts) == 1:
-            return parts[0]
-        return torch.cat([p for p, _ in parts]), torch.cat([h for _, h in parts])
+        # One segment per (level, point): its list's start in _members and its length.
+        starts, counts = [], []
+        for base, lists in zip(self._bases, self._lists):
+            rows = lists.rows(xy)
+            start = lists.offsets.index_select(0, rows)
+            counts.append(lists.offsets.index_select(0, rows + 1) - start)
+            starts.append(start + base)
+        start, count = (starts[0], counts[0]) if len(starts) == 1 else (torch.cat(starts), torch.cat(counts))
+        segment = torch.repeat_interleave(count)
+        # pair j of segment s reads _members[start[s] + j - first[s]], first[s] its first pair
+        shift = start - (torch.cumsum(count, 0) - count)
+        at = torch.arange(segment.shape[0]).add_(shift.index_select(0, segment))
+        point = segment if len(starts) == 1 else torch.arange(n).repeat(len(starts)).index_select(0, segment)
+        return point, self._members.index_select(0, at)
