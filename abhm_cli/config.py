@@ -93,7 +93,6 @@ class TrainSettings:
     learning_rate: float = 0.05
     checkpoint_every: int = 500
     warmup_fraction: float = 0.2       # first steps fit weights only (kernels fixed), then everything
-    neighbour_refresh: int = 50        # steps between rebuilds of the hinge spatial hash
     seed: int = 0
     threads: int = 0                   # torch threads; 0 leaves torch's default
 
@@ -118,8 +117,9 @@ class Settings:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = "settings") -> "Settings":
+        """Stored settings (a model file's): keys of retired settings are ignored."""
         settings = cls()
-        _merge(settings, data, source, prefix="")
+        _merge(settings, data, source, prefix="", stored=True)
         settings.validate(source)
         return settings
 
@@ -203,6 +203,8 @@ RULES: dict[str, Rule] = {
     "samples.min_free_per_beam": NOT_NEGATIVE,
     "model.hinge_spacing": POSITIVE,
     "model.placement": Rule(choices=PLACEMENTS),
+    "model.surface_spacing": NOT_NEGATIVE,
+    "model.surface_min_scans": Rule(low=1),
     "model.aggregation_lengthscales": POSITIVE,
     "model.cutoff": Rule(low=0, open_low=True, high=10),  # exp(-50): nothing is left beyond 10 lengthscales
     "model.bounds_margin": NOT_NEGATIVE,
@@ -215,7 +217,6 @@ RULES: dict[str, Rule] = {
     "train.learning_rate": POSITIVE,
     "train.checkpoint_every": Rule(low=1),
     "train.warmup_fraction": Rule(low=0, high=1),
-    "train.neighbour_refresh": Rule(low=1),
     "train.seed": Rule(low=0, high=MAX_SEED, text="an integer in [0, 2**63 - 1]"),
     "train.threads": Rule(low=0, high=1024, text="an integer in [0, 1024] (0: torch's default)"),
 }
@@ -304,19 +305,31 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
     return value
 
 
-def _merge(target: Any, data: Mapping[str, Any], source: str, prefix: str) -> None:
+# Settings older versions wrote and this one no longer has: ignored in stored settings (a model file's,
+# a build directory's config.yaml), refused with the reason when a user gives them.
+RETIRED = {
+    "train.neighbour_refresh": "removed in 0.2: the neighbour lists are rebuilt whenever a hinge has moved "
+                               "beyond its slack, so every step is exact",
+}
+
+
+def _merge(target: Any, data: Mapping[str, Any], source: str, prefix: str, stored: bool = False) -> None:
     if not isinstance(data, Mapping):
         raise UsageError(source, f"{prefix or 'top level'} must be a mapping")
     names = {f.name for f in dataclasses.fields(target)}
     for key, value in data.items():
         where = f"{prefix}{key}"
+        if where in RETIRED:
+            if stored:
+                continue
+            raise UsageError(source, f"setting {where!r} was {RETIRED[where]}; delete it")
         if key not in names:
             near = difflib.get_close_matches(str(key), sorted(names), n=1)
             hint = f" (did you mean '{prefix}{near[0]}'?)" if near else f"; known: {', '.join(sorted(names))}"
             raise UsageError(source, f"unknown setting {where!r}{hint}")
         current = getattr(target, key)
         if dataclasses.is_dataclass(current):
-            _merge(current, value, source, prefix=f"{where}.")
+            _merge(current, value, source, prefix=f"{where}.", stored=stored)
         else:
             setattr(target, key, _coerce(value, _field_type(target, key), f"{source}: {where}"))
 
@@ -397,7 +410,7 @@ def resolve_settings(
     """defaults < base (e.g. a resumed run's settings) < YAML < environment < flags (dotted keys)."""
     settings = Settings()
     if base:
-        _merge(settings, base, "stored settings", prefix="")
+        _merge(settings, base, "stored settings", prefix="", stored=True)
     if config_file is not None:
         _merge(settings, load_yaml(config_file), str(config_file), prefix="")
     _merge(settings, environment_overrides(environ), "environment", prefix="")

@@ -57,6 +57,73 @@ def _param_groups(model: ABHM, lr: float) -> list[dict[str, Any]]:
     return groups
 
 
+class Adam:
+    """Adam (Kingma & Ba) over parameter groups, as torch.optim.Adam computes it.
+
+    Our own because torch.optim imports torch._dynamo on first use (2.5 s of every build, measured),
+    and so that a group whose learning rate is 0 (the kernels during warm-up) costs nothing: its
+    moments start when it starts learning. ``state_dict`` has torch's layout (state by parameter
+    index: step, exp_avg, exp_avg_sq; param_groups with their parameters' indices).
+    """
+
+    def __init__(self, groups: list[dict[str, Any]], betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.param_groups = groups
+        self.betas = betas
+        self.eps = eps
+        self.state: dict[torch.Tensor, dict[str, torch.Tensor]] = {}
+
+    def _params(self) -> list[torch.Tensor]:
+        return [p for group in self.param_groups for p in group["params"]]
+
+    def zero_grad(self) -> None:
+        for p in self._params():
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        beta1, beta2 = self.betas
+        for group in self.param_groups:
+            lr = group["lr"]
+            if lr == 0.0:
+                continue
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                state = self.state.get(p)
+                if state is None:
+                    state = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p),
+                             "exp_avg_sq": torch.zeros_like(p)}
+                    self.state[p] = state
+                state["step"] += 1
+                t = float(state["step"])
+                state["exp_avg"].lerp_(p.grad, 1 - beta1)
+                state["exp_avg_sq"].mul_(beta2).addcmul_(p.grad, p.grad, value=1 - beta2)
+                denom = (state["exp_avg_sq"].sqrt() / math.sqrt(1 - beta2**t)).add_(self.eps)
+                p.addcdiv_(state["exp_avg"], denom, value=-lr / (1 - beta1**t))
+
+    def state_dict(self) -> dict[str, Any]:
+        index = {p: i for i, p in enumerate(self._params())}
+        return {"state": {index[p]: dict(moments) for p, moments in self.state.items()},
+                "param_groups": [{"lr": g["lr"], "name": g["name"], "params": [index[p] for p in g["params"]]}
+                                 for g in self.param_groups]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        params = self._params()
+        groups = state["param_groups"]
+        if [len(g["params"]) for g in groups] != [len(g["params"]) for g in self.param_groups]:
+            raise ValueError("optimiser groups do not match the model's parameters")
+        for group, stored in zip(self.param_groups, groups):
+            group["lr"] = float(stored["lr"])
+        loaded: dict[torch.Tensor, dict[str, torch.Tensor]] = {}
+        for key, moments in state["state"].items():
+            i = int(key)
+            if not 0 <= i < len(params) or set(moments) != {"step", "exp_avg", "exp_avg_sq"}:
+                raise ValueError(f"optimiser state {key!r} does not fit the model")
+            loaded[params[i]] = {k: torch.as_tensor(v) for k, v in moments.items()}
+        self.state = loaded
+
+
 def learning_rate(settings: TrainSettings, step: int) -> float:
     """Exponential decay from the base rate to a tenth of it over the run."""
     return settings.learning_rate * 0.1 ** (step / max(settings.iterations, 1))
@@ -82,7 +149,7 @@ class Trainer:
         self.n = len(samples)
         self.batch = min(settings.batch_size, self.n)
         self.steps_per_epoch = math.ceil(self.n / self.batch)
-        self.optimizer = torch.optim.Adam(_param_groups(model, settings.learning_rate), lr=settings.learning_rate)
+        self.optimizer = Adam(_param_groups(model, settings.learning_rate))
         self.step = 0
         self.history: list[dict[str, float]] = []
         self.table_positions = model.position_mean.detach().clone()
@@ -221,7 +288,7 @@ class Trainer:
         kl = self.model.kl() / self.n
         loss = nll + kl
         self._set_learning_rates(step)
-        self.optimizer.zero_grad(set_to_none=True)
+        self.optimizer.zero_grad()
         loss.backward()
         self.optimizer.step()
         self.step = step + 1

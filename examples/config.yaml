@@ -13,7 +13,9 @@ samples:
   min_free_per_beam: 1
 model:
   hinge_spacing: 0.35
-  placement: grid
+  placement: data
+  surface_spacing: 0.1
+  surface_min_scans: 1
   learn_positions: true
   learn_lengthscales: true
   aggregation_lengthscales: []
@@ -31,7 +33,6 @@ train:
   learning_rate: 0.05
   checkpoint_every: 500
   warmup_fraction: 0.2
-  neighbour_refresh: 50
   seed: 0
   threads: 0
 holdout:

@@ -59,3 +59,17 @@ def test_holdout_specs(spec: str, expected) -> None:
 def test_bad_holdout_specs(spec: str) -> None:
     with pytest.raises(UsageError):
         parse_holdout(spec)
+
+
+def test_retired_settings_are_ignored_when_stored_and_refused_when_given(tmp_path) -> None:
+    from abhm_cli.config import Settings, resolve_settings
+    from abhm_cli.errors import UsageError
+
+    stored = Settings().to_dict()
+    stored["train"]["neighbour_refresh"] = 50  # what 0.1 wrote into model files and config.yaml
+    assert Settings.from_dict(stored).train.iterations == Settings().train.iterations
+    assert resolve_settings(base=stored, environ={}).train.seed == 0
+    config = tmp_path / "old.yaml"
+    config.write_text("train:\n  neighbour_refresh: 50\n")
+    with pytest.raises(UsageError, match="'train.neighbour_refresh' was removed in 0.2"):
+        resolve_settings(config, environ={})

@@ -17,8 +17,8 @@ from tests.conftest import FAULT_FAST
 from tests.faults import error_line, invoke, listing
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-INT_SETTINGS = {"samples.min_free_per_beam", "train.iterations", "train.batch_size", "train.checkpoint_every",
-                "train.neighbour_refresh", "train.seed", "train.threads"}
+INT_SETTINGS = {"samples.min_free_per_beam", "model.surface_min_scans", "train.iterations", "train.batch_size",
+                "train.checkpoint_every", "train.seed", "train.threads"}
 # Numbers without a range rule: only finiteness applies.
 FREE_NUMBERS = ("model.priors.weight_mean", "ros.cloud_z_min", "ros.cloud_z_max")
 

@@ -110,10 +110,23 @@ def surface_hinges(hits: np.ndarray, spacing: float, scans: np.ndarray | None = 
     return centres
 
 
+BITMAP_CELLS = 1 << 26  # a bounding box of at most this many cells is marked in a bitmap, not sorted
+
+
 def swept_cells(origins: np.ndarray, directions: np.ndarray, lengths: np.ndarray, spacing: float,
                 chunk: int = 1 << 21) -> np.ndarray:
     """Centres of the ``spacing`` cells that the segments origin + d * direction, d in [0, length],
-    pass through (sampled every half cell, both ends included), sorted by cell."""
+    pass through (sampled every half cell, both ends included), sorted by cell.
+
+    Cells are marked in a bitmap over the segments' bounding box when it is small (the usual case,
+    no sort), else collected as sorted unique keys, so that one far outlier costs time, not memory."""
+    if lengths.shape[0] == 0:
+        return np.zeros((0, 2))
+    ends = origins + np.maximum(lengths, 0)[:, None] * directions
+    lo = np.floor(np.minimum(origins.min(axis=0), ends.min(axis=0)) / spacing).astype(np.int64)
+    hi = np.floor(np.maximum(origins.max(axis=0), ends.max(axis=0)) / spacing).astype(np.int64)
+    shape = hi - lo + 1
+    bitmap = np.zeros(int(shape[0] * shape[1]), dtype=bool) if shape[0] * shape[1] <= BITMAP_CELLS else None
     step = spacing / 2
     found: list[np.ndarray] = []
     counts = np.floor(np.maximum(lengths, 0) / step).astype(np.int64) + 2
@@ -124,13 +137,19 @@ def swept_cells(origins: np.ndarray, directions: np.ndarray, lengths: np.ndarray
         owner = np.repeat(np.arange(start, stop), n)
         rank = np.arange(owner.shape[0]) - np.repeat(np.cumsum(n) - n, n)
         d = np.minimum(rank * step, lengths[owner])
-        xy = origins[owner] + d[:, None] * directions[owner]
-        found.append(np.unique(_cell_keys(xy, spacing)))
-        if len(found) > 8:
-            found = [np.unique(np.concatenate(found))]
+        cells = np.floor((origins[owner] + d[:, None] * directions[owner]) / spacing).astype(np.int64) - lo
+        if bitmap is not None:
+            bitmap[cells[:, 0] * shape[1] + cells[:, 1]] = True
+        else:
+            found.append(np.unique(_cell_keys((cells + lo + 0.5) * spacing, spacing)))
+            if len(found) > 8:
+                found = [np.unique(np.concatenate(found))]
         start = stop
-    keys = np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
-    return _key_centres(keys, spacing)
+    if bitmap is not None:
+        marked = np.flatnonzero(bitmap)
+        cells = np.stack([marked // shape[1], marked % shape[1]], axis=1) + lo
+        return (cells + 0.5) * spacing
+    return _key_centres(np.unique(np.concatenate(found)), spacing)
 
 
 def occupied_cells(points: np.ndarray, spacing: float) -> np.ndarray:
