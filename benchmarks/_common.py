@@ -35,6 +35,10 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 if str(BENCH) not in sys.path:
     sys.path.insert(0, str(BENCH))
+# A child measuring another revision of the package (``run_in_child(code=...)``) imports it from here.
+CODE_ENV = "ABHM_BENCH_CODE"
+if os.environ.get(CODE_ENV):
+    sys.path.insert(0, os.environ[CODE_ENV])
 
 INTEL = REPO.parent / "shared" / "data" / "intel" / "intel.gfs.log"
 RESULTS = REPO / "benchmarks" / "results"
@@ -207,18 +211,21 @@ def _warm_up(spec: dict[str, Any]) -> None:
         build_task({**spec, "flags": flags, "out": str(Path(tmp) / "model")})
 
 
-def run_in_child(module: str, function: str, spec: dict[str, Any], *, timeout: float | None = None) -> dict[str, Any]:
+def run_in_child(module: str, function: str, spec: dict[str, Any], *, timeout: float | None = None,
+                 code: Path | None = None) -> dict[str, Any]:
     """``benchmarks/<module>.py:<function>(spec)`` in a fresh interpreter; its JSON-able return value.
 
-    The child's own import time is not part of anything it measures.
+    The child's own import time is not part of anything it measures. ``code``: a folder holding
+    another revision's ``abhm_cli`` (``checkout``), imported by the child instead of this one.
     """
     task = json.dumps({"module": module, "function": function, "spec": spec})
+    env = {**os.environ, CODE_ENV: str(code)} if code is not None else None
     with tempfile.TemporaryDirectory(prefix="abhm-bench-") as tmp:
         out_path, err_path = Path(tmp) / "out.json", Path(tmp) / "stderr.txt"
         with open(err_path, "w") as err:
             proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", str(out_path)],
                                   input=task, text=True, stdout=subprocess.DEVNULL, stderr=err, timeout=timeout,
-                                  cwd=REPO)
+                                  cwd=REPO, env=env)
         if proc.returncode != 0 or not out_path.exists():
             tail = err_path.read_text()[-3000:]
             raise RuntimeError(f"benchmark child {module}.{function} failed (exit {proc.returncode}):\n{tail}")
@@ -245,6 +252,17 @@ def _json_default(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
     raise TypeError(type(value))
+
+
+def checkout(revision: str, into: Path) -> Path:
+    """The package as it was at ``revision`` (git archive of abhm_cli/ into ``into``), for measuring
+    the current code against it in the same run."""
+    into.mkdir(parents=True, exist_ok=True)
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", revision, "abhm_cli"], capture_output=True, check=False)
+    if archive.returncode != 0:
+        raise RuntimeError(f"git archive {revision} failed (a shallow clone?): {archive.stderr.decode()[-300:]}")
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
+    return into
 
 
 # -- the validation split inside the training scans ----------------------------------------------

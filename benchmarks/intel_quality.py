@@ -2,11 +2,17 @@
 
     .venv/bin/python benchmarks/intel_quality.py [--iterations N] [--hinge-spacing S] [--set KEY=VALUE]
     .venv/bin/python benchmarks/intel_quality.py --baselines ogm        # quicker: the grid only
+    .venv/bin/python benchmarks/intel_quality.py --against none          # without the side-by-side run
 
 Builds with default settings and `--holdout blocks:0.1:40 --seed 0`, evaluates every method on the
 same held-out test points (GUIDE §5; evaluate seed 0), the paper's Table 3 layout, with ABHM's
 reliability table, and scores every method's map at 0.05 m against a counting grid of the training
 scans (GUIDE §8: wall precision, recall and occupied-area ratio; the grid is the reference).
+Then, side by side in the same run (`--against REV`, default 275558b, the code before the 4x
+speed-up of issue 9; `git archive` of its abhm_cli/ into a temporary folder): a default build of
+that revision and of this tree, each in a fresh process, alternating, for each split seed of
+`--seeds` (default 0,1,2: the held-out blocks differ, so one split's figure moves by more than the
+margins between methods), with AUC / MNLL / ECE, build time and the speed-up.
 Writes benchmarks/results/NAME.{json,md} (default NAME intel_quality).
 Needs ../shared/data/intel/intel.gfs.log (development checkouts only); exits 0 with a note if absent.
 """
@@ -18,8 +24,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _common import INTEL, INTEL_PROTOCOL, fmt, intel_flags, intel_missing, machine, markdown_table, parse_sets, \
-    workspace, write_results
+from _common import INTEL, INTEL_PROTOCOL, checkout, fmt, intel_flags, intel_missing, machine, markdown_table, \
+    parse_sets, run_in_child, workspace, write_results
 
 PAPER = {"auc": 0.994, "mnll": 0.093, "hinges": 7200, "points": 300_000, "minutes": 10, "gpu": "GTX 1080 Ti"}
 
@@ -30,6 +36,47 @@ def walls(row: dict[str, Any]) -> list[str]:
             fmt(figures.get("wall_recall"), 3), fmt(figures.get("area_ratio"), 2)]
 
 
+def side_by_side(revision: str, seeds: list[int], flags: dict[str, Any], tmp: Path) -> list[dict[str, Any]]:
+    """Default builds of ``revision`` and of this tree per seed, each in a fresh process, alternating."""
+    code = checkout(revision, tmp / "baseline_code")
+    runs = []
+    for i, seed in enumerate(seeds):
+        row: dict[str, Any] = {"seed": seed}
+        order = [("baseline", code), ("current", None)]
+        for name, where in (order if i % 2 == 0 else order[::-1]):
+            spec = {"logs": [str(INTEL)], "flags": {**flags, "train.seed": seed}, "out": str(tmp / f"{name}{seed}"),
+                    "test": "held-out"}
+            row[name] = run_in_child("_common", "build_task", spec, code=where)
+        row["speedup"] = row["baseline"]["build_seconds"] / row["current"]["build_seconds"]
+        runs.append(row)
+        print(f"seed {seed}: baseline {row['baseline']['build_seconds']:.1f} s AUC {row['baseline']['auc']:.4f} "
+              f"MNLL {row['baseline']['mnll']:.4f}; current {row['current']['build_seconds']:.1f} s "
+              f"AUC {row['current']['auc']:.4f} MNLL {row['current']['mnll']:.4f}; x{row['speedup']:.2f}", flush=True)
+    return runs
+
+
+def side_by_side_lines(revision: str, runs: list[dict[str, Any]]) -> list[str]:
+    rows = []
+    for r in runs:
+        b, c = r["baseline"], r["current"]
+        rows.append([r["seed"], fmt(b["build_seconds"], 1), fmt(c["build_seconds"], 1), f"x{r['speedup']:.2f}",
+                     f"{fmt(b['auc'])} / {fmt(c['auc'])}", f"{c['auc'] - b['auc']:+.4f}",
+                     f"{fmt(b['mnll'])} / {fmt(c['mnll'])}", f"{c['mnll'] - b['mnll']:+.4f}",
+                     f"{fmt(b['ece'])} / {fmt(c['ece'])}", f"{b['steps']} / {c['steps']}"])
+    speedups = [r["speedup"] for r in runs]
+    d_auc = [r["current"]["auc"] - r["baseline"]["auc"] for r in runs]
+    d_mnll = [r["current"]["mnll"] - r["baseline"]["mnll"] for r in runs]
+    return [
+        f"## Against {revision}, side by side", "",
+        "Default build (ingest, training, writing) of each revision in a fresh process, alternating, on the same "
+        "machine in this run; each split seed scored on its own held-out blocks.", "",
+        *markdown_table(["split seed", f"build s ({revision})", "build s (now)", "speed-up", "AUC then / now", "ΔAUC",
+                         "MNLL then / now", "ΔMNLL", "ECE then / now", "steps then / now"], rows), "",
+        f"Speed-up x{min(speedups):.2f} to x{max(speedups):.2f}; ΔAUC {min(d_auc):+.4f} to {max(d_auc):+.4f}, "
+        f"ΔMNLL {min(d_mnll):+.4f} to {max(d_mnll):+.4f} over {len(runs)} split seeds.", "",
+    ]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int)
@@ -38,6 +85,8 @@ def main() -> int:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="any setting by its dotted name, e.g. samples.free_per_metre=0.5")
     parser.add_argument("--name", default="intel_quality")
+    parser.add_argument("--against", default="275558b", help="revision to time side by side ('none': skip)")
+    parser.add_argument("--seeds", default="0,1,2", help="split seeds of the side-by-side builds")
     args = parser.parse_args()
     if intel_missing():
         return 0
@@ -57,6 +106,8 @@ def main() -> int:
         report = evaluate(open_model(result.model_path), [INTEL], tmp / "report",
                           options=EvaluateOptions(seed=0, baselines=baselines))
         evaluate_seconds = time.monotonic() - started
+        against = [] if args.against == "none" else side_by_side(
+            args.against, [int(v) for v in args.seeds.split(",")], flags, tmp)
     rows = report.data["results"]
     rows[0]["build_seconds"] = build_seconds
     abhm = rows[0]
@@ -69,6 +120,7 @@ def main() -> int:
         "results": rows, "paper_abhm_intel": PAPER,
         "abhm_ahead_of_all": all(abhm["auc"] > r["auc"] and abhm["mnll"] < r["mnll"] for r in rows[1:]),
         "map": {k: v for k, v in report.data["map"].items() if k != "definitions"},
+        "against": {"revision": args.against, "runs": against} if against else None,
     }
     table = [[r["method"], fmt(r["auc"]), fmt(r["mnll"]), fmt(r["ece"]), fmt(r["build_seconds"], 1), *walls(r)]
              for r in rows]
@@ -95,7 +147,8 @@ def main() -> int:
         f"MNLL {abhm['mnll'] - PAPER['mnll']:+.4f}. ABHM ahead of every baseline on AUC and MNLL: "
         f"{data['abhm_ahead_of_all']}.", "",
         "ABHM reliability (predicted vs observed occupancy by bin):", "",
-        *markdown_table(["p bin", "points", "mean predicted", "observed"], reliability),
+        *markdown_table(["p bin", "points", "mean predicted", "observed"], reliability), "",
+        *(side_by_side_lines(args.against, against) if against else []),
     ]
     write_results(args.name, data, md)
     return 0

@@ -139,3 +139,35 @@ def test_frozen_variants_have_no_trainable_kernel_parameters() -> None:
     trainable = {n for n, p in model.named_parameters() if p.requires_grad}
     assert trainable == {"weight_mean", "weight_rho"}  # the bias stays at the occupied fraction
     assert model.bias_mean.item() == pytest.approx(math.log(0.3 / 0.7), rel=1e-5)
+
+
+@pytest.mark.parametrize("bitmap", [True, False])
+def test_swept_cells_are_every_cell_the_segments_pass_through(bitmap: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    from abhm_cli.model import hinges
+
+    if not bitmap:
+        monkeypatch.setattr(hinges, "BITMAP_CELLS", 0)  # the sorted-keys path a far outlier takes
+    rng = np.random.default_rng(0)
+    origins = rng.uniform(-5, 5, (300, 2))
+    angle = rng.uniform(0, 2 * np.pi, 300)
+    directions = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    lengths = rng.uniform(0, 4, 300)
+    got = {tuple(c) for c in np.floor(hinges.swept_cells(origins, directions, lengths, 0.3, chunk=97) / 0.3).astype(int)}
+    expected = set()
+    for o, d, n in zip(origins, directions, lengths):
+        for t in np.append(np.arange(0, n, 0.15), n):
+            expected.add(tuple(np.floor((o + t * d) / 0.3).astype(int)))
+    assert got == expected
+
+
+def test_data_placement_follows_the_samples_not_their_bounding_box() -> None:
+    from abhm_cli.model.build import plan_hinges
+    from abhm_cli.scan import FreeSegments, LabelledPoints, Samples
+
+    hits = LabelledPoints(np.zeros(3), np.array([0.0, 0.05, 1e4]), np.array([0.0, 0.0, 1e4]), np.ones(3), np.arange(3))
+    free = FreeSegments(np.zeros(1, np.int32), np.ones(1, np.float32), np.zeros(1, np.float32), np.full(1, 2.0, np.float32),
+                        np.full(1, 2, np.int32), np.zeros(1), np.full(1, -2.0), np.zeros(1))
+    plan = plan_hinges(Samples(hits, free), (-3.0, -1.0, 1e4 + 1, 1e4 + 1), ModelSettings(), 0)
+    # a handful of open cells along the segment and at the hits, two surface cells: not 1e9 cells of a box
+    assert 8 <= plan.open_hinges <= 12 and plan.surface_hinges == 2
+    assert set(np.round(plan.spacing, 6)) == {0.35, 0.1}

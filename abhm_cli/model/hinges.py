@@ -114,7 +114,7 @@ BITMAP_CELLS = 1 << 26  # a bounding box of at most this many cells is marked in
 
 
 def swept_cells(origins: np.ndarray, directions: np.ndarray, lengths: np.ndarray, spacing: float,
-                chunk: int = 1 << 21) -> np.ndarray:
+                chunk: int = 1 << 18) -> np.ndarray:
     """Centres of the ``spacing`` cells that the segments origin + d * direction, d in [0, length],
     pass through (sampled every half cell, both ends included), sorted by cell.
 
@@ -122,34 +122,42 @@ def swept_cells(origins: np.ndarray, directions: np.ndarray, lengths: np.ndarray
     no sort), else collected as sorted unique keys, so that one far outlier costs time, not memory."""
     if lengths.shape[0] == 0:
         return np.zeros((0, 2))
-    ends = origins + np.maximum(lengths, 0)[:, None] * directions
-    lo = np.floor(np.minimum(origins.min(axis=0), ends.min(axis=0)) / spacing).astype(np.int64)
-    hi = np.floor(np.maximum(origins.max(axis=0), ends.max(axis=0)) / spacing).astype(np.int64)
-    shape = hi - lo + 1
-    bitmap = np.zeros(int(shape[0] * shape[1]), dtype=bool) if shape[0] * shape[1] <= BITMAP_CELLS else None
-    step = spacing / 2
+    lengths = np.maximum(lengths, 0)
+    ends = origins + lengths[:, None] * directions
+    lo = np.floor(np.minimum(origins.min(axis=0), ends.min(axis=0)) / spacing)
+    hi = np.floor(np.maximum(origins.max(axis=0), ends.max(axis=0)) / spacing)
+    nx, ny = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
+    bitmap = np.zeros(nx * ny, dtype=bool) if nx * ny <= BITMAP_CELLS else None
+    # in cell units relative to the box, so each sample is one multiply-add per axis
+    ox, oy = origins[:, 0] / spacing - lo[0], origins[:, 1] / spacing - lo[1]
+    step = 0.5
+    ux, uy = directions[:, 0] * step, directions[:, 1] * step
+    counts = np.floor(lengths / (spacing * step)).astype(np.int64) + 1
+    last = lengths / spacing
     found: list[np.ndarray] = []
-    counts = np.floor(np.maximum(lengths, 0) / step).astype(np.int64) + 2
-    start = 0
-    while start < lengths.shape[0]:
-        stop = start + max(1, int(np.searchsorted(np.cumsum(counts[start:]), chunk)))
+    total = np.cumsum(counts)
+    cuts = np.searchsorted(total, np.arange(chunk, int(total[-1]), chunk), side="right")
+    edges = np.unique(np.concatenate([[0], cuts, [lengths.shape[0]]]))
+    for start, stop in zip(edges[:-1].tolist(), edges[1:].tolist()):
         n = counts[start:stop]
         owner = np.repeat(np.arange(start, stop), n)
-        rank = np.arange(owner.shape[0]) - np.repeat(np.cumsum(n) - n, n)
-        d = np.minimum(rank * step, lengths[owner])
-        cells = np.floor((origins[owner] + d[:, None] * directions[owner]) / spacing).astype(np.int64) - lo
+        k = np.arange(owner.shape[0]) - np.repeat(np.cumsum(n) - n, n)
+        ix = np.floor(ox[owner] + k * ux[owner]).astype(np.int64)
+        iy = np.floor(oy[owner] + k * uy[owner]).astype(np.int64)
+        # the far end of each segment too (the samples stop up to half a cell before it)
+        ex = np.floor(ox[start:stop] + last[start:stop] * directions[start:stop, 0]).astype(np.int64)
+        ey = np.floor(oy[start:stop] + last[start:stop] * directions[start:stop, 1]).astype(np.int64)
+        ix, iy = np.concatenate([ix, ex]), np.concatenate([iy, ey])
+        np.clip(ix, 0, nx - 1, out=ix)
+        np.clip(iy, 0, ny - 1, out=iy)
         if bitmap is not None:
-            bitmap[cells[:, 0] * shape[1] + cells[:, 1]] = True
+            bitmap[ix * ny + iy] = True
         else:
-            found.append(np.unique(_cell_keys((cells + lo + 0.5) * spacing, spacing)))
+            found.append(np.unique(ix * ny + iy))
             if len(found) > 8:
                 found = [np.unique(np.concatenate(found))]
-        start = stop
-    if bitmap is not None:
-        marked = np.flatnonzero(bitmap)
-        cells = np.stack([marked // shape[1], marked % shape[1]], axis=1) + lo
-        return (cells + 0.5) * spacing
-    return _key_centres(np.unique(np.concatenate(found)), spacing)
+    flat = np.flatnonzero(bitmap) if bitmap is not None else np.unique(np.concatenate(found))
+    return np.stack([(flat // ny + lo[0] + 0.5) * spacing, (flat % ny + lo[1] + 0.5) * spacing], axis=1)
 
 
 def occupied_cells(points: np.ndarray, spacing: float) -> np.ndarray:
