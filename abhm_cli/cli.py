@@ -220,7 +220,7 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
     base = pipeline.stored_settings(out_dir) if resume else None
     settings = _settings(config, flags, base)
     result = pipeline.build(list(logs), out_dir, settings, force=force, resume=resume,
-                            progress=Progress(settings.train.iterations))
+                            progress=Progress(settings.train.iterations or 0))
     _report_input(result.sample_stats)
     _info(f"held out {result.held_out_scans} scans; trained on {result.train_samples} of {result.samples} samples "
           f"with {result.hinges} hinges, {result.train.steps} steps in {result.train.seconds:.1f} s"

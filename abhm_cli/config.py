@@ -53,7 +53,7 @@ class RosSettings:
 class SampleSettings:
     max_range: float = 40.0          # beams at or beyond this are no-return: free points only
     free_per_metre: float = 0.5      # free samples per metre of beam, drawn uniformly at random
-    hit_margin: float = 0.1          # free samples stop this far before the hit
+    hit_margin: float = 0.05         # free samples stop this far before the hit
     no_return_free_cap: float = 10.0  # a no-return beam gives free points up to this distance
     min_free_per_beam: int = 1
 
@@ -88,7 +88,8 @@ class ModelSettings:
 
 @dataclass
 class TrainSettings:
-    iterations: int = 3000
+    # SVI steps; null: max(1000, 10 passes over the training samples), see train.auto_iterations
+    iterations: int | None = None
     batch_size: int = 4096
     learning_rate: float = 0.05
     checkpoint_every: int = 500
@@ -212,7 +213,7 @@ RULES: dict[str, Rule] = {
     "model.priors.lengthscale": Rule(low=0, open_low=True, optional=True),
     "model.priors.gamma_shape": POSITIVE,
     "model.priors.position_var": Rule(low=0, open_low=True, optional=True),
-    "train.iterations": NOT_NEGATIVE,
+    "train.iterations": Rule(low=0, optional=True),
     "train.batch_size": Rule(low=1),
     "train.learning_rate": POSITIVE,
     "train.checkpoint_every": Rule(low=1),

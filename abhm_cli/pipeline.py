@@ -321,7 +321,7 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
     model = make_model(plan, settings.model, train.occupied_fraction)
     trainer = Trainer(model, train, settings.train, checkpoint)
     if progress:
-        progress.total = settings.train.iterations
+        progress.total = trainer.iterations
     result = trainer.train(progress, resume=resume)
 
     elbo = history_array(result.history)

@@ -9,11 +9,13 @@ positions, and a resumed run ends with the same posterior as an uninterrupted on
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -32,6 +34,7 @@ HISTORY_EVERY = 10
 SLACK_FRACTION = 0.25  # of a hinge's radius: how far a drawn position may be from the neighbour lists' one
 _EPOCH_STREAM = 0x5EED0001
 _NOISE_STREAM = 0x5EED0002
+_POINTS_STREAM = 0x5EED0003
 
 
 @dataclass
@@ -124,9 +127,32 @@ class Adam:
         self.state = loaded
 
 
-def learning_rate(settings: TrainSettings, step: int) -> float:
-    """Exponential decay from the base rate to a tenth of it over the run."""
-    return settings.learning_rate * 0.1 ** (step / max(settings.iterations, 1))
+AUTO_MIN_STEPS = 1000
+AUTO_PASSES = 10
+
+
+def auto_iterations(samples: int, batch: int) -> int:
+    """Steps when ``train.iterations`` is null: at least AUTO_MIN_STEPS, and AUTO_PASSES passes over the
+    training samples, so a map with more data (more hinges to fit) trains proportionally longer.
+
+    Measured on Intel (394k samples: 96 steps a pass, so 1000 steps), held-out blocks of seeds 0 / 1:
+    1000 steps AUC 0.9914 / 0.9917, MNLL 0.110 / 0.121; 1500 steps 0.9920 / 0.9926, 0.106 / 0.114;
+    3000 steps 0.9917 (seed 0), 0.105; the code before (3000 steps) 0.9876 / 0.9901, 0.133 / 0.127.
+    """
+    return max(AUTO_MIN_STEPS, math.ceil(AUTO_PASSES * samples / max(batch, 1)))
+
+
+def learning_rate(settings: TrainSettings, step: int, iterations: int) -> float:
+    """Exponential decay from the base rate to a tenth of it over the run's ``iterations`` steps."""
+    return settings.learning_rate * 0.1 ** (step / max(iterations, 1))
+
+
+class _Batch(NamedTuple):
+    step: int
+    xy: torch.Tensor
+    y: torch.Tensor
+    index: HingeIndex
+    pairs: tuple[torch.Tensor, torch.Tensor]
 
 
 class Trainer:
@@ -149,6 +175,7 @@ class Trainer:
         self.n = len(samples)
         self.batch = min(settings.batch_size, self.n)
         self.steps_per_epoch = math.ceil(self.n / self.batch)
+        self.iterations = settings.iterations if settings.iterations is not None else auto_iterations(self.n, self.batch)
         self.optimizer = Adam(_param_groups(model, settings.learning_rate))
         self.step = 0
         self.history: list[dict[str, float]] = []
@@ -156,6 +183,8 @@ class Trainer:
         self.table_slack = self._slack()
         self.table = HingeIndex(self.table_positions, model.hinge_radius + self.table_slack)
         self.rebuilds = 0
+        self._pool: ThreadPoolExecutor | None = None
+        self._ahead: Future[_Batch] | None = None
         self._epoch = -1
         self._perm = torch.zeros(0, dtype=torch.int64)
 
@@ -252,8 +281,8 @@ class Trainer:
         return xy, y
 
     def _set_learning_rates(self, step: int) -> None:
-        warm = step < int(self.settings.warmup_fraction * self.settings.iterations)
-        lr = learning_rate(self.settings, step)
+        warm = step < int(self.settings.warmup_fraction * self.iterations)
+        lr = learning_rate(self.settings, step, self.iterations)
         for group in self.optimizer.param_groups:
             group["lr"] = 0.0 if (group["name"] == "kernels" and warm) else lr
 
@@ -276,15 +305,34 @@ class Trainer:
                 self.rebuilds += 1
         return self.table
 
+    def _batch(self, step: int, index: HingeIndex) -> _Batch:
+        """The minibatch of ``step`` and its neighbour pairs under ``index``: a function of the seed,
+        the step and the index only, so it can be prepared while the step before runs."""
+        xy, y = self._points(self._batch_indices(step), _generator(_POINTS_STREAM, self.settings.seed, step))
+        return _Batch(step, xy, y, index, index.pairs(xy))
+
+    def _next_batch(self, step: int) -> _Batch:
+        """The batch of ``step``: the one prepared ahead when it was made for this step and the current
+        neighbour lists, else made now; then the next one is started in the background."""
+        index = self._neighbours()
+        ready = self._ahead.result() if self._ahead is not None else None
+        self._ahead = None
+        if ready is None or ready.step != step:
+            ready = self._batch(step, index)
+        elif ready.index is not index:  # the lists were rebuilt since: same points, new pairs
+            ready = _Batch(step, ready.xy, ready.y, index, index.pairs(ready.xy))
+        if self._pool is not None and step + 1 < self.iterations:
+            self._ahead = self._pool.submit(self._batch, step + 1, index)
+        return ready
+
     def run_step(self) -> dict[str, float]:
         step = self.step
-        idx = self._batch_indices(step)
         noise = _generator(_NOISE_STREAM, self.settings.seed, step)
         table, _ = self.model.hinge_table(noise)
-        xy, y = self._points(idx, noise)
-        mean, var = self.model.logit_moments(xy, self._neighbours().pairs(xy), table=table)
+        batch = self._next_batch(step)
+        mean, var = self.model.logit_moments(batch.xy, batch.pairs, table=table)
         logits = mean + var.sqrt() * torch.randn(mean.shape, generator=noise)
-        nll = torch.nn.functional.binary_cross_entropy_with_logits(logits, y, reduction="mean")
+        nll = torch.nn.functional.binary_cross_entropy_with_logits(logits, batch.y, reduction="mean")
         kl = self.model.kl() / self.n
         loss = nll + kl
         self._set_learning_rates(step)
@@ -299,8 +347,16 @@ class Trainer:
         if resume and self.checkpoint.exists():
             self.load_checkpoint()
             resumed_from = self.step
-        if self.settings.threads:
-            torch.set_num_threads(self.settings.threads)
+        # train.threads 0 (auto) on a machine with two or more cores: one torch thread runs the step and
+        # a second core prepares the next batch (points and neighbour pairs) meanwhile. The ops of a
+        # step are too small for torch's own threads to pay (measured: 14.2 ms a step with 2 torch
+        # threads, 17.3 with 1, on Intel); results are the same either way.
+        threads = self.settings.threads or (1 if (os.cpu_count() or 1) > 1 else 0)
+        previous_threads = torch.get_num_threads()
+        if threads:
+            torch.set_num_threads(threads)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-batch") \
+            if (os.cpu_count() or 1) > 1 else None
         start = time.monotonic()
         if progress:
             progress.begin(self.step)
@@ -309,16 +365,20 @@ class Trainer:
         interrupted = threading.Event()
         try:
             with interrupts.soft(interrupted.set):
-                while self.step < self.settings.iterations and not interrupted.is_set():
+                while self.step < self.iterations and not interrupted.is_set():
                     record = self.run_step()
                     check_divergence(self, record)
-                    if self.step % HISTORY_EVERY == 0 or self.step == self.settings.iterations:
+                    if self.step % HISTORY_EVERY == 0 or self.step == self.iterations:
                         self.history.append(record)
                     if progress:
                         progress.update(self.step, record["elbo"], self.batch)
                     if self.step % self.settings.checkpoint_every == 0:
                         self.save_checkpoint()
         finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+                self._pool, self._ahead = None, None
+            torch.set_num_threads(previous_threads)
             if progress:
                 progress.close()
         self.save_checkpoint()

@@ -135,7 +135,7 @@ def main() -> int:
         f"Split: {INTEL_PROTOCOL}; {result.held_out_scans} held-out scans, "
         f"{data['test_points']['count']} test points.",
         f"ABHM: {result.hinges} hinges (spacing {settings.model.hinge_spacing} m), {result.train_samples} training "
-        f"samples of {result.samples}, {settings.train.iterations} iterations, free points "
+        f"samples of {result.samples}, {result.train.steps} steps, free points "
         f"{settings.samples.free_per_metre} per metre.", "",
         *markdown_table(["method", "AUC", "MNLL", "ECE", "build s", "occupied cells", "wall precision",
                          "wall recall", "area ratio"], table), "",

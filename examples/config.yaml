@@ -8,7 +8,7 @@ input:
 samples:
   max_range: 40.0
   free_per_metre: 0.5
-  hit_margin: 0.1
+  hit_margin: 0.05
   no_return_free_cap: 10.0
   min_free_per_beam: 1
 model:
@@ -28,7 +28,7 @@ model:
     gamma_shape: 2.0
     position_var: null
 train:
-  iterations: 3000
+  iterations: null
   batch_size: 4096
   learning_rate: 0.05
   checkpoint_every: 500
