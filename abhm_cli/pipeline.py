@@ -28,7 +28,7 @@ from abhm_cli.formats.csv_points import read_points, write_points
 from abhm_cli.formats.csv_scans import read_csv_scans
 from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.model_npz import load_model, save_model
-from abhm_cli.formats.ros import RosOptions, RosStats, is_ros_log, read_ros_scans
+from abhm_cli.ros import RosOptions, RosStats, is_ros_log, read_ros_scans
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model
 from abhm_cli.model.priors import Priors
@@ -310,7 +310,7 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
     from abhm_cli.formats.carmen import write_carmen
     from abhm_cli.formats.csv_scans import write_csv_scans
     from abhm_cli.formats.ground_truth import save_ground_truth
-    from abhm_cli.formats.ros_write import write_ros_log
+    from abhm_cli.ros import write_ros_log
     from abhm_cli.simulate import simulate
 
     fmt = log_format or SUFFIX_FORMATS.get(out.suffix.lower()) or ("ros2-mcap" if not out.suffix else None)
@@ -339,9 +339,9 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
 
 # -- inspect -----------------------------------------------------------------------------------
 def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
-    """What ``build`` would read: the ROS report of abhm_cli.inspect for ROS logs, a scan summary
+    """What ``build`` would read: the ROS report of abhm_cli.ros.inspect for ROS logs, a scan summary
     for CARMEN / CSV logs and the point counts of labelled-point files."""
-    from abhm_cli.inspect import inspect_logs
+    from abhm_cli.ros import inspect_logs
 
     inputs = describe_inputs(paths)
     report: dict[str, Any] = {"files": []}
@@ -383,7 +383,7 @@ def _scan_summary(scans: Iterator[Scan]) -> dict[str, Any]:
 
 
 def format_inspection(report: dict[str, Any]) -> str:
-    from abhm_cli.inspect import format_inspect
+    from abhm_cli.ros import format_inspect
 
     lines: list[str] = []
     for entry in report["files"]:

@@ -13,8 +13,8 @@ process whose peak resident memory is reported: it does not grow with the log's 
 ``--stages`` times the stages of one read separately (best of ``--repeat``, cumulative where a
 stage includes the one before): the raw message walk of the scan topic, + decoding into scan
 records, the pose pass alone (tf), the whole ``read_ros_scans``, the sampler on scans held in
-memory, and the whole ingest (reader and sampler threads together). It reaches into private
-functions of ``abhm_cli.formats.ros`` on purpose: it is a profile, not an API.
+memory, and the whole ingest (reader and sampler threads together), all through the public names
+of ``abhm_cli.ros``.
 """
 
 from __future__ import annotations
@@ -34,8 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from _common import peak_rss_mb  # noqa: E402
-from abhm_cli.formats.ros import RosOptions, RosStats, read_ros_scans  # noqa: E402
-from abhm_cli.formats.ros_write import CONTAINERS, write_ros_log  # noqa: E402
+from abhm_cli.ros import CONTAINERS, RosOptions, RosStats, read_ros_scans, write_ros_log  # noqa: E402
 from abhm_cli.scan import Scan  # noqa: E402
 
 NAMES = {"ros1": "log.bag", "ros2-sqlite3": "log_db3", "ros2-mcap": "log_mcap", "mcap": "log.mcap",
@@ -90,8 +89,8 @@ def time_stages(path: Path, repeat: int) -> dict[str, float]:
     """Seconds of each stage of a read of ``path`` (best of ``repeat``); see the module docstring."""
     import rosbags.highlevel  # noqa: F401
 
+    from abhm_cli import ros
     from abhm_cli.config import SampleSettings
-    from abhm_cli.formats import ros
     from abhm_cli.samples import build_samples
 
     def walk() -> None:
@@ -101,7 +100,7 @@ def time_stages(path: Path, repeat: int) -> dict[str, float]:
 
     def records() -> None:
         with ros.open_ros_logs([path]) as logs:
-            for _ in ros._decoded_scans(logs[0], "/scan", ros.LASERSCAN, RosStats()):
+            for _ in ros.decoded_scans(logs[0], "/scan", ros.LASERSCAN, RosStats()):
                 pass
 
     def poses() -> None:

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from abhm_cli.formats.ros import read_transforms
-from abhm_cli.poses import (
+from abhm_cli.ros import read_transforms
+from abhm_cli.ros.tf import (
     TransformBuffer,
     compose,
     invert,

@@ -8,9 +8,7 @@ import numpy as np
 import pytest
 
 from abhm_cli.errors import InputError
-from abhm_cli.formats.ros import RosOptions
-from abhm_cli.formats.ros_write import write_ros_log
-from abhm_cli.inspect import format_inspect, inspect_logs
+from abhm_cli.ros import RosOptions, format_inspect, inspect_logs, typestore, write_ros_log
 from abhm_cli.scan import Scan
 
 
@@ -78,9 +76,7 @@ def test_partial_pose_coverage_is_warned(tmp_path: Path) -> None:
 def test_several_scan_topics_and_no_poses(tmp_path: Path) -> None:
     from rosbags.rosbag2 import Writer
 
-    from abhm_cli.formats.ros_write import ros2_typestore
-
-    store = ros2_typestore()
+    store = typestore("ros2_humble")
     t = store.types
     path = tmp_path / "two"
     with Writer(path, version=9) as writer:

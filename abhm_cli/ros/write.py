@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from abhm_cli.atomic import atomic_path
+from abhm_cli.ros.messages import LASERSCAN, ODOMETRY, POINTCLOUD2, TFMESSAGE, RawMessage, typestore
 from abhm_cli.scan import Scan
 
 CONTAINERS = ("ros1", "ros2-sqlite3", "ros2-mcap", "mcap", "mcap-ros1")
@@ -27,30 +28,7 @@ MESSAGES = ("laserscan", "pointcloud2")
 
 SCAN_TOPIC, ODOM_TOPIC, TF_TOPIC, TF_STATIC_TOPIC = "/scan", "/odom", "/tf", "/tf_static"
 ODOM_FRAME, BASE_FRAME, LASER_FRAME = "odom", "base_link", "laser"
-
-LASERSCAN = "sensor_msgs/msg/LaserScan"
-POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
-ODOMETRY = "nav_msgs/msg/Odometry"
-TFMESSAGE = "tf2_msgs/msg/TFMessage"
-TFMESSAGE_DEF = "geometry_msgs/TransformStamped[] transforms\n"
-
-
-def ros1_typestore() -> Any:
-    """The Noetic typestore with ``tf2_msgs/msg/TFMessage`` and the old ``tf/msg/tfMessage`` added
-    (Noetic's store lacks both)."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    store = get_typestore(Stores.ROS1_NOETIC)
-    for name in (TFMESSAGE, "tf/msg/tfMessage"):
-        if name not in store.types:
-            store.register(get_types_from_msg(TFMESSAGE_DEF, name))
-    return store
-
-
-def ros2_typestore() -> Any:
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_HUMBLE)
+ROS1_TYPESTORE, ROS2_TYPESTORE = "ros1_noetic", "ros2_humble"  # the definitions written
 
 
 def write_ros_log(
@@ -72,7 +50,7 @@ def write_ros_log(
     if message not in MESSAGES:
         raise ValueError(f"message must be one of {', '.join(MESSAGES)}, not {message!r}")
     ros1 = container in ("ros1", "mcap-ros1")
-    store = ros1_typestore() if ros1 else ros2_typestore()
+    store = typestore(ROS1_TYPESTORE if ros1 else ROS2_TYPESTORE)
     build = _Builder(store, ros1, message, laser_offset)
     topics = [
         (SCAN_TOPIC, POINTCLOUD2 if message == "pointcloud2" else LASERSCAN),
@@ -93,9 +71,6 @@ def write_ros_log(
             _write_bare_mcap(tmp, store, topics, records, ros1=ros1)
 
 
-Record = tuple[str, int, bytes]  # topic, log time (ns), serialised message
-
-
 class _Builder:
     """Turns scans into serialised messages for one typestore and serialisation."""
 
@@ -107,19 +82,19 @@ class _Builder:
         self.types = store.types
         self.serialize: Callable[[object, str], Any] = store.serialize_ros1 if ros1 else store.serialize_cdr
 
-    def records(self, scans: list[Scan]) -> Iterator[Record]:
+    def records(self, scans: list[Scan]) -> Iterator[RawMessage]:
         if not scans:
             return
         first = _nanoseconds(scans[0].t)
         ox, oy, oyaw = self.offset
-        yield TF_STATIC_TOPIC, first, self._tf(first, BASE_FRAME, LASER_FRAME, ox, oy, oyaw)
+        yield RawMessage(TF_STATIC_TOPIC, first, self._tf(first, BASE_FRAME, LASER_FRAME, ox, oy, oyaw))
         for scan in scans:
             stamp = _nanoseconds(scan.t)
             bx, by, byaw = _base_from_laser(scan.x, scan.y, scan.theta, self.offset)
-            yield TF_TOPIC, stamp, self._tf(stamp, ODOM_FRAME, BASE_FRAME, bx, by, byaw)
-            yield ODOM_TOPIC, stamp, self._odometry(stamp, bx, by, byaw)
+            yield RawMessage(TF_TOPIC, stamp, self._tf(stamp, ODOM_FRAME, BASE_FRAME, bx, by, byaw))
+            yield RawMessage(ODOM_TOPIC, stamp, self._odometry(stamp, bx, by, byaw))
             scan_msg = self._pointcloud(stamp, scan) if self.message == "pointcloud2" else self._laserscan(stamp, scan)
-            yield SCAN_TOPIC, stamp, scan_msg
+            yield RawMessage(SCAN_TOPIC, stamp, scan_msg)
 
     def _header(self, stamp: int, frame: str) -> Any:
         time = self.types["builtin_interfaces/msg/Time"](sec=stamp // 10**9, nanosec=stamp % 10**9)
@@ -213,7 +188,7 @@ def _base_from_laser(x: float, y: float, theta: float,
     return x - (c * ox - s * oy), y - (s * ox + c * oy), yaw
 
 
-def _write_rosbag1(path: Path, store: Any, topics: list[tuple[str, str]], records: Iterator[Record]) -> None:
+def _write_rosbag1(path: Path, store: Any, topics: list[tuple[str, str]], records: Iterator[RawMessage]) -> None:
     from rosbags.rosbag1 import Writer
 
     with Writer(path) as writer:
@@ -222,7 +197,7 @@ def _write_rosbag1(path: Path, store: Any, topics: list[tuple[str, str]], record
             writer.write(conns[topic], stamp, data)
 
 
-def _write_rosbag2(path: Path, store: Any, topics: list[tuple[str, str]], records: Iterator[Record], *,
+def _write_rosbag2(path: Path, store: Any, topics: list[tuple[str, str]], records: Iterator[RawMessage], *,
                    mcap: bool) -> None:
     from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -233,7 +208,7 @@ def _write_rosbag2(path: Path, store: Any, topics: list[tuple[str, str]], record
             writer.write(conns[topic], stamp, data)
 
 
-def _write_bare_mcap(path: Path, store: Any, topics: list[tuple[str, str]], records: Iterator[Record], *,
+def _write_bare_mcap(path: Path, store: Any, topics: list[tuple[str, str]], records: Iterator[RawMessage], *,
                      ros1: bool) -> None:
     from mcap.writer import Writer
 

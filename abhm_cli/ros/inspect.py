@@ -15,9 +15,14 @@ from typing import Any
 import numpy as np
 
 from abhm_cli.errors import InputError
-from abhm_cli.formats import ros
-from abhm_cli.formats.ros import RosLog, RosOptions, RosPlan, RosStats
-from abhm_cli.poses import TransformBuffer, normalize_frame
+from abhm_cli.ros.decoders import cloud_points, header_of
+from abhm_cli.ros.log import RosLog
+from abhm_cli.ros.messages import LASERSCAN, ODOM_TYPES, POSE_TYPES, SCAN_TYPES, TF_TYPES
+from abhm_cli.ros.open import open_ros_logs
+from abhm_cli.ros.options import RosOptions
+from abhm_cli.ros.plan import RosPlan, choose_scan_topic, plan_ros_read, read_tf, topics_of
+from abhm_cli.ros.stats import RosStats
+from abhm_cli.ros.tf import TransformBuffer, normalize_frame
 
 
 def inspect_logs(paths: list[Path], options: RosOptions) -> dict:
@@ -25,11 +30,11 @@ def inspect_logs(paths: list[Path], options: RosOptions) -> dict:
     options.validate()
     stats = RosStats()
     warnings: list[str] = []
-    with ros.open_ros_logs([Path(p) for p in paths], options.typestore) as logs:
+    with open_ros_logs([Path(p) for p in paths], options.typestore) as logs:
         report: dict[str, Any] = {"logs": [_log_entry(log) for log in logs]}
         report["scan_topics"] = [_scan_entry(logs, topic, msgtype)
-                                 for topic, msgtype in sorted(ros.topics_of(logs, ros.SCAN_TYPES).items())]
-        tf = ros.read_tf(logs, stats)
+                                 for topic, msgtype in sorted(topics_of(logs, SCAN_TYPES).items())]
+        tf = read_tf(logs, stats)
         report["tf"] = _tf_entry(tf)
         plan = _plan(logs, options, stats, tf, warnings)
         report["scan_topic"] = plan.scan_topic if plan else _chosen_scan_topic(logs, options)
@@ -46,7 +51,7 @@ def inspect_logs(paths: list[Path], options: RosOptions) -> dict:
 def _plan(logs: Sequence[RosLog], options: RosOptions, stats: RosStats, tf: TransformBuffer,
           warnings: list[str]) -> RosPlan | None:
     try:
-        return ros.plan_ros_read(logs, options, stats, tf=tf)
+        return plan_ros_read(logs, options, stats, tf=tf)
     except InputError as exc:
         warnings.append(f"build would fail: {exc.message}")
         return None
@@ -54,7 +59,7 @@ def _plan(logs: Sequence[RosLog], options: RosOptions, stats: RosStats, tf: Tran
 
 def _chosen_scan_topic(logs: Sequence[RosLog], options: RosOptions) -> str | None:
     try:
-        return ros.choose_scan_topic(logs, options)[0]
+        return choose_scan_topic(logs, options).topic
     except InputError:
         return None
 
@@ -98,15 +103,16 @@ def _scan_entry(logs: Sequence[RosLog], topic: str, msgtype: str) -> dict[str, A
         entry["error"] = "no message could be decoded"
         return entry
     _, msg = first
-    if msgtype == ros.LASERSCAN:
-        stamp, frame, amin, inc, tinc, rmin, rmax, ranges = msg
-        n = int(ranges.shape[0])
-        entry.update(frame=normalize_frame(frame), beams=n, angle_min=float(amin),
-                     angle_max=float(amin + inc * (n - 1)) if n else float(amin), angle_increment=float(inc),
-                     time_increment=float(tinc), range_min=float(rmin), range_max=float(rmax))
+    if msgtype == LASERSCAN:
+        n = int(msg.ranges.shape[0])
+        amin, inc = float(msg.angle_min), float(msg.angle_increment)
+        entry.update(frame=normalize_frame(msg.frame), beams=n, angle_min=amin,
+                     angle_max=amin + inc * (n - 1) if n else amin, angle_increment=inc,
+                     time_increment=float(msg.time_increment), range_min=float(msg.range_min),
+                     range_max=float(msg.range_max))
     else:
-        stamp, frame, points = ros.cloud_points(msg)
-        entry.update(frame=normalize_frame(frame), height=int(msg.height), width=int(msg.width),
+        points = cloud_points(msg).points
+        entry.update(frame=normalize_frame(msg.header.frame_id), height=int(msg.height), width=int(msg.width),
                      fields=[f.name for f in msg.fields], finite_points=int(points.shape[0]),
                      z_min=float(points[:, 2].min()) if points.shape[0] else None,
                      z_max=float(points[:, 2].max()) if points.shape[0] else None)
@@ -132,9 +138,9 @@ def _poses_entry(logs: Sequence[RosLog], plan: RosPlan | None) -> dict[str, Any]
         "topic": (plan.pose_topic or None) if plan else None,
         "fixed_frame": plan.fixed_frame if plan else None,
         "scan_frame": plan.scan_frame if plan else None,
-        "odometry_topics": sorted(ros.topics_of(logs, ros.ODOM_TYPES)),
-        "pose_topics": sorted(ros.topics_of(logs, ros.POSE_TYPES)),
-        "tf_topics": sorted(ros.topics_of(logs, ros.TF_TYPES)),
+        "odometry_topics": sorted(topics_of(logs, ODOM_TYPES)),
+        "pose_topics": sorted(topics_of(logs, POSE_TYPES)),
+        "tf_topics": sorted(topics_of(logs, TF_TYPES)),
     }
 
 
@@ -144,7 +150,7 @@ def _scan_stamps(logs: Sequence[RosLog], topic: str) -> tuple[np.ndarray, list[s
     for log in logs:
         for _, _, raw in log.messages([topic]):
             try:
-                stamp, frame = ros.header_of(raw, log.ros1)
+                stamp, frame = header_of(raw, log.ros1)
             except Exception:  # noqa: BLE001 - counted as scans without a pose
                 continue
             stamps.append(stamp)

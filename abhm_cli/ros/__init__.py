@@ -1,0 +1,87 @@
+"""ROS inputs and outputs: ROS 1 bags, rosbag2 directories (sqlite3 or MCAP), bare .db3 and MCAP files.
+
+The contract is formats/ros.md. In short: one scan topic (LaserScan or PointCloud2) is streamed in
+stamp order across all the logs given; each scan gets the laser's pose in the fixed frame at its
+stamp from tf, an odometry topic or a pose topic (read first, in a separate pass: pose data is
+small); scans whose pose cannot be looked up are skipped and counted, never guessed.
+
+Modules, in the order they build on each other:
+
+    errors       what damage looks like, in one place
+    messages     message types, typestores, digests and the records decoders produce
+    decoders     byte-level decoders of the standard messages, guarded by their digests
+    log          RosLog: what every container gives (topics, time span, message stream)
+    bag, rosbag2, mcap_file   one module per container; open: which one a path is
+    tf           a tf2-style transform buffer
+    plan         scan topic, pose source and fixed frame; the pose pass
+    projection, scans         scan assembly: a Scan per message, with its pose
+    inspect      the report of ``abhm inspect``
+    write        writing scans as ROS logs (the simulator, tests, benchmarks)
+"""
+
+from abhm_cli.ros.inspect import format_inspect, inspect_logs
+from abhm_cli.ros.log import RosLog, TopicInfo
+from abhm_cli.ros.messages import (
+    LASERSCAN,
+    ODOM_TYPES,
+    POINTCLOUD2,
+    POSE_TYPES,
+    SCAN_TYPES,
+    STANDARD_DIGESTS,
+    TF_TYPES,
+    CloudRecord,
+    LaserRecord,
+    PoseSample,
+    RawMessage,
+    ScanRecord,
+    typestore,
+)
+from abhm_cli.ros.open import is_ros_log, open_ros_log, open_ros_logs
+from abhm_cli.ros.options import RosOptions
+from abhm_cli.ros.plan import RosPlan, choose_scan_topic, plan_ros_read, read_tf, read_transforms, topics_of
+from abhm_cli.ros.scans import decoded_scans, read_ros_scans
+from abhm_cli.ros.stats import RosStats, Skip
+from abhm_cli.ros.tf import TransformBuffer, normalize_frame, pose_topic_buffer, quat_from_yaw, yaw_of
+from abhm_cli.ros.write import CONTAINERS, MESSAGES, write_ros_log
+
+__all__ = [
+    "CONTAINERS",
+    "LASERSCAN",
+    "MESSAGES",
+    "ODOM_TYPES",
+    "POINTCLOUD2",
+    "POSE_TYPES",
+    "SCAN_TYPES",
+    "STANDARD_DIGESTS",
+    "TF_TYPES",
+    "CloudRecord",
+    "LaserRecord",
+    "PoseSample",
+    "RawMessage",
+    "RosLog",
+    "RosOptions",
+    "RosPlan",
+    "RosStats",
+    "ScanRecord",
+    "Skip",
+    "TopicInfo",
+    "TransformBuffer",
+    "choose_scan_topic",
+    "decoded_scans",
+    "format_inspect",
+    "inspect_logs",
+    "is_ros_log",
+    "normalize_frame",
+    "open_ros_log",
+    "open_ros_logs",
+    "plan_ros_read",
+    "pose_topic_buffer",
+    "quat_from_yaw",
+    "read_ros_scans",
+    "read_tf",
+    "read_transforms",
+    "topics_of",
+    "typestore",
+    "write_ros_log",
+    "yaw_of",
+]

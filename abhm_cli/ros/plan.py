@@ -1,0 +1,271 @@
+"""What a read will use: the scan topic, the pose source and the fixed frame (formats/ros.md).
+
+The pose data (tf, odometry or pose topics) is read first, in a pass of its own: it is small (a
+few floats per sample) and every scan needs it for its pose lookup. ``plan_ros_read`` makes the
+choices ``build`` and ``inspect`` share, and fails early (InputError) when the map would be empty.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from abhm_cli.errors import InputError
+from abhm_cli.ros.errors import damage_errors
+from abhm_cli.ros.log import RosLog
+from abhm_cli.ros.messages import LASERSCAN, ODOM_TYPES, POSE_TYPES, SCAN_TYPES, TF_TYPES, PoseSample
+from abhm_cli.ros.open import open_ros_logs
+from abhm_cli.ros.options import RosOptions
+from abhm_cli.ros.stats import RosStats
+from abhm_cli.ros.tf import TransformBuffer, normalize_frame, pose_topic_buffer
+
+
+class TopicChoice(NamedTuple):
+    topic: str
+    msgtype: str
+
+
+class _PoseChoice(NamedTuple):
+    source: str  # tf, odom or pose
+    topic: str   # "" for tf
+
+
+class _EdgeKey(NamedTuple):
+    parent: str
+    child: str
+    static: bool
+
+
+@dataclass
+class RosPlan:
+    scan_topic: str
+    scan_type: str
+    scan_frame: str
+    pose_source: str
+    pose_topic: str
+    fixed_frame: str
+    buffer: TransformBuffer  # the poses scans are looked up in
+    tf: TransformBuffer      # all tf of the logs
+
+
+def topics_of(logs: Sequence[RosLog], types: Sequence[str]) -> dict[str, str]:
+    """topic -> msgtype for the topics of ``types`` with messages in any of the logs."""
+    found: dict[str, str] = {}
+    for log in logs:
+        for t in log.topics.values():
+            if t.msgtype in types and t.count:
+                found.setdefault(t.name, t.msgtype)
+    return found
+
+
+def _is_static_topic(topic: str) -> bool:
+    return topic.rstrip("/").endswith("tf_static")
+
+
+class _PoseCollector:
+    """Groups pose samples by edge into numpy blocks as they are decoded."""
+
+    FLUSH = 4096
+
+    def __init__(self) -> None:
+        self.pending: dict[_EdgeKey, list[PoseSample]] = {}
+        self.blocks: dict[_EdgeKey, list[np.ndarray]] = {}
+
+    def add(self, sample: PoseSample, static: bool) -> None:
+        key = _EdgeKey(sample.parent, sample.child, static)
+        rows = self.pending.get(key)
+        if rows is None:
+            rows = self.pending[key] = []
+        rows.append(sample)
+        if len(rows) >= self.FLUSH:
+            self._flush(key)
+
+    def _flush(self, key: _EdgeKey) -> None:
+        rows = self.pending.pop(key, [])
+        if rows:
+            self.blocks.setdefault(key, []).append(np.array([r.row() for r in rows], dtype=np.float64))
+
+    def groups(self) -> dict[_EdgeKey, np.ndarray]:
+        """Rows of stamp, x y z, qx qy qz qw per edge; frame names normalised."""
+        for key in list(self.pending):
+            self._flush(key)
+        merged: dict[_EdgeKey, list[np.ndarray]] = {}
+        for key, blocks in self.blocks.items():
+            edge = _EdgeKey(normalize_frame(key.parent), normalize_frame(key.child), key.static)
+            merged.setdefault(edge, []).extend(blocks)
+        return {k: np.concatenate(v) for k, v in merged.items()}
+
+
+def _read_pose_samples(logs: Sequence[RosLog], topics: dict[str, str], stats: RosStats | None) -> _PoseCollector:
+    """Decode the given pose topics (tf, odometry or pose) of all logs. Pose topics have child ""."""
+    out = _PoseCollector()
+    for log in logs:
+        wanted = [t for t in topics if t in log.topics]
+        decoders = {t: log.decoder(t) for t in wanted}
+        static = {t: topics[t] in TF_TYPES and _is_static_topic(t) for t in wanted}
+        bad = 0
+        for topic, _, raw in log.messages(wanted):
+            try:
+                samples = decoders[topic](raw)
+            except damage_errors():
+                bad += 1
+                continue
+            for sample in samples:
+                out.add(sample, static[topic])
+        if bad and stats is not None:
+            stats.warn(f"{log.path}: {bad} pose message(s) could not be decoded and were ignored")
+    return out
+
+
+def read_tf(logs: Sequence[RosLog], stats: RosStats | None = None) -> TransformBuffer:
+    """The /tf and /tf_static transforms (any topic of a tf message type) of open logs."""
+    tf = TransformBuffer()
+    for edge, rows in _read_pose_samples(logs, topics_of(logs, TF_TYPES), stats).groups().items():
+        tf.add(edge.parent, edge.child, rows[:, 0], rows[:, 1:4], rows[:, 4:8], edge.static)
+    return tf
+
+
+def read_transforms(paths: Sequence[Path], options: RosOptions | None = None) -> TransformBuffer:
+    """All /tf and /tf_static transforms of the logs in one buffer."""
+    options = options or RosOptions()
+    with open_ros_logs(paths, options.typestore) as logs:
+        return read_tf(logs)
+
+
+def where(logs: Sequence[RosLog]) -> Path | str:
+    """The path an error names: the log, or all of them."""
+    return logs[0].path if len(logs) == 1 else ", ".join(str(log.path) for log in logs)
+
+
+def _list(names: Iterable[str]) -> str:
+    return ", ".join(sorted(names)) or "none"
+
+
+def choose_scan_topic(logs: Sequence[RosLog], options: RosOptions) -> TopicChoice:
+    """The scan topic: the one given, or the only one; InputError (listing the candidates) otherwise."""
+    scans = topics_of(logs, SCAN_TYPES)
+    everything = {t.name: t.msgtype for log in logs for t in log.topics.values()}
+    if options.scan_topic:
+        topic = options.scan_topic
+        if topic not in everything:
+            raise InputError(where(logs), f"scan topic {topic} not found; scan topics: {_list(scans)}")
+        if everything[topic] not in SCAN_TYPES:
+            raise InputError(where(logs), f"topic {topic} is {everything[topic]}, not a scan type "
+                                          f"(LaserScan or PointCloud2); scan topics: {_list(scans)}")
+        if topic not in scans:
+            raise InputError(where(logs), f"scan topic {topic} has no messages")
+        return TopicChoice(topic, scans[topic])
+    if not scans:
+        listing = ", ".join(f"{k} ({v})" for k, v in sorted(everything.items())) or "none"
+        raise InputError(where(logs), f"no scans: no sensor_msgs/LaserScan or PointCloud2 messages; topics: {listing}")
+    if len(scans) > 1:
+        raise InputError(where(logs), f"several scan topics: {_list(scans)}; choose one with --scan-topic")
+    topic = next(iter(scans))
+    return TopicChoice(topic, scans[topic])
+
+
+def _first_frame(logs: Sequence[RosLog], topic: str, msgtype: str) -> str:
+    for log in logs:
+        if topic not in log.topics:
+            continue
+        decode = log.decoder(topic)
+        for _, _, raw in log.messages([topic]):
+            try:
+                msg = decode(raw)
+            except damage_errors():
+                continue
+            return normalize_frame(msg.frame if msgtype == LASERSCAN else msg.header.frame_id)
+    raise InputError(where(logs), f"no message on {topic} could be decoded")
+
+
+def plan_ros_read(logs: Sequence[RosLog], options: RosOptions, stats: RosStats | None = None,
+                  tf: TransformBuffer | None = None) -> RosPlan:
+    """Choose the scan topic, the pose source and the fixed frame; raise InputError if there are no poses.
+
+    ``tf``: the logs' transforms when already read (see read_tf).
+    """
+    options.validate()
+    topic, msgtype = choose_scan_topic(logs, options)
+    frame = _first_frame(logs, topic, msgtype)
+    if tf is None:
+        tf = read_tf(logs, stats)
+    source, pose_topic = _choose_pose_source(logs, options, tf, frame, topic)
+    if source == "tf":
+        buffer = tf
+    else:
+        buffer = _pose_topic_buffer(logs, tf, frame, source, pose_topic, stats)
+    fixed = normalize_frame(options.fixed_frame) if options.fixed_frame else (buffer.root_of(frame) or frame)
+    if not buffer.can_transform(fixed, frame):
+        raise InputError(where(logs), f"no poses: the scan frame {frame!r} is not connected to the fixed frame "
+                                      f"{fixed!r} ({_describe_tree(buffer)})")
+    if stats is not None:
+        if not buffer.is_dynamic_chain(fixed, frame):
+            stats.warn(f"the scan frame {frame!r} is connected to {fixed!r} by static transforms only: "
+                       "every scan gets the same pose")
+        stats.scan_topic, stats.scan_type = topic, msgtype
+        stats.pose_source, stats.pose_topic, stats.fixed_frame = source, pose_topic, fixed
+        for w in buffer.warnings:
+            stats.warn(w)
+    return RosPlan(topic, msgtype, frame, source, pose_topic, fixed, buffer, tf)
+
+
+def _describe_tree(buffer: TransformBuffer) -> str:
+    tree = buffer.tree()
+    if not tree:
+        return "the log has no tf transforms"
+    return "tf tree: " + ", ".join(f"{p} -> {c}" for c, p in sorted(tree.items()))
+
+
+def _choose_pose_source(logs: Sequence[RosLog], options: RosOptions, tf: TransformBuffer, frame: str,
+                        scan_topic: str) -> _PoseChoice:
+    here = where(logs)
+    odoms, poses = topics_of(logs, ODOM_TYPES), topics_of(logs, POSE_TYPES)
+    source = options.pose_source
+    if options.pose_topic:
+        topic = options.pose_topic
+        kind = "odom" if topic in odoms else "pose" if topic in poses else None
+        if kind is None:
+            raise InputError(here, f"pose topic {topic} is not a nav_msgs/Odometry, PoseStamped or "
+                                   "PoseWithCovarianceStamped topic with messages; candidates: "
+                                   f"{_list({**odoms, **poses})}")
+        if source not in ("auto", kind):
+            raise InputError(here, f"pose topic {topic} is a {kind} topic, not {source}")
+        return _PoseChoice(kind, topic)
+    if source == "tf":
+        if not tf.tree():
+            raise InputError(here, "no poses: --pose-source tf but the log has no tf transforms")
+        return _PoseChoice("tf", "")
+    if source == "auto":
+        root = tf.root_of(frame)
+        if root is not None and tf.is_dynamic_chain(root, frame):
+            return _PoseChoice("tf", "")
+        source = "odom" if odoms else "pose" if poses else ""
+        if not source:
+            raise InputError(here, f"no poses for the scans on {scan_topic} (frame {frame!r}): no tf links it to a "
+                                   "moving frame, and there is no nav_msgs/Odometry or PoseStamped/"
+                                   "PoseWithCovarianceStamped topic")
+    candidates = odoms if source == "odom" else poses
+    if not candidates:
+        kinds = "nav_msgs/Odometry" if source == "odom" else "PoseStamped or PoseWithCovarianceStamped"
+        raise InputError(here, f"no poses: --pose-source {source} but the log has no {kinds} topic")
+    if len(candidates) > 1:
+        raise InputError(here, f"several {source} topics: {_list(candidates)}; choose one with --pose-topic")
+    return _PoseChoice(source, next(iter(candidates)))
+
+
+def _pose_topic_buffer(logs: Sequence[RosLog], tf: TransformBuffer, frame: str, source: str, topic: str,
+                       stats: RosStats | None) -> TransformBuffer:
+    msgtype = topics_of(logs, ODOM_TYPES + POSE_TYPES)[topic]
+    groups = _read_pose_samples(logs, {topic: msgtype}, stats).groups()
+    if not groups:
+        raise InputError(where(logs), f"no poses: {topic} has no decodable messages")
+    samples = {(edge.parent, edge.child): rows for edge, rows in groups.items()}
+    buffer, warnings = pose_topic_buffer(tf, frame, samples, odometry=source == "odom", topic=topic)
+    for w in warnings:
+        if stats is not None:
+            stats.warn(w)
+    return buffer

@@ -1,0 +1,247 @@
+"""Scan assembly: the scan topic of every log, decoded, in stamp order, with the laser's pose.
+
+``read_ros_scans`` is the stream ``build`` reads (formats/ros.md, "The scans produced"). Per log the
+scan messages are decoded (``decoded_scans``) and held back in a small window to come out in stamp
+order; the logs are merged by stamp; then, in batches, the REP 117 range rules are applied and
+poses looked up for the whole batch at once. Memory does not grow with the log's length.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from abhm_cli.errors import InputError
+from abhm_cli.ros.decoders import cloud_points
+from abhm_cli.ros.errors import damage_errors
+from abhm_cli.ros.log import RosLog
+from abhm_cli.ros.messages import LASERSCAN, ScanRecord
+from abhm_cli.ros.open import open_ros_logs
+from abhm_cli.ros.options import RosOptions
+from abhm_cli.ros.plan import RosPlan, plan_ros_read
+from abhm_cli.ros.projection import make_scan
+from abhm_cli.ros.stats import RosStats, Skip
+from abhm_cli.ros.tf import TransformBuffer, normalize_frame, yaw_of
+from abhm_cli.scan import Scan
+
+BATCH = 2048          # scans per vectorised pose lookup and range check
+REORDER_WINDOW = 512  # scans held back per log to emit them in stamp order
+
+
+def read_ros_scans(paths: list[Path], options: RosOptions, stats: RosStats | None = None) -> Iterator[Scan]:
+    """Stream the scans of ROS logs, merged in stamp order, each with the laser pose in the fixed frame.
+
+    Raises InputError up front when there is no scan topic or no pose for it, and at the end when
+    not one scan could be given a pose. See formats/ros.md.
+    """
+    stats = stats if stats is not None else RosStats()
+    if not paths:
+        raise InputError(None, "no ROS log given")
+    options.validate()
+    with open_ros_logs(paths, options.typestore) as logs:
+        plan = plan_ros_read(logs, options, stats)
+        streams = [
+            _in_stamp_order(decoded_scans(log, plan.scan_topic, plan.scan_type, stats), stats, str(log.path))
+            for log in logs
+        ]
+        _log_warnings(logs, stats)
+        merged = streams[0] if len(streams) == 1 else heapq.merge(*streams, key=lambda r: r.stamp)
+        used = 0
+        for scan in _with_poses(merged, plan, options, stats):
+            used += 1
+            yield scan
+        _log_warnings(logs, stats)  # damage found while streaming
+    if used == 0:
+        reasons = ", ".join(f"{v} {k}" for k, v in sorted(stats.skipped.items())) or "no scan messages"
+        where = paths[0] if len(paths) == 1 else ", ".join(str(p) for p in paths)
+        raise InputError(where, f"no scan on {plan.scan_topic} has a pose in {plan.fixed_frame} ({reasons}); "
+                                "see `abhm inspect`")
+
+
+def _log_warnings(logs: Sequence[RosLog], stats: RosStats) -> None:
+    for log in logs:
+        for w in log.warnings:
+            stats.warn(f"{log.path}: {w}")
+
+
+class _AngleCache:
+    """Beam angles shared by all scans of the same geometry (read-only arrays)."""
+
+    def __init__(self) -> None:
+        self.cache: dict[tuple[float, float, int], np.ndarray] = {}
+
+    def get(self, start: float, step: float, n: int) -> np.ndarray:
+        key = (start, step, n)
+        angles = self.cache.get(key)
+        if angles is None:
+            if len(self.cache) > 64:
+                self.cache.clear()
+            angles = start + step * np.arange(n, dtype=np.float64)
+            angles.setflags(write=False)
+            self.cache[key] = angles
+        return angles
+
+
+def decoded_scans(log: RosLog, topic: str, msgtype: str, stats: RosStats) -> Iterator[ScanRecord]:
+    """The log's messages on ``topic`` (of ``msgtype``) decoded, in container order; undecodable
+    ones are counted as skipped (``malformed``)."""
+    if topic not in log.topics:
+        return
+    decode = log.decoder(topic)
+    source = log.path.name
+    angles = _AngleCache()
+    laser = msgtype == LASERSCAN
+    frame_in, frame_out = "", ""  # the last frame id and its normal form (frame ids repeat)
+    for _, _, raw in log.messages([topic]):
+        stats.messages += 1
+        try:
+            if laser:
+                stamp, frame, amin, inc, tinc, rmin, rmax, r32 = decode(raw)
+                if frame != frame_in:
+                    frame_in, frame_out = frame, normalize_frame(frame)
+                yield ScanRecord(stamp, frame_out, source, angles.get(amin, inc, r32.shape[0]), r32, rmax, tinc, rmin)
+            else:
+                cloud = cloud_points(decode(raw))
+                yield ScanRecord(cloud.stamp, normalize_frame(cloud.frame), source, points=cloud.points)
+        except damage_errors():
+            stats.skip(Skip.MALFORMED)
+
+
+def _rep117_ranges(batch: list[ScanRecord]) -> None:
+    """``_ros_ranges`` for a batch of LaserScan records, with the ranges of the batch joined into one
+    float32 array: two reductions over the batch find the few scans that need fixing (per-scan
+    reductions cost more in call overhead than in arithmetic). Each record's ranges become its
+    slice of the joined array, so the message buffers are not kept alive by the scans."""
+    lasers = [r for r in batch if r.points is None and r.ranges is not None and r.ranges.shape[0]]
+    if not lasers:
+        return
+    sizes = np.fromiter((r.ranges.shape[0] for r in lasers), np.int64, len(lasers))  # type: ignore[union-attr]
+    ends = np.cumsum(sizes)
+    starts = ends - sizes
+    joined = np.concatenate([r.ranges for r in lasers]).astype(np.float32, copy=False)  # type: ignore[misc]
+    low, high = np.minimum.reduceat(joined, starts), np.maximum.reduceat(joined, starts)
+    range_min = np.fromiter((r.range_min for r in lasers), np.float64, len(lasers))
+    range_max = np.fromiter((r.max_range for r in lasers), np.float64, len(lasers))
+    with np.errstate(invalid="ignore"):
+        suspect = ((range_min > 0) & ~(low >= range_min)) | (~(high < np.inf) & np.isfinite(range_max) & (range_max > 0))
+    for i, (a, b) in enumerate(zip(starts.tolist(), ends.tolist())):
+        lasers[i].ranges = joined[a:b]
+    for i in np.flatnonzero(suspect).tolist():
+        rec = lasers[i]
+        rec.ranges = _ros_ranges(rec.ranges, rec.range_min, rec.max_range)  # type: ignore[arg-type]
+
+
+def _ros_ranges(r32: np.ndarray, range_min: float, range_max: float) -> np.ndarray:
+    """REP 117: +Inf is "no return" (-> range_max, abhm's no-return value); readings below
+    range_min are not measurements (-> NaN, which samples drop). Other values pass unchanged.
+
+    Float32; the input itself when nothing changes.
+    """
+    if r32.shape[0] == 0:
+        return r32
+    low, high = _MIN(r32), _MAX(r32)  # NaN when the scan holds NaN: then look closer
+    fix_low = range_min > 0 and not low >= range_min
+    fix_inf = not high < np.inf and math.isfinite(range_max) and range_max > 0
+    if not (fix_low or fix_inf):
+        return r32
+    r = r32.copy()
+    if fix_low:
+        r[r < range_min] = np.nan
+    if fix_inf:
+        r[r == np.inf] = range_max
+    return r
+
+
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
+
+
+def _in_stamp_order(records: Iterator[ScanRecord], stats: RosStats, where: str) -> Iterator[ScanRecord]:
+    """Emit records sorted by stamp, holding back at most REORDER_WINDOW of them."""
+    heap: list[tuple[float, int, ScanRecord]] = []
+    last = -math.inf
+    late = 0
+    for seq, rec in enumerate(records):
+        heapq.heappush(heap, (rec.stamp, seq, rec))
+        if len(heap) > REORDER_WINDOW:
+            out = heapq.heappop(heap)[2]
+            late += out.stamp < last
+            last = max(last, out.stamp)
+            yield out
+    while heap:
+        out = heapq.heappop(heap)[2]
+        late += out.stamp < last
+        last = max(last, out.stamp)
+        yield out
+    if late:
+        stats.warn(f"{where}: {late} scan(s) more than {REORDER_WINDOW} messages out of stamp order were "
+                   "kept where they are")
+
+
+def _batches(records: Iterator[ScanRecord], size: int) -> Iterator[list[ScanRecord]]:
+    batch: list[ScanRecord] = []
+    for rec in records:
+        batch.append(rec)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def _with_poses(records: Iterator[ScanRecord], plan: RosPlan, options: RosOptions, stats: RosStats) -> Iterator[Scan]:
+    buffer, fixed = plan.buffer, plan.fixed_frame
+    index = 0
+    for batch in _batches(records, BATCH):
+        _rep117_ranges(batch)
+        trans, quats, valid = _batch_poses(batch, buffer, fixed, stats)
+        xs, ys = trans[:, 0].tolist(), trans[:, 1].tolist()
+        yaws = yaw_of(quats).tolist()
+        simple = (2.0 * (quats[:, 0] ** 2 + quats[:, 1] ** 2) < 1e-12).tolist()  # level laser (projection.level)
+        for i, rec in enumerate(batch):
+            if not valid[i]:
+                continue
+            if rec.points is None and simple[i] and not (options.deskew and rec.time_increment > 0):
+                if rec.ranges is None or rec.ranges.shape[0] == 0:
+                    stats.skip(Skip.EMPTY)
+                    continue
+                scan = Scan(index, rec.stamp, xs[i], ys[i], yaws[i], rec.angles, rec.ranges, rec.max_range, rec.source)
+            else:
+                made = make_scan(rec, trans[i], quats[i], plan, options, stats)
+                if made is None:
+                    continue
+                scan = made
+                scan.index = index
+            index += 1
+            stats.scans += 1
+            yield scan
+
+
+def _batch_poses(batch: list[ScanRecord], buffer: TransformBuffer, fixed: str,
+                 stats: RosStats) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Laser poses in the fixed frame for a batch of scans (one lookup per frame in the batch)."""
+    n = len(batch)
+    stamps = np.fromiter((r.stamp for r in batch), dtype=np.float64, count=n)
+    frames = [r.frame for r in batch]
+    first = frames[0]
+    groups: dict[str, slice | np.ndarray]
+    if all(f == first for f in frames):
+        groups = {first: slice(None)}
+    else:
+        groups = {f: np.array([i for i, g in enumerate(frames) if g == f]) for f in set(frames)}
+    trans = np.zeros((n, 3))
+    quats = np.zeros((n, 4))
+    valid = np.zeros(n, dtype=bool)
+    for frame, idx in groups.items():
+        count = n if isinstance(idx, slice) else idx.shape[0]
+        if not buffer.can_transform(fixed, frame):
+            stats.skip(Skip.UNCONNECTED, count)
+            continue
+        t, q, v = buffer.lookup(fixed, frame, stamps[idx])
+        trans[idx], quats[idx], valid[idx] = t, q, v
+        if not v.all():
+            stats.skip(Skip.EXTRAPOLATION, int((~v).sum()))
+    return trans, quats, valid
