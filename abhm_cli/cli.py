@@ -5,10 +5,12 @@ Exit codes: 0 ok, 1 other failure, 2 usage error, 3 bad input, 130 interrupted (
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
 import sys
+import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -16,6 +18,7 @@ from typing import Any
 import click
 
 from abhm_cli import __version__
+from abhm_cli.config import RosSettings
 from abhm_cli.errors import EXIT_FAILURE, AbhmError
 
 EXIT_INTERRUPTED = 130
@@ -85,30 +88,29 @@ def _bounds(text: str | None) -> tuple[float, float, float, float] | None:
 
 input_files = click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 
-ROS_OPTIONS = [
-    click.option("--scan-topic", help="ROS: the LaserScan / PointCloud2 topic (required when there are several)."),
-    click.option("--pose-source", type=click.Choice(["auto", "tf", "odom", "pose"]), help="ROS: where poses come from."),
-    click.option("--pose-topic", help="ROS: the odometry or pose topic, when several exist."),
-    click.option("--fixed-frame", help="ROS: the map frame (default: root of the tf tree above the scan frame)."),
-    click.option("--typestore", help="ROS: message definitions for bags that store none (default ros2_humble)."),
-    click.option("--deskew", is_flag=True, default=None, help="ROS: per-beam poses from time_increment."),
-    click.option("--cloud-z-min", type=float, help="PointCloud2: lowest height kept in the 2D slice (m)."),
-    click.option("--cloud-z-max", type=float, help="PointCloud2: highest height kept (m)."),
-    click.option("--cloud-frame", help="PointCloud2: frame the height band is applied in."),
-]
-ROS_KEYS = ("scan_topic", "pose_source", "pose_topic", "fixed_frame", "typestore", "deskew", "cloud_z_min",
-            "cloud_z_max", "cloud_frame")
+def _ros_option(setting: dataclasses.Field[Any]) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """The flag of one RosSettings field: its name with dashes, its type, choices and help text."""
+    kind = typing.get_type_hints(RosSettings)[setting.name]
+    name, text = "--" + setting.name.replace("_", "-"), setting.metadata["help"]
+    if kind is bool:
+        return click.option(name, is_flag=True, default=None, help=text)
+    if "choices" in setting.metadata:
+        return click.option(name, type=click.Choice(list(setting.metadata["choices"])), help=text)
+    return click.option(name, type=float if kind is float else str, help=text)
+
+
+ROS_SETTINGS = dataclasses.fields(RosSettings)
 
 
 def ros_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    for option in reversed(ROS_OPTIONS):
-        command = option(command)
+    for setting in reversed(ROS_SETTINGS):
+        command = _ros_option(setting)(command)
     return command
 
 
 def _ros_flags(kwargs: dict[str, Any]) -> dict[str, Any]:
     """Pop the ROS options out of a command's keyword arguments as dotted settings."""
-    return {f"ros.{key}": kwargs.pop(key) for key in ROS_KEYS}
+    return {f"ros.{setting.name}": kwargs.pop(setting.name) for setting in ROS_SETTINGS}
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

@@ -31,19 +31,40 @@ class InputSettings:
     flaser_fov_deg: float = 180.0
 
 
+POSE_SOURCES = ("auto", "tf", "odom", "pose")
+
+
+def _flag(default: Any, text: str, **more: Any) -> Any:
+    """A field that is also a command-line flag: ``--`` + its name with dashes, ``text`` its help."""
+    return field(default=default, metadata={"help": text, **more})
+
+
 @dataclass
 class RosSettings:
-    """How ROS logs become scans (formats/ros.md)."""
+    """How ROS logs become scans (formats/ros.md); the ROS options of build, samples, evaluate and
+    inspect are these fields (cli.py derives them), validated here only."""
 
-    scan_topic: str | None = None      # required when a log holds several scan topics
-    pose_source: str = "auto"          # auto | tf | odom | pose
-    pose_topic: str | None = None      # odometry / pose topic when several exist
-    fixed_frame: str | None = None     # default: the root of the tf tree the scan frame hangs from
-    typestore: str = "ros2_humble"     # message definitions for bags that store none (Humble-era sqlite3)
-    deskew: bool = False               # per-beam poses from time_increment
-    cloud_z_min: float = -0.1          # PointCloud2: the height band kept as the 2D slice (m)
-    cloud_z_max: float = 0.1
-    cloud_frame: str | None = None     # frame the band is applied in (default: the cloud's own)
+    scan_topic: str | None = _flag(None, "ROS: the LaserScan / PointCloud2 topic (required when there are several).")
+    pose_source: str = _flag("auto", "ROS: where poses come from.", choices=POSE_SOURCES)
+    pose_topic: str | None = _flag(None, "ROS: the odometry or pose topic, when several exist.")
+    fixed_frame: str | None = _flag(None, "ROS: the map frame (default: root of the tf tree above the scan frame).")
+    typestore: str = _flag("ros2_humble", "ROS: message definitions for bags that store none (default ros2_humble).")
+    deskew: bool = _flag(False, "ROS: per-beam poses from time_increment.")
+    cloud_z_min: float = _flag(-0.1, "PointCloud2: lowest height kept in the 2D slice (m).")
+    cloud_z_max: float = _flag(0.1, "PointCloud2: highest height kept (m).")
+    cloud_frame: str | None = _flag(None, "PointCloud2: frame the height band is applied in.")
+
+    def validate(self, source: str = "settings") -> None:
+        if self.pose_source not in POSE_SOURCES:
+            raise UsageError(source, f"ros.pose_source must be {', '.join(POSE_SOURCES[:-1])} or {POSE_SOURCES[-1]}, "
+                                     f"not {self.pose_source!r}")
+        if self.cloud_z_min > self.cloud_z_max:
+            raise UsageError(source, "ros.cloud_z_min must not exceed ros.cloud_z_max")
+        from rosbags.typesys import Stores
+
+        if self.typestore not in {s.value for s in Stores}:
+            names = ", ".join(s.value for s in Stores if s.value != "empty")
+            raise UsageError(source, f"ros.typestore: unknown typestore {self.typestore!r}; one of {names}")
 
 
 @dataclass
@@ -142,10 +163,7 @@ class Settings:
         if (p.lengthscale is not None and p.lengthscale <= 0) or (p.position_var is not None and p.position_var <= 0):
             bad("model.priors.lengthscale and position_var must be positive")
         parse_holdout(self.holdout.spec, source)
-        if self.ros.pose_source not in ("auto", "tf", "odom", "pose"):
-            bad("ros.pose_source must be auto, tf, odom or pose")
-        if self.ros.cloud_z_min > self.ros.cloud_z_max:
-            bad("ros.cloud_z_min must not exceed ros.cloud_z_max")
+        self.ros.validate(source)
 
 
 def parse_holdout(spec: str, source: str = "--holdout") -> tuple[float, int] | None:

@@ -6,7 +6,6 @@ anything a user must fix. Nothing here prints; progress goes through ``Progress`
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import shutil
@@ -28,7 +27,7 @@ from abhm_cli.formats.csv_points import read_points, write_points
 from abhm_cli.formats.csv_scans import read_csv_scans
 from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.model_npz import load_model, save_model
-from abhm_cli.ros import RosOptions, RosStats, is_ros_log, read_ros_scans
+from abhm_cli.ros import RosStats, is_ros_log, read_ros_scans
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model
 from abhm_cli.model.priors import Priors
@@ -77,12 +76,6 @@ def describe_inputs(paths: list[Path]) -> list[InputFile]:
     return files
 
 
-def ros_options(settings: Settings) -> RosOptions:
-    options = RosOptions(**dataclasses.asdict(settings.ros))
-    options.validate()
-    return options
-
-
 def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats | None = None) -> Iterator[Scan]:
     """Scans of every log, re-indexed 0.. across files: CARMEN / CSV logs in the order given, then
     all ROS logs merged in time."""
@@ -94,7 +87,7 @@ def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats 
                 yield from read_csv_scans(item.path)
         ros = [i.path for i in inputs if i.format == "ros"]
         if ros:
-            yield from read_ros_scans(ros, ros_options(settings), ros_stats)
+            yield from read_ros_scans(ros, settings.ros, ros_stats)
 
     for index, scan in enumerate(sources()):
         scan.index = index
@@ -347,7 +340,7 @@ def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
     report: dict[str, Any] = {"files": []}
     ros = [i.path for i in inputs if i.format == "ros"]
     if ros:
-        report["ros"] = inspect_logs(ros, ros_options(settings))
+        report["ros"] = inspect_logs(ros, settings.ros)
     for item in inputs:
         if item.format == "ros":
             continue

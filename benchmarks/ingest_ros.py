@@ -34,7 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from _common import peak_rss_mb  # noqa: E402
-from abhm_cli.ros import CONTAINERS, RosOptions, RosStats, read_ros_scans, write_ros_log  # noqa: E402
+from abhm_cli.ros import CONTAINERS, RosSettings, RosStats, read_ros_scans, write_ros_log  # noqa: E402
 from abhm_cli.scan import Scan  # noqa: E402
 
 NAMES = {"ros1": "log.bag", "ros2-sqlite3": "log_db3", "ros2-mcap": "log_mcap", "mcap": "log.mcap",
@@ -72,7 +72,7 @@ def time_read(path: Path, samples: bool) -> dict[str, float]:
     get_typestore(Stores.ROS2_HUMBLE), get_typestore(Stores.ROS1_NOETIC)
     stats = RosStats()
     start = time.perf_counter()
-    scans = read_ros_scans([path], RosOptions(), stats)
+    scans = read_ros_scans([path], RosSettings(), stats)
     result = None
     if samples:
         result = build_samples(scans, SampleSettings(), SampleStats())  # the labelled samples, as beams
@@ -105,16 +105,16 @@ def time_stages(path: Path, repeat: int) -> dict[str, float]:
 
     def poses() -> None:
         with ros.open_ros_logs([path]) as logs:
-            ros.plan_ros_read(logs, RosOptions(), RosStats())
+            ros.plan_ros_read(logs, RosSettings(), RosStats())
 
     def read() -> None:
-        for _ in read_ros_scans([path], RosOptions(), RosStats()):
+        for _ in read_ros_scans([path], RosSettings(), RosStats()):
             pass
 
-    held = list(read_ros_scans([path], RosOptions(), RosStats()))
+    held = list(read_ros_scans([path], RosSettings(), RosStats()))
     stages = {"walk scan messages": walk, "+ decode into records": records, "pose pass (tf)": poses,
               "read_ros_scans": read, "sampler alone": lambda: build_samples(iter(held), SampleSettings()),
-              "ingest": lambda: build_samples(read_ros_scans([path], RosOptions(), RosStats()), SampleSettings())}
+              "ingest": lambda: build_samples(read_ros_scans([path], RosSettings(), RosStats()), SampleSettings())}
     out = {}
     for name, stage in stages.items():
         best = math.inf

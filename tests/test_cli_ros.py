@@ -105,3 +105,20 @@ def test_wrong_scan_topic_lists_candidates(logs, tmp_path) -> None:
     result = invoke("samples", logs["ros1"], "-o", tmp_path / "s.csv", "--scan-topic", "/odom")
     assert result.exit_code == 3
     assert "/scan" in result.output
+
+
+def test_ros_flags_are_the_ros_settings() -> None:
+    """Every RosSettings field is a flag of the ROS commands, with its help text and its choices."""
+    import dataclasses
+
+    from abhm_cli.config import RosSettings
+
+    fields = dataclasses.fields(RosSettings)
+    for command in ("build", "samples", "evaluate", "inspect"):
+        params = {p.name: p for p in main.commands[command].params}
+        for f in fields:
+            assert params[f.name].opts == ["--" + f.name.replace("_", "-")] and params[f.name].help == f.metadata["help"]
+        assert list(params["pose_source"].type.choices) == ["auto", "tf", "odom", "pose"]
+        assert params["deskew"].is_flag and params["cloud_z_min"].type.name == "float"
+    result = invoke("build", "x.bag", "-o", "out", "--pose-source", "gps")
+    assert result.exit_code == 2 and "'gps' is not one of" in result.output

@@ -59,3 +59,15 @@ def test_holdout_specs(spec: str, expected) -> None:
 def test_bad_holdout_specs(spec: str) -> None:
     with pytest.raises(UsageError):
         parse_holdout(spec)
+
+
+@pytest.mark.parametrize("ros,message", [
+    ({"pose_source": "gps"}, "ros.pose_source must be auto, tf, odom or pose, not 'gps'"),
+    ({"cloud_z_min": 1.0, "cloud_z_max": 0.5}, "ros.cloud_z_min must not exceed ros.cloud_z_max"),
+    ({"typestore": "ros3_future"}, "unknown typestore 'ros3_future'; one of .*ros2_humble"),
+])
+def test_ros_settings_are_validated_where_settings_are(ros, message) -> None:
+    with pytest.raises(UsageError, match=message):
+        resolve_settings(flags={f"ros.{k}": v for k, v in ros.items()}, environ={})
+    with pytest.raises(UsageError, match=message):
+        resolve_settings(environ={f"ABHM_ROS_{k.upper()}": str(v) for k, v in ros.items()})

@@ -19,6 +19,7 @@ Modules, in the order they build on each other:
     write        writing scans as ROS logs (the simulator, tests, benchmarks)
 """
 
+from abhm_cli.config import RosSettings
 from abhm_cli.ros.inspect import format_inspect, inspect_logs
 from abhm_cli.ros.log import RosLog, TopicInfo
 from abhm_cli.ros.messages import (
@@ -37,7 +38,6 @@ from abhm_cli.ros.messages import (
     typestore,
 )
 from abhm_cli.ros.open import is_ros_log, open_ros_log, open_ros_logs
-from abhm_cli.ros.options import RosOptions
 from abhm_cli.ros.plan import RosPlan, choose_scan_topic, plan_ros_read, read_tf, read_transforms, topics_of
 from abhm_cli.ros.scans import decoded_scans, read_ros_scans
 from abhm_cli.ros.stats import RosStats, Skip
@@ -59,7 +59,7 @@ __all__ = [
     "PoseSample",
     "RawMessage",
     "RosLog",
-    "RosOptions",
+    "RosSettings",
     "RosPlan",
     "RosStats",
     "ScanRecord",

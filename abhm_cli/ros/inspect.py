@@ -14,30 +14,29 @@ from typing import Any
 
 import numpy as np
 
+from abhm_cli.config import RosSettings
 from abhm_cli.errors import InputError
 from abhm_cli.ros.decoders import cloud_points, header_of
 from abhm_cli.ros.log import RosLog
 from abhm_cli.ros.messages import LASERSCAN, ODOM_TYPES, POSE_TYPES, SCAN_TYPES, TF_TYPES
 from abhm_cli.ros.open import open_ros_logs
-from abhm_cli.ros.options import RosOptions
 from abhm_cli.ros.plan import RosPlan, choose_scan_topic, plan_ros_read, read_tf, topics_of
 from abhm_cli.ros.stats import RosStats
 from abhm_cli.ros.tf import TransformBuffer, normalize_frame
 
 
-def inspect_logs(paths: list[Path], options: RosOptions) -> dict:
+def inspect_logs(paths: list[Path], settings: RosSettings) -> dict:
     """The report behind ``abhm inspect`` (see the module docstring). Unreadable logs raise InputError."""
-    options.validate()
     stats = RosStats()
     warnings: list[str] = []
-    with open_ros_logs([Path(p) for p in paths], options.typestore) as logs:
+    with open_ros_logs([Path(p) for p in paths], settings.typestore) as logs:
         report: dict[str, Any] = {"logs": [_log_entry(log) for log in logs]}
         report["scan_topics"] = [_scan_entry(logs, topic, msgtype)
                                  for topic, msgtype in sorted(topics_of(logs, SCAN_TYPES).items())]
         tf = read_tf(logs, stats)
         report["tf"] = _tf_entry(tf)
-        plan = _plan(logs, options, stats, tf, warnings)
-        report["scan_topic"] = plan.scan_topic if plan else _chosen_scan_topic(logs, options)
+        plan = _plan(logs, settings, stats, tf, warnings)
+        report["scan_topic"] = plan.scan_topic if plan else _chosen_scan_topic(logs, settings)
         report["poses"] = _poses_entry(logs, plan)
         report["coverage"] = _coverage(logs, plan, warnings) if plan else None
         for log in logs:
@@ -48,18 +47,18 @@ def inspect_logs(paths: list[Path], options: RosOptions) -> dict:
     return report
 
 
-def _plan(logs: Sequence[RosLog], options: RosOptions, stats: RosStats, tf: TransformBuffer,
+def _plan(logs: Sequence[RosLog], settings: RosSettings, stats: RosStats, tf: TransformBuffer,
           warnings: list[str]) -> RosPlan | None:
     try:
-        return plan_ros_read(logs, options, stats, tf=tf)
+        return plan_ros_read(logs, settings, stats, tf=tf)
     except InputError as exc:
         warnings.append(f"build would fail: {exc.message}")
         return None
 
 
-def _chosen_scan_topic(logs: Sequence[RosLog], options: RosOptions) -> str | None:
+def _chosen_scan_topic(logs: Sequence[RosLog], settings: RosSettings) -> str | None:
     try:
-        return choose_scan_topic(logs, options).topic
+        return choose_scan_topic(logs, settings).topic
     except InputError:
         return None
 

@@ -14,12 +14,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from abhm_cli.config import RosSettings
 from abhm_cli.errors import InputError
 from abhm_cli.ros.errors import damage_errors
 from abhm_cli.ros.log import RosLog
 from abhm_cli.ros.messages import LASERSCAN, ODOM_TYPES, POSE_TYPES, SCAN_TYPES, TF_TYPES, PoseSample
 from abhm_cli.ros.open import open_ros_logs
-from abhm_cli.ros.options import RosOptions
 from abhm_cli.ros.stats import RosStats
 from abhm_cli.ros.tf import TransformBuffer, normalize_frame, pose_topic_buffer
 
@@ -129,10 +129,10 @@ def read_tf(logs: Sequence[RosLog], stats: RosStats | None = None) -> TransformB
     return tf
 
 
-def read_transforms(paths: Sequence[Path], options: RosOptions | None = None) -> TransformBuffer:
+def read_transforms(paths: Sequence[Path], settings: RosSettings | None = None) -> TransformBuffer:
     """All /tf and /tf_static transforms of the logs in one buffer."""
-    options = options or RosOptions()
-    with open_ros_logs(paths, options.typestore) as logs:
+    settings = settings or RosSettings()
+    with open_ros_logs(paths, settings.typestore) as logs:
         return read_tf(logs)
 
 
@@ -145,12 +145,12 @@ def _list(names: Iterable[str]) -> str:
     return ", ".join(sorted(names)) or "none"
 
 
-def choose_scan_topic(logs: Sequence[RosLog], options: RosOptions) -> TopicChoice:
+def choose_scan_topic(logs: Sequence[RosLog], settings: RosSettings) -> TopicChoice:
     """The scan topic: the one given, or the only one; InputError (listing the candidates) otherwise."""
     scans = topics_of(logs, SCAN_TYPES)
     everything = {t.name: t.msgtype for log in logs for t in log.topics.values()}
-    if options.scan_topic:
-        topic = options.scan_topic
+    if settings.scan_topic:
+        topic = settings.scan_topic
         if topic not in everything:
             raise InputError(where(logs), f"scan topic {topic} not found; scan topics: {_list(scans)}")
         if everything[topic] not in SCAN_TYPES:
@@ -182,23 +182,22 @@ def _first_frame(logs: Sequence[RosLog], topic: str, msgtype: str) -> str:
     raise InputError(where(logs), f"no message on {topic} could be decoded")
 
 
-def plan_ros_read(logs: Sequence[RosLog], options: RosOptions, stats: RosStats | None = None,
+def plan_ros_read(logs: Sequence[RosLog], settings: RosSettings, stats: RosStats | None = None,
                   tf: TransformBuffer | None = None) -> RosPlan:
     """Choose the scan topic, the pose source and the fixed frame; raise InputError if there are no poses.
 
     ``tf``: the logs' transforms when already read (see read_tf).
     """
-    options.validate()
-    topic, msgtype = choose_scan_topic(logs, options)
+    topic, msgtype = choose_scan_topic(logs, settings)
     frame = _first_frame(logs, topic, msgtype)
     if tf is None:
         tf = read_tf(logs, stats)
-    source, pose_topic = _choose_pose_source(logs, options, tf, frame, topic)
+    source, pose_topic = _choose_pose_source(logs, settings, tf, frame, topic)
     if source == "tf":
         buffer = tf
     else:
         buffer = _pose_topic_buffer(logs, tf, frame, source, pose_topic, stats)
-    fixed = normalize_frame(options.fixed_frame) if options.fixed_frame else (buffer.root_of(frame) or frame)
+    fixed = normalize_frame(settings.fixed_frame) if settings.fixed_frame else (buffer.root_of(frame) or frame)
     if not buffer.can_transform(fixed, frame):
         raise InputError(where(logs), f"no poses: the scan frame {frame!r} is not connected to the fixed frame "
                                       f"{fixed!r} ({_describe_tree(buffer)})")
@@ -220,13 +219,13 @@ def _describe_tree(buffer: TransformBuffer) -> str:
     return "tf tree: " + ", ".join(f"{p} -> {c}" for c, p in sorted(tree.items()))
 
 
-def _choose_pose_source(logs: Sequence[RosLog], options: RosOptions, tf: TransformBuffer, frame: str,
+def _choose_pose_source(logs: Sequence[RosLog], settings: RosSettings, tf: TransformBuffer, frame: str,
                         scan_topic: str) -> _PoseChoice:
     here = where(logs)
     odoms, poses = topics_of(logs, ODOM_TYPES), topics_of(logs, POSE_TYPES)
-    source = options.pose_source
-    if options.pose_topic:
-        topic = options.pose_topic
+    source = settings.pose_source
+    if settings.pose_topic:
+        topic = settings.pose_topic
         kind = "odom" if topic in odoms else "pose" if topic in poses else None
         if kind is None:
             raise InputError(here, f"pose topic {topic} is not a nav_msgs/Odometry, PoseStamped or "

@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
+from abhm_cli.config import RosSettings
 from abhm_cli.ros.messages import ScanRecord
-from abhm_cli.ros.options import RosOptions
 from abhm_cli.ros.plan import RosPlan
 from abhm_cli.ros.stats import RosStats, Skip
 from abhm_cli.ros.tf import normalize_frame, quat_rotate, yaw_of
@@ -24,19 +24,19 @@ def level(q: np.ndarray) -> bool:
     return 2.0 * (q[0] * q[0] + q[1] * q[1]) < 1e-12
 
 
-def make_scan(rec: ScanRecord, t: np.ndarray, q: np.ndarray, plan: RosPlan, options: RosOptions,
+def make_scan(rec: ScanRecord, t: np.ndarray, q: np.ndarray, plan: RosPlan, settings: RosSettings,
               stats: RosStats) -> Scan | None:
     """The scan of ``rec`` with the laser at translation ``t``, rotation ``q`` in the fixed frame
     (index 0); None when it is skipped (counted in ``stats``)."""
     x, y, theta = float(t[0]), float(t[1]), float(yaw_of(q))
     if rec.points is not None:
-        return _cloud_scan(rec, t, q, theta, plan, options, stats)
+        return _cloud_scan(rec, t, q, theta, plan, settings, stats)
     assert rec.angles is not None and rec.ranges is not None
     if rec.ranges.shape[0] == 0:
         stats.skip(Skip.EMPTY)
         return None
     angles, ranges = rec.angles, rec.ranges
-    if options.deskew and rec.time_increment > 0:
+    if settings.deskew and rec.time_increment > 0:
         deskewed = _deskew(rec, t, theta, plan, stats)
         if deskewed is None:
             return None
@@ -92,12 +92,12 @@ def _deskew(rec: ScanRecord, t0: np.ndarray, theta0: float, plan: RosPlan,
     return _wrap(angles), ranges
 
 
-def _cloud_scan(rec: ScanRecord, t: np.ndarray, q: np.ndarray, theta: float, plan: RosPlan, options: RosOptions,
+def _cloud_scan(rec: ScanRecord, t: np.ndarray, q: np.ndarray, theta: float, plan: RosPlan, settings: RosSettings,
                 stats: RosStats) -> Scan | None:
     """The 2D slice of a cloud: points in the height band, as angle/planar range about the sensor."""
     points = rec.points
     assert points is not None
-    band_frame = normalize_frame(options.cloud_frame) if options.cloud_frame else rec.frame
+    band_frame = normalize_frame(settings.cloud_frame) if settings.cloud_frame else rec.frame
     if band_frame == rec.frame:
         z = points[:, 2]
     else:
@@ -107,7 +107,7 @@ def _cloud_scan(rec: ScanRecord, t: np.ndarray, q: np.ndarray, theta: float, pla
             stats.skip(Skip.EXTRAPOLATION if connected else Skip.UNCONNECTED)
             return None
         z = quat_rotate(np.broadcast_to(bq[0], (points.shape[0], 4)), points)[:, 2] + bt[0, 2]
-    points = points[(z >= options.cloud_z_min) & (z <= options.cloud_z_max)]
+    points = points[(z >= settings.cloud_z_min) & (z <= settings.cloud_z_max)]
     if points.shape[0] == 0:
         stats.skip(Skip.EMPTY)
         return None

@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from abhm_cli.config import RosSettings
 from abhm_cli.errors import InputError
 from abhm_cli.ros.decoders import cloud_points
 from abhm_cli.ros.errors import damage_errors
 from abhm_cli.ros.log import RosLog
 from abhm_cli.ros.messages import LASERSCAN, ScanRecord
 from abhm_cli.ros.open import open_ros_logs
-from abhm_cli.ros.options import RosOptions
 from abhm_cli.ros.plan import RosPlan, plan_ros_read
 from abhm_cli.ros.projection import make_scan
 from abhm_cli.ros.stats import RosStats, Skip
@@ -32,18 +32,18 @@ BATCH = 2048          # scans per vectorised pose lookup and range check
 REORDER_WINDOW = 512  # scans held back per log to emit them in stamp order
 
 
-def read_ros_scans(paths: list[Path], options: RosOptions, stats: RosStats | None = None) -> Iterator[Scan]:
+def read_ros_scans(paths: list[Path], settings: RosSettings, stats: RosStats | None = None) -> Iterator[Scan]:
     """Stream the scans of ROS logs, merged in stamp order, each with the laser pose in the fixed frame.
 
-    Raises InputError up front when there is no scan topic or no pose for it, and at the end when
-    not one scan could be given a pose. See formats/ros.md.
+    ``settings`` are validated ones (``Settings.validate`` checks them). Raises InputError up front
+    when there is no scan topic or no pose for it, and at the end when not one scan could be given
+    a pose. See formats/ros.md.
     """
     stats = stats if stats is not None else RosStats()
     if not paths:
         raise InputError(None, "no ROS log given")
-    options.validate()
-    with open_ros_logs(paths, options.typestore) as logs:
-        plan = plan_ros_read(logs, options, stats)
+    with open_ros_logs(paths, settings.typestore) as logs:
+        plan = plan_ros_read(logs, settings, stats)
         streams = [
             _in_stamp_order(decoded_scans(log, plan.scan_topic, plan.scan_type, stats), stats, str(log.path))
             for log in logs
@@ -51,7 +51,7 @@ def read_ros_scans(paths: list[Path], options: RosOptions, stats: RosStats | Non
         _log_warnings(logs, stats)
         merged = streams[0] if len(streams) == 1 else heapq.merge(*streams, key=lambda r: r.stamp)
         used = 0
-        for scan in _with_poses(merged, plan, options, stats):
+        for scan in _with_poses(merged, plan, settings, stats):
             used += 1
             yield scan
         _log_warnings(logs, stats)  # damage found while streaming
@@ -192,7 +192,7 @@ def _batches(records: Iterator[ScanRecord], size: int) -> Iterator[list[ScanReco
         yield batch
 
 
-def _with_poses(records: Iterator[ScanRecord], plan: RosPlan, options: RosOptions, stats: RosStats) -> Iterator[Scan]:
+def _with_poses(records: Iterator[ScanRecord], plan: RosPlan, settings: RosSettings, stats: RosStats) -> Iterator[Scan]:
     buffer, fixed = plan.buffer, plan.fixed_frame
     index = 0
     for batch in _batches(records, BATCH):
@@ -204,13 +204,13 @@ def _with_poses(records: Iterator[ScanRecord], plan: RosPlan, options: RosOption
         for i, rec in enumerate(batch):
             if not valid[i]:
                 continue
-            if rec.points is None and simple[i] and not (options.deskew and rec.time_increment > 0):
+            if rec.points is None and simple[i] and not (settings.deskew and rec.time_increment > 0):
                 if rec.ranges is None or rec.ranges.shape[0] == 0:
                     stats.skip(Skip.EMPTY)
                     continue
                 scan = Scan(index, rec.stamp, xs[i], ys[i], yaws[i], rec.angles, rec.ranges, rec.max_range, rec.source)
             else:
-                made = make_scan(rec, trans[i], quats[i], plan, options, stats)
+                made = make_scan(rec, trans[i], quats[i], plan, settings, stats)
                 if made is None:
                     continue
                 scan = made

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from abhm_cli.ros import RosOptions, RosStats, read_ros_scans, typestore
+from abhm_cli.ros import RosSettings, RosStats, read_ros_scans, typestore
 from abhm_cli.scan import Scan
 
 
@@ -34,7 +34,7 @@ def make_scans(n: int = 24, beams: int = 61, t0: float = 100.0, seed: int = 0) -
 def read(paths: list[Path] | Path, **options: Any) -> tuple[list[Scan], RosStats]:
     stats = RosStats()
     paths = paths if isinstance(paths, list) else [paths]
-    return list(read_ros_scans(paths, RosOptions(**options), stats)), stats
+    return list(read_ros_scans(paths, RosSettings(**options), stats)), stats
 
 
 def assert_poses(got: list[Scan], want: list[Scan], tol: float = 1e-9) -> None:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from abhm_cli.errors import InputError
-from abhm_cli.ros import RosOptions, format_inspect, inspect_logs, typestore, write_ros_log
+from abhm_cli.ros import RosSettings, format_inspect, inspect_logs, typestore, write_ros_log
 from abhm_cli.scan import Scan
 
 
@@ -34,7 +34,7 @@ def cut_tf_in_half(src: Path, dst: Path) -> None:
 def test_report_of_a_good_log(tmp_path: Path) -> None:
     path = tmp_path / "run.bag"
     write_ros_log(path, scans(), container="ros1", laser_offset=(0.2, 0.0, 0.1))
-    report = inspect_logs([path], RosOptions())
+    report = inspect_logs([path], RosSettings())
     json.dumps(report)  # JSON-able
     (log,) = report["logs"]
     assert log["container"] == "ros1 bag" and log["serialization"] == "ros1"
@@ -62,14 +62,14 @@ def test_report_of_a_good_log(tmp_path: Path) -> None:
 def test_partial_pose_coverage_is_warned(tmp_path: Path) -> None:
     write_ros_log(tmp_path / "full.bag", scans(), container="ros1")
     cut_tf_in_half(tmp_path / "full.bag", tmp_path / "half.bag")
-    report = inspect_logs([tmp_path / "half.bag"], RosOptions())
+    report = inspect_logs([tmp_path / "half.bag"], RosSettings())
     cov = report["coverage"]
     assert (cov["scans"], cov["with_pose"]) == (20, 10)
     assert cov["pose_end"] == pytest.approx(54.5) and cov["scan_end"] == pytest.approx(59.5)
     assert report["build"]["ok"]
     assert any("poses cover only 10 of the 20 scans" in w for w in report["warnings"])
     # with odometry (complete) the same log is fully covered
-    report = inspect_logs([tmp_path / "half.bag"], RosOptions(pose_source="odom"))
+    report = inspect_logs([tmp_path / "half.bag"], RosSettings(pose_source="odom"))
     assert report["coverage"]["with_pose"] == 20 and report["poses"]["topic"] == "/odom"
 
 
@@ -87,11 +87,11 @@ def test_several_scan_topics_and_no_poses(tmp_path: Path) -> None:
                 angle_min=0.0, angle_max=0.2, angle_increment=0.1, time_increment=0.0, scan_time=0.0, range_min=0.0,
                 range_max=5.0, ranges=np.ones(3, np.float32), intensities=np.zeros(0, np.float32))
             writer.write(conn, 10**9, bytes(store.serialize_cdr(msg, "sensor_msgs/msg/LaserScan")))
-    report = inspect_logs([path], RosOptions())
+    report = inspect_logs([path], RosSettings())
     assert report["scan_topic"] is None and [s["topic"] for s in report["scan_topics"]] == ["/a", "/b"]
     assert not report["build"]["ok"]
     assert any("several scan topics: /a, /b" in w for w in report["warnings"])
-    report = inspect_logs([path], RosOptions(scan_topic="/b"))
+    report = inspect_logs([path], RosSettings(scan_topic="/b"))
     assert report["scan_topic"] == "/b" and report["coverage"] is None
     assert any("no poses for the scans on /b" in w for w in report["warnings"])
     assert "Build would use: nothing" in format_inspect(report)
@@ -100,11 +100,11 @@ def test_several_scan_topics_and_no_poses(tmp_path: Path) -> None:
 def test_unreadable_log_raises(tmp_path: Path) -> None:
     (tmp_path / "x.mcap").write_bytes(b"garbage")
     with pytest.raises(InputError, match="not an MCAP file"):
-        inspect_logs([tmp_path / "x.mcap"], RosOptions())
+        inspect_logs([tmp_path / "x.mcap"], RosSettings())
 
 
 def test_intel_report(shared_data: Path) -> None:
-    report = inspect_logs([shared_data / "intel" / "intel_gfs_mcap"], RosOptions())
+    report = inspect_logs([shared_data / "intel" / "intel_gfs_mcap"], RosSettings())
     (scan,) = report["scan_topics"]
     assert scan["beams"] == 180 and scan["angle_increment"] == pytest.approx(math.pi / 180)
     assert report["coverage"]["with_pose"] == 910 and report["build"]["ok"]
@@ -112,12 +112,12 @@ def test_intel_report(shared_data: Path) -> None:
 
 
 def test_mumble_and_nav2_predict_no_map(shared_data: Path) -> None:
-    report = inspect_logs([shared_data / "mumble" / "straight"], RosOptions())
+    report = inspect_logs([shared_data / "mumble" / "straight"], RosSettings())
     (scan,) = report["scan_topics"]
     assert (scan["beams"], scan["frame"], scan["range_max"]) == (360, "laser_frame", 12.0)
     assert not report["build"]["ok"] and report["tf"]["tree"] == {}
     assert any("no poses" in w for w in report["warnings"])
-    report = inspect_logs([shared_data / "evo" / "nav2_turtlebot.mcap"], RosOptions())
+    report = inspect_logs([shared_data / "evo" / "nav2_turtlebot.mcap"], RosSettings())
     assert report["scan_topics"] == [] and not report["build"]["ok"]
     assert report["tf"]["tree"]["odom"] == "map" and report["poses"]["pose_topics"] == ["/amcl_pose"]
     assert any("no scans" in w for w in report["warnings"])

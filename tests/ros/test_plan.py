@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from abhm_cli.errors import InputError, UsageError
+from abhm_cli.errors import InputError
 from abhm_cli.ros import quat_from_yaw, write_ros_log
 from tests.ros.helpers import LS, OD, PS, TF, Msgs, assert_poses, make_scans, moving_tf, read, static_tf, write_custom
 
@@ -54,8 +54,6 @@ def test_no_scans_and_no_poses_errors(tmp_path: Path) -> None:
         read(scans_only)
     with pytest.raises(InputError, match=r"--pose-source odom but the log has no nav_msgs/Odometry"):
         read(scans_only, pose_source="odom")
-    with pytest.raises(UsageError):
-        read(scans_only, pose_source="gps")
 
 
 def test_pose_topic_source_and_static_body_frame(tmp_path: Path) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from abhm_cli.errors import InputError, UsageError
+from abhm_cli.errors import InputError
 from abhm_cli.ros import is_ros_log, open_ros_log, write_ros_log
 from tests.ros.helpers import assert_poses, make_scans, read
 
@@ -45,5 +45,3 @@ def test_sqlite_bag_without_definitions_uses_the_typestore(tmp_path: Path) -> No
     assert_poses(got, scans)
     with pytest.raises(InputError):  # the definitions really are gone: an empty store cannot decode
         read(path, typestore="empty")
-    with pytest.raises(UsageError, match="unknown typestore"):
-        read(path, typestore="ros3_future")
