@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from abhm_cli.batching import batched
 from abhm_cli.config import SampleSettings
 from abhm_cli.scan import Beams, LabelledPoints, Samples, Scan
 
@@ -74,22 +75,11 @@ class _Beams:
     max_range: np.ndarray
 
 
-def _batches(scans: Iterable[Scan], size: int) -> Iterator[list[Scan]]:
-    batch: list[Scan] = []
-    for scan in scans:
-        batch.append(scan)
-        if len(batch) == size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
-
-
 _END = object()
 
 
 def _prefetched_batches(scans: Iterable[Scan], size: int, depth: int = 4) -> Iterator[list[Scan]]:
-    """``_batches`` with the reader running in a background thread.
+    """``batched`` with the reader running in a background thread.
 
     Decoding is mostly Python (it holds the GIL) while the sampler's large numpy operations release
     it, so the two overlap on a second core. Order is kept; a reader's exception is re-raised here.
@@ -108,7 +98,7 @@ def _prefetched_batches(scans: Iterable[Scan], size: int, depth: int = 4) -> Ite
 
     def produce() -> None:
         try:
-            for batch in _batches(scans, size):
+            for batch in batched(scans, size):
                 if not put(batch):
                     return
             put(_END)
@@ -289,7 +279,7 @@ def evaluation_points(scans: Iterable[Scan], seed: int, max_range: float = 40.0,
     """
     rng = np.random.default_rng(seed)
     parts: list[LabelledPoints] = []
-    for batch in _batches(scans, BATCH_SCANS):
+    for batch in batched(scans, BATCH_SCANS):
         beams = _valid_beams(batch, None)
         keep = beams.r < np.minimum(beams.max_range, max_range)
         r = beams.r[keep]

@@ -36,6 +36,11 @@ class Scan:
             raise ValueError(f"{self.angles.shape[0]} angles for {self.ranges.shape[0]} ranges")
 
 
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles (radians) brought into [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
 @dataclass
 class LabelledPoints:
     """Labelled samples: ``occupied`` is 1 for a hit, 0 for free space.

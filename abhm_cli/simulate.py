@@ -26,7 +26,7 @@ import numpy as np
 
 from abhm_cli.errors import UsageError
 from abhm_cli.formats.ground_truth import GroundTruth
-from abhm_cli.scan import Scan
+from abhm_cli.scan import Scan, wrap_angle
 
 WORLDS = ("rooms", "corridors", "clutter")
 SCAN_PERIOD = 0.1                # seconds between scans (10 Hz)
@@ -523,7 +523,7 @@ def _poses_along(tour: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarr
     tour = tour[keep]
     if len(tour) < 2:       # nowhere to go: turn on the spot so that the room is seen
         theta = rng.uniform(-math.pi, math.pi) + np.linspace(0, 2 * math.pi, n, endpoint=False)
-        return np.column_stack([np.full(n, tour[0, 0]), np.full(n, tour[0, 1]), _wrap(theta)])
+        return np.column_stack([np.full(n, tour[0, 0]), np.full(n, tour[0, 1]), wrap_angle(theta)])
     seg = np.diff(tour, axis=0)
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
     s = np.linspace(0.0, cum[-1], n)
@@ -534,11 +534,7 @@ def _poses_along(tour: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarr
     half = min(n, max(2, int(math.ceil(HEADING_SMOOTHING / spacing))))
     kernel = np.ones(2 * half + 1) / (2 * half + 1)
     theta = np.convolve(np.pad(theta, half, mode="edge"), kernel, mode="valid")
-    return np.column_stack([x, y, _wrap(theta)])
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + math.pi) % (2 * math.pi) - math.pi
+    return np.column_stack([x, y, wrap_angle(theta)])
 
 
 # ------------------------------------------------------------------------------ moving objects

@@ -16,7 +16,7 @@ from abhm_cli.ros.messages import ScanRecord
 from abhm_cli.ros.plan import RosPlan
 from abhm_cli.ros.stats import RosStats, Skip
 from abhm_cli.ros.tf import normalize_frame, quat_rotate, yaw_of
-from abhm_cli.scan import Scan
+from abhm_cli.scan import Scan, wrap_angle
 
 
 def level(q: np.ndarray) -> bool:
@@ -55,11 +55,7 @@ def _tilted_beams(angles: np.ndarray, ranges: np.ndarray, q: np.ndarray, theta: 
     new_angles = np.arctan2(world[:, 1], world[:, 0]) - theta
     hit = np.isfinite(ranges) & (ranges < max_range)
     new_ranges = np.where(hit, ranges * planar, ranges)
-    return _wrap(new_angles), new_ranges
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
+    return wrap_angle(new_angles), new_ranges
 
 
 def _deskew(rec: ScanRecord, t0: np.ndarray, theta0: float, plan: RosPlan,
@@ -89,7 +85,7 @@ def _deskew(rec: ScanRecord, t0: np.ndarray, theta0: float, plan: RosPlan,
     lx, ly = c * ex + s * ey, -s * ex + c * ey
     angles = np.where(hit, np.arctan2(ly, lx), heading - theta0)
     ranges = np.where(hit, np.hypot(lx, ly), r)
-    return _wrap(angles), ranges
+    return wrap_angle(angles), ranges
 
 
 def _cloud_scan(rec: ScanRecord, t: np.ndarray, q: np.ndarray, theta: float, plan: RosPlan, settings: RosSettings,

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from abhm_cli.batching import batched
 from abhm_cli.config import RosSettings
 from abhm_cli.errors import InputError
 from abhm_cli.ros.decoders import cloud_points
@@ -181,21 +182,10 @@ def _in_stamp_order(records: Iterator[ScanRecord], stats: RosStats, where: str) 
                    "kept where they are")
 
 
-def _batches(records: Iterator[ScanRecord], size: int) -> Iterator[list[ScanRecord]]:
-    batch: list[ScanRecord] = []
-    for rec in records:
-        batch.append(rec)
-        if len(batch) == size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
-
-
 def _with_poses(records: Iterator[ScanRecord], plan: RosPlan, settings: RosSettings, stats: RosStats) -> Iterator[Scan]:
     buffer, fixed = plan.buffer, plan.fixed_frame
     index = 0
-    for batch in _batches(records, BATCH):
+    for batch in batched(records, BATCH):
         _rep117_ranges(batch)
         trans, quats, valid = _batch_poses(batch, buffer, fixed, stats)
         xs, ys = trans[:, 0].tolist(), trans[:, 1].tolist()
