@@ -51,12 +51,6 @@ class _Template(NamedTuple):
     after_time: bytes
 
 
-class _Message(NamedTuple):
-    conn: int
-    log_time: int
-    data: Any
-
-
 def _op(fields: dict[bytes, bytes]) -> int:
     return fields.get(b"op", b"\0")[0]
 
@@ -126,7 +120,7 @@ class BagRecords:
         fields, _ = _fields(header, 0, hlen)
         return _op(fields), fields, _unpack("<I", size_raw, 0)[0]
 
-    def messages(self, wanted: set[str] | None) -> Iterator[_Message]:
+    def messages(self, wanted: set[str] | None) -> Iterator[RawMessage]:
         """Messages on ``wanted`` topics (all if None), in file order.
 
         Raises Truncated where the file ends inside a record, after the complete records before it.
@@ -150,9 +144,9 @@ class BagRecords:
             elif op == RecordOp.CONNECTION:
                 self._connection(fields, data)
             else:
-                (cid,) = _unpack("<I", fields[b"conn"], 0)
-                if wanted is None or self.conns.get(cid, ("",))[0] in wanted:
-                    yield _Message(cid, _time(fields[b"time"]), data)
+                topic = self.conns.get(_unpack("<I", fields[b"conn"], 0)[0], ("",))[0]
+                if wanted is None or topic in wanted:
+                    yield RawMessage(topic, _time(fields[b"time"]), data)
 
     def read_index(self) -> tuple[dict[int, int], int | None, int | None]:
         """Connections, messages per connection and the time span (ns) from the index section that
@@ -247,7 +241,7 @@ class BagRecords:
         return None
 
     def _from_index(self, data: bytes, mv: memoryview, index: dict[int, bytes],
-                    ids: set[int]) -> list[_Message] | None:
+                    ids: set[int]) -> list[RawMessage] | None:
         """The wanted messages of a chunk at the offsets its index gives, in file order; None when
         an offset does not hold a message record of its connection (then the chunk is walked)."""
         if any(cid not in self.conns for cid in index):
@@ -258,7 +252,7 @@ class BagRecords:
         offsets = np.concatenate([p for p, _ in parts])
         owners = np.concatenate([np.full(p.shape[0], cid, np.int64) for p, cid in parts])
         order = np.argsort(offsets, kind="stable")
-        out: list[_Message] = []
+        out: list[RawMessage] = []
         end, previous = len(data), 0
         for pos, want in zip(offsets[order].tolist(), owners[order].tolist()):
             if pos < previous or pos + 4 > end:
@@ -281,13 +275,14 @@ class BagRecords:
                 quick = _unpack("<I", rec[b"conn"], 0)[0], _time(rec[b"time"])
             if quick[0] != want:
                 return None
-            out.append(_Message(quick[0], quick[1], mv[body:previous]))
+            out.append(RawMessage(self.conns[want][0], quick[1], mv[body:previous]))
         return out
 
     def _chunk(self, fields: dict[bytes, bytes], data: bytes, wanted: set[str] | None,
-               partial: bool, index: dict[int, bytes] | None = None) -> Iterator[_Message]:
+               partial: bool, index: dict[int, bytes] | None = None) -> Iterator[RawMessage]:
         data = _inflate(fields.get(b"compression", b"none").decode(), data, partial)
-        ids = {cid for cid, (topic, _) in self.conns.items() if wanted is None or topic in wanted}
+        conns = self.conns
+        ids = {cid for cid, (topic, _) in conns.items() if wanted is None or topic in wanted}
         mv = memoryview(data)
         if index is not None:
             picked = self._from_index(data, mv, index, ids)
@@ -308,7 +303,7 @@ class BagRecords:
             quick = self._quick(data, hs, hlen)
             if quick is not None:
                 if quick[0] in ids:
-                    yield _Message(quick[0], quick[1], mv[body:pos])
+                    yield RawMessage(conns[quick[0]][0], quick[1], mv[body:pos])
                 continue
             rec, offsets = _fields(data, hs, hs + hlen)
             op = _op(rec)
@@ -319,7 +314,7 @@ class BagRecords:
                 self._learn(data[hs:hs + hlen], offsets)
                 (cid,) = _unpack("<I", rec[b"conn"], 0)
                 if cid in ids:
-                    yield _Message(cid, _time(rec[b"time"]), mv[body:pos])
+                    yield RawMessage(conns[cid][0], _time(rec[b"time"]), mv[body:pos])
 
     def _learn(self, header: bytes, offsets: dict[bytes, int]) -> None:
         conn, time = offsets.get(b"conn"), offsets.get(b"time")
@@ -351,10 +346,8 @@ class _Bag(RosLog):
         self.stream: BinaryIO = open(path, "rb")
 
     def _raw(self, topics: set[str]) -> Iterator[RawMessage]:
-        conns = self.records.conns
         try:
-            for cid, stamp, data in self.records.messages(topics):
-                yield RawMessage(conns[cid][0], stamp, data)
+            yield from self.records.messages(topics)
         except Truncated as exc:
             self._cut_short(exc)
 
@@ -363,14 +356,13 @@ class _Bag(RosLog):
         damage: it ends the stream with a warning (see RosLog.messages)."""
         raise Malformed(str(exc)) from None
 
-    def _adopt_connections(self, counts: dict[int, int]) -> None:
+    def _adopt_connections(self, counts: dict[str, int]) -> None:
         """Digests, a typestore of the stored definitions and the topics with their message counts."""
         self.digests = dict(self.records.digests)
         defs = [Definition(t, "ros1msg", d) for t, d in self.records.definitions.items() if d]
         self.store = store_from(defs, "ros1_noetic", self.warn)
-        for cid, (topic, msgtype) in self.records.conns.items():
-            info = self.topics.setdefault(topic, TopicInfo(topic, msgtype, 0))
-            info.count += counts.get(cid, 0)
+        for topic, msgtype in self.records.conns.values():
+            self.topics.setdefault(topic, TopicInfo(topic, msgtype, counts.get(topic, 0)))
 
     def close(self) -> None:
         self.stream.close()
@@ -389,7 +381,11 @@ class IndexedBag(_Bag):
         except BaseException:
             self.stream.close()
             raise
-        self._adopt_connections(counts)
+        by_topic: dict[str, int] = {}
+        for cid, n in counts.items():
+            topic = self.records.conns.get(cid, ("",))[0]
+            by_topic[topic] = by_topic.get(topic, 0) + n
+        self._adopt_connections(by_topic)
 
 
 class UnindexedBag(_Bag):
@@ -398,12 +394,12 @@ class UnindexedBag(_Bag):
     def __init__(self, path: Path, why: str) -> None:
         super().__init__(path)
         self.records = BagRecords(self.stream)
-        counts: dict[int, int] = {}
+        counts: dict[str, int] = {}
         start = end = None
         damage = None
         try:
-            for cid, stamp, _ in self.records.messages(None):
-                counts[cid] = counts.get(cid, 0) + 1
+            for topic, stamp, _ in self.records.messages(None):
+                counts[topic] = counts.get(topic, 0) + 1
                 start = stamp if start is None or stamp < start else start
                 end = stamp if end is None or stamp > end else end
         except damage_errors() as exc:

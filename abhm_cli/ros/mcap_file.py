@@ -1,215 +1,242 @@
-"""MCAP files of either profile (bare, or the storage files of a rosbag2 directory): a small
-sequential record reader of schemas, channels and messages, chunked or not. Compressed chunks are
-decompressed ahead of the parser in a worker thread; unindexed or truncated files are read as far as
-they go.
+"""MCAP files of either profile, through the ``mcap`` library, with our chunk walk on top.
+
+The library reads the file's structure: the header (profile), the summary section (schemas,
+channels, statistics, chunk indexes) and every chunk record. A file without a summary (unindexed)
+or cut short is streamed with its non-seeking ``StreamReader``, which yields the records before a
+cut and checks the data-section CRC of a complete file. Each chunk is decompressed, and its CRC
+checked, ``CHUNK_LOOKAHEAD`` chunks ahead in a worker thread (zstd, lz4 and crc32 release the GIL);
+its messages are then found by fixed-offset unpacks (the library's ``breakup_chunk`` builds an
+object per record: 2-3x the time of the walk here, see benchmarks/results/ingest_ros_containers.md).
+What no library does: the complete records of a chunk cut by the end of the file are recovered.
+
+A CRC that does not match (of a chunk, or of a streamed file's data section) is damage like any
+other: the read of that file stops there with a warning (``RosLog.messages``); what was read before
+it had checked out.
 """
 
 from __future__ import annotations
 
 import collections
 import struct
+import zlib
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from io import BytesIO
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, NamedTuple
+
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import InvalidMagic, McapError
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.summary import Summary
 
 from abhm_cli.errors import InputError
 from abhm_cli.ros.compression import decompress, decompress_partial
-from abhm_cli.ros.errors import Malformed, Truncated, describe
-from abhm_cli.ros.errors import _DAMAGE as _FILE_DAMAGE
+from abhm_cli.ros.errors import Malformed, Truncated, damage_errors, describe
 from abhm_cli.ros.log import RosLog, TopicInfo
 from abhm_cli.ros.messages import Definition, RawMessage, normalize_msgtype, store_from
 
-CHUNK_LOOKAHEAD = 2   # MCAP chunks decompressed ahead of the parser
+CHUNK_LOOKAHEAD = 2  # chunks decompressed ahead of the walk
+MAGIC = b"\x89MCAP0\r\n"
+ENCODINGS = ("ros1", "cdr")  # message encodings abhm decodes; other channels are listed, never read
+
 _unpack = struct.unpack_from
+_MESSAGE, _CHANNEL, _SCHEMA = Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA
 
 
-def _text(raw: Any, start: int, end: int) -> str:
-    return str(raw[start:end], "utf-8", "replace")
+def _chunk_data(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed and checked against its CRC (0: none recorded)."""
+    data = decompress(chunk.data, chunk.compression, chunk.uncompressed_size)
+    if len(data) != chunk.uncompressed_size:
+        raise Malformed(f"an MCAP chunk holds {len(data)} bytes, not {chunk.uncompressed_size}")
+    if chunk.uncompressed_crc:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise CRCValidationError(chunk.uncompressed_crc, crc, chunk)
+    return data
 
 
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
+def _record(cls: Any, body: Any) -> Any:
+    """A Schema or Channel record of a chunk, read by the library."""
+    return cls.read(ReadDataStream(BytesIO(bytes(body))))
 
 
 class McapFile:
-    """Sequential MCAP record reader: schemas, channels and messages, chunked or not."""
+    """One MCAP file: its profile, schemas, channels, message counts and messages in file order."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.stream: BinaryIO = open(path, "rb")
-        self.size = path.stat().st_size
-        self.schemas: dict[int, tuple[str, str, str]] = {}   # id -> name, encoding, text
-        self.channels: dict[int, tuple[str, int, str]] = {}  # id -> topic, schema id, message encoding
-        self.counts: dict[int, int] = {}
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.counts: dict[int, int] = {}   # per channel id, from the summary
+        self.scanned: dict[str, int] = {}  # per topic, by scan() when there is no summary
         self.start_ns: int | None = None
         self.end_ns: int | None = None
-        self.indexed = False
-        self.partial = False  # truncated: read up to the cut
-        magic = self.stream.read(8)
-        if not magic:
-            raise InputError(path, "empty file")
-        if magic != _MCAP_MAGIC:
-            raise InputError(path, "not an MCAP file (bad magic bytes)")
-        op, body = self._record_at(8)
-        if op != 0x01:
-            raise InputError(path, "not an MCAP file (no header record)")
-        (n,) = _unpack("<I", body, 0)
-        self.profile = _text(body, 4, 4 + n)
-        self.data_start = 8 + 9 + len(body)
+        self.summary: Summary | None = None
+        self.partial = False  # cut short: read up to the cut
+        try:
+            reader = SeekingReader(self.stream)
+            self.profile = reader.get_header().profile
+        except (InvalidMagic, struct.error):
+            self.close()
+            raise InputError(path, "not an MCAP file (bad magic bytes)") from None
+        except (McapError, UnicodeDecodeError):
+            self.close()
+            raise InputError(path, "not an MCAP file (no header record)") from None
+        if not self._ends_with_magic():
+            return  # no footer: cut short (streamed, see messages)
+        try:
+            self.summary = reader.get_summary()
+        except (*damage_errors(), UnicodeDecodeError):
+            self.summary = None
+        stats = self.summary.statistics if self.summary else None
+        if self.summary is None or stats is None or not self.summary.chunk_indexes:
+            self.summary = None
+            return
+        self.schemas, self.channels = dict(self.summary.schemas), dict(self.summary.channels)
+        self.counts = dict(stats.channel_message_counts)
+        if stats.message_count:
+            self.start_ns, self.end_ns = stats.message_start_time, stats.message_end_time
 
-    def _record_at(self, offset: int) -> tuple[int, bytes]:
-        self.stream.seek(offset)
-        head = self.stream.read(9)
-        if len(head) < 9:
-            raise InputError(self.path, "truncated MCAP file")
-        (length,) = _unpack("<Q", head, 1)
-        if offset + 9 + length > self.size:
-            raise InputError(self.path, "truncated MCAP file")
-        return head[0], self.stream.read(length)
+    def _ends_with_magic(self) -> bool:
+        self.stream.seek(-len(MAGIC), 2)
+        return self.stream.read(len(MAGIC)) == MAGIC
 
-    def read_summary(self) -> bool:
-        """Schemas, channels and message counts from the summary section; False if there is none."""
-        if self.size < self.data_start + 37 + 8:
-            return False
-        self.stream.seek(self.size - 37)  # footer record (29 bytes) + magic
-        tail = self.stream.read(37)
-        if tail[-8:] != _MCAP_MAGIC or tail[0] != 0x02:
-            return False
-        summary_start, _ = _unpack("<QQ", tail, 9)
-        footer_at = self.size - 37
-        if not summary_start or not self.data_start <= summary_start <= footer_at:
-            return False
-        self.stream.seek(summary_start)
-        buf = self.stream.read(footer_at - summary_start)
-        stats = None
-        for op, body in _iter_records(buf):
-            if op == 0x03:
-                self._schema(body)
-            elif op == 0x04:
-                self._channel(body)
-            elif op == 0x0B:
-                stats = body
-        if stats is None:
-            return False
-        count, _, _, _, _, _, start, end = _unpack("<QHIIIIQQ", stats, 0)
-        (n,) = _unpack("<I", stats, 42)
-        for i in range(n // 10):
-            cid, c = _unpack("<HQ", stats, 46 + 10 * i)
-            self.counts[cid] = c
-        if count:
-            self.start_ns, self.end_ns = start, end
-        self.indexed = True
-        return True
+    @property
+    def indexed(self) -> bool:
+        return self.summary is not None
 
-    def meta_scan(self) -> str | None:
-        """Count messages by reading the whole file (no summary); returns why it stopped early, if it did."""
-        counts: dict[int, int] = {}
+    def topic_counts(self) -> dict[str, int]:
+        """Messages per topic: from the summary's statistics, or counted by ``scan``."""
+        if self.summary is None:
+            return self.scanned
+        counts: dict[str, int] = {}
+        for cid, n in self.counts.items():
+            if cid in self.channels:
+                topic = self.channels[cid].topic
+                counts[topic] = counts.get(topic, 0) + n
+        return counts
+
+    def scan(self) -> BaseException | None:
+        """Counts and time span by reading the whole file (it has no summary); returns what stopped
+        the read early, if anything did."""
+        counts: dict[str, int] = {}
         start, end = None, None
         damage = None
         try:
-            for cid, stamp, _ in self.records(None):
-                counts[cid] = counts.get(cid, 0) + 1
+            for topic, stamp, _ in self.messages(None):
+                counts[topic] = counts.get(topic, 0) + 1
                 start = stamp if start is None or stamp < start else start
                 end = stamp if end is None or stamp > end else end
-        except (Truncated, *_FILE_DAMAGE) as exc:
-            damage = describe(exc)
+        except damage_errors() as exc:
+            damage = exc
             self.partial = True
-        self.counts, self.start_ns, self.end_ns = counts, start, end
+        self.scanned, self.start_ns, self.end_ns = counts, start, end
         return damage
 
-    def _schema(self, body: Any) -> None:
-        (sid,) = _unpack("<H", body, 0)
-        name, pos = _mcap_string(body, 2)
-        encoding, pos = _mcap_string(body, pos)
-        (n,) = _unpack("<I", body, pos)
-        self.schemas[sid] = (name, encoding, _text(body, pos + 4, pos + 4 + n))
-
-    def _channel(self, body: Any) -> None:
-        cid, sid = _unpack("<HH", body, 0)
-        topic, pos = _mcap_string(body, 4)
-        encoding, _ = _mcap_string(body, pos)
-        self.channels[cid] = (topic, sid, encoding)
-
-    def records(self, wanted: set[str] | None) -> Iterator[tuple[int, int, Any]]:
-        """(channel id, log time, data) of messages whose topic is ``wanted`` (all if None), in file order.
-
-        Compressed chunks are decompressed CHUNK_LOOKAHEAD chunks ahead in a worker thread (zstd and
-        lz4 release the GIL), so decompression overlaps the parsing of the chunk before; uncompressed
-        ones are unpacked in place.
-        Raises _Truncated where the file ends before its data-end record.
-        """
+    def messages(self, wanted: set[str] | None) -> Iterator[RawMessage]:
+        """Messages on ``wanted`` topics (all if None), in file order. Raises Truncated where the
+        file ends early, after the complete records before the cut (those of a cut chunk too)."""
         ids: set[int] = set()
-        ahead: collections.deque[tuple[int, Any, bool]] = collections.deque()
+        ahead: collections.deque[tuple[Any, Any]] = collections.deque()
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-mcap-chunks")
         try:
-            for op, body, partial in self._top_level():
-                if op == 0x06 and not partial and _chunk_compressed(body):
-                    body = pool.submit(_chunk_data, body, False)
-                ahead.append((op, body, partial))
+            for record in self._records():
+                item = pool.submit(_chunk_data, record) if isinstance(record, Chunk) else None
+                ahead.append((record, item))
                 if len(ahead) > CHUNK_LOOKAHEAD:
-                    yield from self._records_of(*ahead.popleft(), wanted, ids)
+                    yield from self._messages_of(*ahead.popleft(), wanted, ids)
             while ahead:
-                yield from self._records_of(*ahead.popleft(), wanted, ids)
+                yield from self._messages_of(*ahead.popleft(), wanted, ids)
+        except Truncated:
+            while ahead:  # the last chunk may be the one the cut went through
+                record, item = ahead.popleft()
+                yield from self._messages_of(record, item, wanted, ids, cut=not ahead)
+            raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
-    def _top_level(self) -> Iterator[tuple[int, Any, bool]]:
-        """(op, body, cut short) of the records after the header, up to the data end; a truncated
-        file ends with its cut chunk (if any) and then (-1, Truncated, True)."""
-        f = self.stream
-        pos = self.data_start
-        f.seek(pos)
+    def _records(self) -> Iterator[Any]:
+        """Chunks by the summary's index, or every record of the data section when there is none."""
+        if self.summary is not None:
+            for index in sorted(self.summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                self.stream.seek(index.chunk_start_offset)
+                yield next(StreamReader(self.stream, skip_magic=True, emit_chunks=True).records)
+            return
+        self.stream.seek(0)
+        records = StreamReader(self.stream, emit_chunks=True, validate_crcs=True).records
         while True:
-            head = f.read(9)
-            if len(head) < 9:
-                yield -1, Truncated(f"truncated: the file ends at byte {pos} without an MCAP footer"), True
+            at = self.stream.tell()  # where the next record starts
+            try:
+                record = next(records)
+            except StopIteration:
                 return
-            op = head[0]
-            (length,) = _unpack("<Q", head, 1)
-            if op in (0x0F, 0x02):  # data end, footer
-                return
-            if pos + 9 + length > self.size:
-                if op == 0x06:  # the messages of a cut chunk that can still be decoded
-                    yield op, f.read(), True
-                yield -1, Truncated(f"truncated: the record at byte {pos} runs past the end of the file"), True
-                return
-            if op in (0x03, 0x04, 0x05, 0x06):
-                yield op, f.read(length), False
-            else:
-                f.seek(length, 1)
-            pos += 9 + length
+            except CRCValidationError:
+                raise
+            except (*damage_errors(), UnicodeDecodeError):
+                size = self._size()
+                if self.stream.tell() < size:
+                    raise
+                cut = self._cut_chunk(at)
+                if cut is not None:
+                    yield cut
+                raise Truncated(f"truncated: the record at byte {at} runs past the end of the file ({size} bytes)"
+                                ) from None
+            if isinstance(record, (Schema, Channel, Message, Chunk)):
+                yield record
 
-    def _records_of(self, op: int, body: Any, partial: bool, wanted: set[str] | None,
-                    ids: set[int]) -> Iterator[tuple[int, int, Any]]:
-        if op == -1:
-            raise body
-        if op == 0x06:
-            data = body.result() if isinstance(body, Future) else _chunk_data(body, partial)
-            if data is not None:
-                yield from self._chunk(data, wanted, ids, partial)
+    def _cut_chunk(self, at: int) -> Chunk | None:
+        """The chunk record at ``at`` that the end of the file cuts, with the data there is (the
+        library's StreamReader drops it); None when the record is no chunk or its header is cut too."""
+        self.stream.seek(at)
+        stream = ReadDataStream(self.stream)
+        try:
+            if stream.read1() != Opcode.CHUNK:
+                return None
+            stream.read8()  # the record's length, which runs past the end
+            return Chunk.read(stream)
+        except (McapError, struct.error, UnicodeDecodeError):
+            return None
+
+    def _size(self) -> int:
+        return Path(self.path).stat().st_size
+
+    def _messages_of(self, record: Any, item: Future[bytes] | None, wanted: set[str] | None, ids: set[int],
+                     cut: bool = False) -> Iterator[RawMessage]:
+        if isinstance(record, Chunk):
+            assert item is not None
+            try:
+                data = item.result()
+            except CRCValidationError:
+                raise
+            except Exception:  # noqa: BLE001 - a cut chunk: recover its complete records
+                if not cut:
+                    raise
+                data = decompress_partial(record.data, record.compression)
+            yield from self._walk(data, wanted, ids, partial=cut)
+        elif isinstance(record, Message):
+            if wanted is None or record.channel_id in ids:
+                yield RawMessage(self.channels[record.channel_id].topic, record.log_time, record.data)
         else:
-            yield from self._plain(op, body, wanted, ids)
+            self._add(record, wanted, ids)
 
-    def _plain(self, op: int, body: Any, wanted: set[str] | None, ids: set[int]) -> Iterator[tuple[int, int, Any]]:
-        if op == 0x05:
-            cid, _, stamp = _unpack("<HIQ", body, 0)
-            if wanted is None or cid in ids:
-                yield cid, stamp, memoryview(body)[22:]
-        elif op == 0x04:
-            self._channel(body)
-            self._want(wanted, ids)
-        elif op == 0x03:
-            self._schema(body)
+    def _add(self, record: Schema | Channel, wanted: set[str] | None, ids: set[int]) -> None:
+        if isinstance(record, Schema):
+            self.schemas[record.id] = record
+            return
+        self.channels[record.id] = record
+        if wanted is not None and record.topic in wanted:
+            ids.add(record.id)
 
-    def _want(self, wanted: set[str] | None, ids: set[int]) -> None:
-        if wanted is not None:
-            ids.update(cid for cid, ch in self.channels.items() if ch[0] in wanted)
-
-    def _chunk(self, data: bytes, wanted: set[str] | None, ids: set[int],
-               partial: bool = False) -> Iterator[tuple[int, int, Any]]:
+    def _walk(self, data: bytes, wanted: set[str] | None, ids: set[int], partial: bool) -> Iterator[RawMessage]:
         """Messages of a decompressed chunk; ``partial``: the chunk is cut short, yield its complete records only."""
-        self._want(wanted, ids)
-        mv = memoryview(data)
+        if wanted is not None:
+            ids.update(cid for cid, ch in self.channels.items() if ch.topic in wanted)
+        mv, channels = memoryview(data), self.channels
         pos, end = 0, len(data)
         while pos < end:
             if partial and pos + 9 > end:
@@ -222,55 +249,15 @@ class McapFile:
                 if partial:
                     return
                 raise Malformed("MCAP chunk record runs past its chunk")
-            if op == 0x05:
+            if op == _MESSAGE:
                 cid, _, stamp = _unpack("<HIQ", data, body_at)
                 if wanted is None or cid in ids:
-                    yield cid, stamp, mv[body_at + 22:pos]
-            elif op == 0x04:
-                self._channel(mv[body_at:pos])
-                self._want(wanted, ids)
-            elif op == 0x03:
-                self._schema(mv[body_at:pos])
+                    yield RawMessage(channels[cid].topic, stamp, mv[body_at + 22:pos])
+            elif op == _CHANNEL or op == _SCHEMA:
+                self._add(_record(Channel if op == _CHANNEL else Schema, mv[body_at:pos]), wanted, ids)
 
     def close(self) -> None:
         self.stream.close()
-
-
-def _chunk_compressed(body: bytes) -> bool:
-    """Whether an MCAP chunk record names a compression (uncompressed chunks skip the worker thread)."""
-    try:
-        (n,) = _unpack("<I", body, 28)
-    except struct.error:
-        return False
-    return n > 0
-
-
-def _chunk_data(body: bytes, partial: bool) -> bytes | None:
-    """The records of an MCAP chunk record, decompressed (None: a cut chunk whose header is cut too)."""
-    try:
-        _, _, usize, _ = _unpack("<QQQI", body, 0)
-        compression, pos = _mcap_string(body, 28)
-        (n,) = _unpack("<Q", body, pos)
-    except struct.error:
-        if partial:
-            return None
-        raise
-    packed = memoryview(body)[pos + 8:pos + 8 + n]
-    return decompress_partial(packed, compression) if partial else decompress(packed, compression, usize)
-
-
-def _mcap_string(buf: Any, pos: int) -> tuple[str, int]:
-    (n,) = _unpack("<I", buf, pos)
-    return _text(buf, pos + 4, pos + 4 + n), pos + 4 + n
-
-
-def _iter_records(buf: bytes) -> Iterator[tuple[int, Any]]:
-    mv, pos, end = memoryview(buf), 0, len(buf)
-    while pos + 9 <= end:
-        op = buf[pos]
-        (length,) = _unpack("<Q", buf, pos + 1)
-        yield op, mv[pos + 9:pos + 9 + length]
-        pos += 9 + length
 
 
 class McapLog(RosLog):
@@ -286,60 +273,62 @@ class McapLog(RosLog):
         except BaseException:
             self.close()
             raise
-        encodings = {ch[2] for f in self.files for ch in f.channels.values()} & {"ros1", "cdr"}
+        encodings = {ch.message_encoding for f in self.files for ch in f.channels.values()} & set(ENCODINGS)
         if len(encodings) > 1:
+            self.close()
             raise InputError(path, "MCAP file mixes ROS 1 and CDR (ROS 2) messages")
         self.ros1 = encodings == {"ros1"} or (not encodings and any(f.profile == "ros1" for f in self.files))
         if self.ros1:
             self.container = container.replace("ros2", "ros1")
-        definitions = sorted({s for f in self.files for s in f.schemas.values() if s[1]})
-        self.store = store_from([Definition(*d) for d in definitions], "ros1_noetic" if self.ros1 else typestore, self.warn)
+        definitions = sorted({Definition(s.name, s.encoding, s.data.decode("utf-8", "replace"))
+                              for f in self.files for s in f.schemas.values() if s.encoding})
+        self.store = store_from(definitions, "ros1_noetic" if self.ros1 else typestore, self.warn)
         self._collect_topics()
 
     def _open_file(self, file: Path) -> McapFile:
         if not file.exists():
             raise InputError(file, "no such file (listed in metadata.yaml)")
         mcap = McapFile(file)
-        if mcap.read_summary():
+        if mcap.indexed:
             return mcap
         name = "" if file == self.path else f"{file.name}: "
-        damage = mcap.meta_scan()
-        count = sum(mcap.counts.values())
+        damage = mcap.scan()
+        count = sum(mcap.scanned.values())
+        where = "the cut" if isinstance(damage, Truncated) else "the damage"
         if damage is None:
             self.warn(f"{name}MCAP without a summary (unindexed): read by scanning the whole file")
         elif count:
-            self.warn(f"{name}{damage}: read the {count} complete messages before the cut")
+            self.warn(f"{name}{describe(damage)}: read the {count} complete messages before {where}")
         else:
             mcap.close()
-            raise InputError(file, f"{damage}: no complete message before the cut")
+            raise InputError(file, f"{describe(damage)}: no complete message before {where}")
         return mcap
 
     def _collect_topics(self) -> None:
         for f in self.files:
-            for cid, (topic, sid, encoding) in f.channels.items():
-                name = f.schemas.get(sid, ("", "", ""))[0]
+            for ch in f.channels.values():
+                schema = f.schemas.get(ch.schema_id)
+                name = schema.name if schema else ""
                 msgtype = normalize_msgtype(name) if name else ""
-                if encoding not in ("ros1", "cdr"):  # e.g. protobuf or JSON channels: listed, never read
-                    msgtype = f"{name or 'schemaless'} ({encoding or 'no encoding'})"
-                info = self.topics.setdefault(topic, TopicInfo(topic, msgtype, 0))
-                info.count += f.counts.get(cid, 0)
+                if ch.message_encoding not in ENCODINGS:  # e.g. protobuf or JSON channels
+                    msgtype = f"{name or 'schemaless'} ({ch.message_encoding or 'no encoding'})"
+                self.topics.setdefault(ch.topic, TopicInfo(ch.topic, msgtype, 0))
+            for topic, n in f.topic_counts().items():
+                if topic in self.topics:
+                    self.topics[topic].count += n
             if f.start_ns is not None:
                 self.start_ns = f.start_ns if self.start_ns is None else min(self.start_ns, f.start_ns)
                 self.end_ns = f.end_ns if self.end_ns is None else max(self.end_ns or 0, f.end_ns or 0)
 
     def _raw(self, topics: set[str]) -> Iterator[RawMessage]:
         for f in self.files:
-            channels = f.channels
             try:
-                for cid, stamp, data in f.records(topics):
-                    yield RawMessage(channels[cid][0], stamp, data)
-            except Truncated:
+                yield from f.messages(topics)
+            except damage_errors():
                 if not f.partial:
                     raise
-                # already reported when the file was opened
+                # where the scan at opening stopped, and reported
 
     def close(self) -> None:
         for f in self.files:
             f.close()
-
-

@@ -73,3 +73,29 @@ def test_unindexed_mcap_is_scanned(tmp_path: Path) -> None:
     got, stats = read(path)
     assert_poses(got, scans)
     assert any("unindexed" in w for w in stats.warnings)
+
+
+@pytest.mark.parametrize("indexed", [True, False])
+def test_a_chunk_crc_mismatch_ends_the_read_with_a_warning(tmp_path: Path, indexed: bool) -> None:
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    path = tmp_path / "crc.mcap"
+    unindexed = {"index_types": IndexType.NONE, "repeat_channels": False, "repeat_schemas": False,
+                 "use_statistics": False, "use_summary_offsets": False}
+    with open(path, "wb") as stream:
+        writer = Writer(stream, chunk_size=2048, compression=CompressionType.NONE, **({} if indexed else unindexed))
+        writer.start(profile="ros2", library="test")
+        schema = writer.register_schema("pkg/msg/Blob", "ros2msg", b"uint8[] data")
+        channel = writer.register_channel("/a", "cdr", schema)
+        for i in range(100):
+            writer.add_message(channel, log_time=i, data=bytes([i]) * 200 + b"MARK%03d" % i, publish_time=i)
+        writer.finish()
+    raw = bytearray(path.read_bytes())
+    raw[raw.index(b"MARK050")] ^= 0xFF  # one bit of message 50 changes: its chunk no longer checks out
+    path.write_bytes(bytes(raw))
+    with open_ros_log(path) as log:
+        got = [m.log_time for m in log.messages(["/a"])]
+        warnings = log.warnings
+    assert 30 < len(got) <= 50 and got == list(range(len(got)))
+    assert len(warnings) == 1 and "crc validation failed" in warnings[0]
+    assert ("stopped reading" if indexed else "before the damage") in warnings[0]
