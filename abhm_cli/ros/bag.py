@@ -234,10 +234,13 @@ class BagRecords:
     def _quick(self, data: bytes, hs: int, hlen: int) -> tuple[int, int] | None:
         """(conn, time) of a message-data header laid out like the last one parsed, else None."""
         t = self.template
-        if (t is not None and hlen == t.length and data[hs:hs + t.conn_at] == t.before_conn
-                and data[hs + t.conn_at + 4:hs + t.time_at] == t.between
-                and data[hs + t.time_at + 8:hs + hlen] == t.after_time):
-            return _unpack("<I", data, hs + t.conn_at)[0], _time(data[hs + t.time_at:hs + t.time_at + 8])
+        if t is None or hlen != t[0]:
+            return None
+        _, conn_at, time_at, before_conn, between, after_time = t
+        if (data[hs:hs + conn_at] == before_conn and data[hs + conn_at + 4:hs + time_at] == between
+                and data[hs + time_at + 8:hs + hlen] == after_time):
+            sec, nsec = _unpack("<II", data, hs + time_at)
+            return _unpack("<I", data, hs + conn_at)[0], sec * 10**9 + nsec
         return None
 
     def _from_index(self, data: bytes, mv: memoryview, index: dict[int, bytes],

@@ -94,10 +94,6 @@ class PoseSample(NamedTuple):
     qz: float
     qw: float
 
-    def row(self) -> tuple[float, ...]:
-        """stamp, x y z, qx qy qz qw: a row of the arrays TransformBuffer.add takes."""
-        return (self[0], *self[3:])
-
 
 @dataclass(slots=True)
 class ScanRecord:

@@ -108,9 +108,15 @@ def _open_dir(path: Path, typestore: str) -> RosLog:
         files = [path / Path(p).name for p in info.get("relative_file_paths", [])]
     except (yaml.YAMLError, KeyError, TypeError, AttributeError, UnicodeDecodeError) as exc:
         raise InputError(meta, f"not a rosbag2 metadata file: {describe(exc)}") from None
-    if storage == "mcap" and compression.lower() in ("", "none") and files:
-        return McapLog(path, files, "rosbag2 (mcap)", typestore)
-    return RosbagsLog(path, f"rosbag2 ({storage or 'unknown storage'})", typestore)
+    container = f"rosbag2 ({storage or 'unknown storage'})"
+    try:
+        return RosbagsLog(path, container, typestore)
+    except damage_errors() as exc:
+        if storage != "mcap" or compression.lower() not in ("", "none") or not files:
+            raise
+        log = McapLog(path, files, container, typestore)  # e.g. a file cut short: as far as it goes
+        log.warnings.insert(0, f"rosbags cannot open the bag ({describe(exc)}): its MCAP files are read directly")
+        return log
 
 
 def _open_unclosed_dir(path: Path, typestore: str) -> RosLog:

@@ -66,17 +66,20 @@ def _is_static_topic(topic: str) -> bool:
     return topic.rstrip("/").endswith("tf_static")
 
 
+_POSE = slice(3, None)  # x y z, qx qy qz qw of a PoseSample
+
+
 class _PoseCollector:
     """Groups pose samples by edge into numpy blocks as they are decoded."""
 
     FLUSH = 4096
 
     def __init__(self) -> None:
-        self.pending: dict[_EdgeKey, list[PoseSample]] = {}
-        self.blocks: dict[_EdgeKey, list[np.ndarray]] = {}
+        self.pending: dict[tuple[str, str, bool], list[PoseSample]] = {}  # an _EdgeKey's fields
+        self.blocks: dict[tuple[str, str, bool], list[np.ndarray]] = {}
 
     def add(self, sample: PoseSample, static: bool) -> None:
-        key = _EdgeKey(sample.parent, sample.child, static)
+        key = (sample.parent, sample.child, static)
         rows = self.pending.get(key)
         if rows is None:
             rows = self.pending[key] = []
@@ -84,18 +87,18 @@ class _PoseCollector:
         if len(rows) >= self.FLUSH:
             self._flush(key)
 
-    def _flush(self, key: _EdgeKey) -> None:
+    def _flush(self, key: tuple[str, str, bool]) -> None:
         rows = self.pending.pop(key, [])
         if rows:
-            self.blocks.setdefault(key, []).append(np.array([r.row() for r in rows], dtype=np.float64))
+            self.blocks.setdefault(key, []).append(np.array([(r.stamp, *r[_POSE]) for r in rows], dtype=np.float64))
 
     def groups(self) -> dict[_EdgeKey, np.ndarray]:
         """Rows of stamp, x y z, qx qy qz qw per edge; frame names normalised."""
         for key in list(self.pending):
             self._flush(key)
         merged: dict[_EdgeKey, list[np.ndarray]] = {}
-        for key, blocks in self.blocks.items():
-            edge = _EdgeKey(normalize_frame(key.parent), normalize_frame(key.child), key.static)
+        for (parent, child, static), blocks in self.blocks.items():
+            edge = _EdgeKey(normalize_frame(parent), normalize_frame(child), static)
             merged.setdefault(edge, []).extend(blocks)
         return {k: np.concatenate(v) for k, v in merged.items()}
 

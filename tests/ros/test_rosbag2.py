@@ -45,3 +45,23 @@ def test_sqlite_bag_without_definitions_uses_the_typestore(tmp_path: Path) -> No
     assert_poses(got, scans)
     with pytest.raises(InputError):  # the definitions really are gone: an empty store cannot decode
         read(path, typestore="empty")
+
+
+def test_rosbag2_mcap_chunk_crc_mismatch_ends_the_read_with_a_warning(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    scans = make_scans(800, beams=720)  # rosbags closes a chunk at 1 MiB: three chunks
+    path = tmp_path / "crc"
+    write_ros_log(path, scans, container="ros2-mcap")
+    file = path / "crc.mcap"
+    with open(file, "rb") as stream:
+        chunk = make_reader(stream).get_summary().chunk_indexes[-1]  # type: ignore[union-attr]
+    raw = bytearray(file.read_bytes())
+    crc_at = chunk.chunk_start_offset + 1 + 8 + 3 * 8  # opcode, record length, start, end, uncompressed size
+    assert raw[crc_at:crc_at + 4] == bytes(4)  # rosbags records no CRC: give the last chunk a wrong one
+    raw[crc_at:crc_at + 4] = (12345).to_bytes(4, "little")
+    file.write_bytes(bytes(raw))
+    got, stats = read(path)
+    assert 0 < len(got) < len(scans)
+    assert_poses(got, scans[: len(got)])
+    assert any("stopped reading" in w and "checksum mismatch" in w for w in stats.warnings)
