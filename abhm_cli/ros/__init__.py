@@ -5,14 +5,16 @@ stamp order across all the logs given; each scan gets the laser's pose in the fi
 stamp from tf, an odometry topic or a pose topic (read first, in a separate pass: pose data is
 small); scans whose pose cannot be looked up are skipped and counted, never guessed.
 
-Modules, in the order they build on each other:
+Modules, in the order they build on each other (the settings are ``config.RosSettings``):
 
     errors       what damage looks like, in one place
     messages     message types, typestores, digests and the records decoders produce
     decoders     byte-level decoders of the standard messages, guarded by their digests
     log          RosLog: what every container gives (topics, time span, message stream)
-    bag, rosbag2, mcap_file   one module per container; open: which one a path is
+    bag, rosbag2, mcap_file   one module per container (ours for ROS 1 bags, rosbags, the mcap
+                 library); compression: their chunks; open: which container a path is
     tf           a tf2-style transform buffer
+    stats        RosStats: what a read did, and why scans were skipped
     plan         scan topic, pose source and fixed frame; the pose pass
     projection, scans         scan assembly: a Scan per message, with its pose
     inspect      the report of ``abhm inspect``
