@@ -165,7 +165,10 @@ class McapFile:
         if self.summary is not None:
             for index in sorted(self.summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
                 self.stream.seek(index.chunk_start_offset)
-                yield next(StreamReader(self.stream, skip_magic=True, emit_chunks=True).records)
+                chunk = next(StreamReader(self.stream, skip_magic=True, emit_chunks=True).records)
+                if not isinstance(chunk, Chunk):
+                    raise Malformed(f"the summary's chunk index points at no chunk (byte {index.chunk_start_offset})")
+                yield chunk
             return
         self.stream.seek(0)
         records = StreamReader(self.stream, emit_chunks=True, validate_crcs=True).records

@@ -99,3 +99,27 @@ def test_a_chunk_crc_mismatch_ends_the_read_with_a_warning(tmp_path: Path, index
     assert 30 < len(got) <= 50 and got == list(range(len(got)))
     assert len(warnings) == 1 and "crc validation failed" in warnings[0]
     assert ("stopped reading" if indexed else "before the damage") in warnings[0]
+
+
+def test_a_chunk_index_pointing_elsewhere_ends_the_read_with_a_warning(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+    from mcap.records import ChunkIndex
+
+    path = tmp_path / "a.mcap"
+    write_ros_log(path, make_scans(10), container="mcap")
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    (index,) = summary.chunk_indexes
+    raw = bytearray(path.read_bytes())
+    # the chunk index record names its chunk's offset first: point it at the header record instead
+    record = raw.rindex(int(index.chunk_start_offset).to_bytes(8, "little"))
+    raw[record:record + 8] = (8).to_bytes(8, "little")
+    path.write_bytes(bytes(raw))
+    with open(path, "rb") as stream:
+        assert [isinstance(c, ChunkIndex) and c.chunk_start_offset for c in make_reader(stream).get_summary().chunk_indexes] == [8]
+    with open_ros_log(path) as log:
+        assert list(log.messages(["/scan"])) == []
+        assert any("stopped reading" in w and "points at no chunk" in w for w in log.warnings)
+    with pytest.raises(InputError, match="no message on /scan could be decoded"):
+        read(path)
