@@ -34,19 +34,40 @@ class InputSettings:
     flaser_fov_deg: float = 180.0
 
 
+POSE_SOURCES = ("auto", "tf", "odom", "pose")
+
+
+def _flag(default: Any, text: str, **more: Any) -> Any:
+    """A field that is also a command-line flag: ``--`` + its name with dashes, ``text`` its help."""
+    return field(default=default, metadata={"help": text, **more})
+
+
 @dataclass
 class RosSettings:
-    """How ROS logs become scans (formats/ros.md)."""
+    """How ROS logs become scans (formats/ros.md); the ROS options of build, samples, evaluate and
+    inspect are these fields (cli.py derives them), validated here only."""
 
-    scan_topic: str | None = None      # required when a log holds several scan topics
-    pose_source: str = "auto"          # auto | tf | odom | pose
-    pose_topic: str | None = None      # odometry / pose topic when several exist
-    fixed_frame: str | None = None     # default: the root of the tf tree the scan frame hangs from
-    typestore: str = "ros2_humble"     # message definitions for bags that store none (Humble-era sqlite3)
-    deskew: bool = False               # per-beam poses from time_increment
-    cloud_z_min: float = -0.1          # PointCloud2: the height band kept as the 2D slice (m)
-    cloud_z_max: float = 0.1
-    cloud_frame: str | None = None     # frame the band is applied in (default: the cloud's own)
+    scan_topic: str | None = _flag(None, "ROS: the LaserScan / PointCloud2 topic (required when there are several).")
+    pose_source: str = _flag("auto", "ROS: where poses come from.", choices=POSE_SOURCES)
+    pose_topic: str | None = _flag(None, "ROS: the odometry or pose topic, when several exist.")
+    fixed_frame: str | None = _flag(None, "ROS: the map frame (default: root of the tf tree above the scan frame).")
+    typestore: str = _flag("ros2_humble", "ROS: message definitions for bags that store none (default ros2_humble).")
+    deskew: bool = _flag(False, "ROS: per-beam poses from time_increment.")
+    cloud_z_min: float = _flag(-0.1, "PointCloud2: lowest height kept in the 2D slice (m).")
+    cloud_z_max: float = _flag(0.1, "PointCloud2: highest height kept (m).")
+    cloud_frame: str | None = _flag(None, "PointCloud2: frame the height band is applied in.")
+
+    def validate(self, source: str = "settings") -> None:
+        if self.pose_source not in POSE_SOURCES:
+            raise UsageError(source, f"ros.pose_source must be {', '.join(POSE_SOURCES[:-1])} or {POSE_SOURCES[-1]}, "
+                                     f"not {self.pose_source!r}")
+        if self.cloud_z_min > self.cloud_z_max:
+            raise UsageError(source, "ros.cloud_z_min must not exceed ros.cloud_z_max")
+        from rosbags.typesys import Stores
+
+        if self.typestore not in {s.value for s in Stores}:
+            names = ", ".join(s.value for s in Stores if s.value != "empty")
+            raise UsageError(source, f"ros.typestore: unknown typestore {self.typestore!r}; one of {names}")
 
 
 @dataclass
@@ -140,8 +161,7 @@ class Settings:
                                      f"the hinge spacing ({spacing / 2:g} m), or the map has holes between hinges: "
                                      f"raise model.cutoff or model.priors.lengthscale")
         parse_holdout(self.holdout.spec, source)
-        if self.ros.cloud_z_min > self.ros.cloud_z_max:
-            raise UsageError(source, "ros.cloud_z_min must not exceed ros.cloud_z_max")
+        self.ros.validate(source)
 
 
 # The prior lengthscale's default is this many hinge spacings (model/priors.py uses the same value).
@@ -191,7 +211,6 @@ NOT_NEGATIVE = Rule(low=0)
 RULES: dict[str, Rule] = {
     "input.flaser_angles": Rule(choices=("auto", "ramos-ott", "inclusive")),
     "input.flaser_fov_deg": Rule(low=0, open_low=True, high=360),
-    "ros.pose_source": Rule(choices=("auto", "tf", "odom", "pose")),
     "samples.max_range": POSITIVE,
     "samples.free_per_metre": NOT_NEGATIVE,
     "samples.hit_margin": NOT_NEGATIVE,

@@ -6,7 +6,6 @@ anything a user must fix. Nothing here prints; progress goes through ``Progress`
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import time
@@ -29,7 +28,7 @@ from abhm_cli.formats.csv_scans import CsvScansReader
 from abhm_cli.formats.checkpoint import OLD_FORMAT as OLD_CHECKPOINT_FORMAT
 from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.model_npz import SCHEMA_VERSION, check_model, load_model, save_model
-from abhm_cli.formats.ros import RosOptions, RosStats, is_ros_log, read_ros_scans
+from abhm_cli.ros import RosStats, is_ros_log, read_ros_scans
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model
 from abhm_cli.model.priors import Priors
@@ -85,12 +84,6 @@ def describe_inputs(paths: list[Path]) -> list[InputFile]:
     return files
 
 
-def ros_options(settings: Settings) -> RosOptions:
-    options = RosOptions(**dataclasses.asdict(settings.ros))
-    options.validate()
-    return options
-
-
 def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats | None = None,
                warnings: list[str] | None = None) -> Iterator[Scan]:
     """Scans of every log, re-indexed 0.. across files: CARMEN / CSV logs in the order given, then
@@ -105,7 +98,7 @@ def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats 
                     warnings.extend(reader.warnings)
         ros = [i.path for i in inputs if i.format == "ros"]
         if ros:
-            yield from read_ros_scans(ros, ros_options(settings), ros_stats)
+            yield from read_ros_scans(ros, settings.ros, ros_stats)
 
     for index, scan in enumerate(sources()):
         scan.index = index
@@ -226,7 +219,7 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     """
     if resume and force:
         raise UsageError(out_dir, "--resume and --force exclude each other (continue, or start over)")
-    ros_options(settings)  # every setting is checked before any input is read
+    settings.validate()  # every setting is checked before any input is read
     created = _make_directory(out_dir)
     try:
         with directory_lock(out_dir):
@@ -402,7 +395,7 @@ def _check_same_inputs(out_dir: Path, inputs: list[InputFile]) -> None:
 
 # -- samples -----------------------------------------------------------------------------------
 def write_samples(paths: list[Path], out: Path, settings: Settings, *, force: bool = False) -> SampleStats:
-    ros_options(settings)  # every setting is checked before any input is read
+    settings.validate()  # every setting is checked before any input is read
     check_writable(out, force)
     stats = SampleStats()
     samples = load_samples(describe_inputs(paths), settings, stats)
@@ -457,7 +450,7 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
     from abhm_cli.formats.carmen import write_carmen
     from abhm_cli.formats.csv_scans import write_csv_scans
     from abhm_cli.formats.ground_truth import save_ground_truth
-    from abhm_cli.formats.ros_write import write_ros_log
+    from abhm_cli.ros import write_ros_log
     from abhm_cli.simulate import simulate
 
     fmt = log_format or SUFFIX_FORMATS.get(out.suffix.lower()) or ("ros2-mcap" if not out.suffix else None)
@@ -476,7 +469,7 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
         check_writable(path, force)
     sim = simulate(settings)
     # One set: the log and its ground truth appear together or not at all. Over an existing
-    # rosbag2 directory only the bag's own files are replaced (formats.ros_write).
+    # rosbag2 directory only the bag's own files are replaced (abhm_cli.ros.write).
     with OutputSet():
         if fmt == "carmen":
             write_carmen(out, sim.scans, kind="ROBOTLASER1")
@@ -491,16 +484,16 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
 
 # -- inspect -----------------------------------------------------------------------------------
 def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
-    """What ``build`` would read: the ROS report of abhm_cli.inspect for ROS logs, a scan summary
+    """What ``build`` would read: the ROS report of abhm_cli.ros.inspect for ROS logs, a scan summary
     for CARMEN / CSV logs and the point counts of labelled-point files."""
-    from abhm_cli.inspect import inspect_logs
+    from abhm_cli.ros import inspect_logs
 
-    ros_options(settings)  # every setting is checked before any input is read
+    settings.validate()  # every setting is checked before any input is read
     inputs = describe_inputs(paths)
     report: dict[str, Any] = {"files": []}
     ros = [i.path for i in inputs if i.format == "ros"]
     if ros:
-        report["ros"] = inspect_logs(ros, ros_options(settings))
+        report["ros"] = inspect_logs(ros, settings.ros)
     for item in inputs:
         if item.format == "ros":
             continue
@@ -536,7 +529,7 @@ def _scan_summary(scans: Iterator[Scan]) -> dict[str, Any]:
 
 
 def format_inspection(report: dict[str, Any]) -> str:
-    from abhm_cli.inspect import format_inspect
+    from abhm_cli.ros import format_inspect
 
     lines: list[str] = []
     for entry in report["files"]:
