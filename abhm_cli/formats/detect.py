@@ -36,6 +36,8 @@ _KEYWORD_RE = re.compile(r"^[A-Z][A-Z0-9_\-]*$")
 
 _MAGIC_HINTS = (
     (b"#ROSBAG", "looks like a ROS1 bag"),
+    (b"#ROSRECORD", "looks like a ROS1 bag of format 1.x: named .bag, abhm says how to convert it"),
+    (b"#ROSLOG", "looks like a ROS1 bag of format 1.x"),
     (b"\x89MCAP", "looks like an MCAP file"),
     (b"SQLite format 3", "looks like an SQLite database (a ROS2 bag's .db3?)"),
     (b"\x1f\x8b", "looks gzip-compressed: decompress it first"),

@@ -11,6 +11,7 @@ per-chunk IndexData), which only makes sense read together.
 
 from __future__ import annotations
 
+import re
 import struct
 from collections.abc import Iterator
 from enum import IntEnum
@@ -422,14 +423,43 @@ class UnindexedBag(_Bag):
             raise exc
 
 
+# The version line of every ROS 1 bag format: #ROSLOG V1.0 / V1.1, #ROSRECORD V1.1 / V1.2, #ROSBAG V2.0
+# (ros_comm tools/rosbag/FORMATS).
+OLD_MAGICS = (b"#ROSRECORD V", b"#ROSLOG V")
+_VERSION_LINE = re.compile(rb"#ROS(BAG|RECORD|LOG) V(\d+)\.(\d+)")
+
+
+def unsupported_format(head: bytes) -> str | None:
+    """Why a bag whose first bytes are ``head`` cannot be read, if it is of a format other than 2.0.
+
+    ROS 1's rosbag reads formats 1.2 and 2.0 and writes 2.0: ``rosbag reindex`` rewrites a 1.2 bag as
+    2.0 (its ``reindex_op`` copies a version-102 bag into a new bag; the original is kept as
+    ``NAME.orig.bag``). It refuses 1.1 and older itself ("unsupported bag version").
+    """
+    match = _VERSION_LINE.match(head)
+    if match is None:
+        return None
+    major, minor = int(match.group(2)), int(match.group(3))
+    line = match.group(0).decode("ascii")
+    if (major, minor) == (2, 0):
+        return None
+    if (major, minor) == (1, 2):
+        return (f"ROS bag format 1.2 ({line}), which abhm does not read; convert it to format 2.0 with ROS 1's "
+                "`rosbag reindex FILE` (it rewrites the bag in place as 2.0 and keeps the original as "
+                "FILE.orig.bag), or `rosbag filter FILE out.bag True`")
+    if major < 2:
+        return (f"ROS bag format {major}.{minor} ({line}), which abhm does not read and ROS 1's rosbag does not "
+                "convert either (rosbag reads formats 1.2 and 2.0)")
+    return f"ROS bag format {major}.{minor} ({line}) is newer than 2.0, the only one abhm reads"
+
+
 def open_bag(path: Path, head: bytes) -> RosLog:
     """A bag by its first bytes ``head``: through its index, or record by record without a sound one."""
+    why = unsupported_format(head)
+    if why is not None:
+        raise InputError(path, why)
     if not head.startswith(MAGIC):
         raise InputError(path, "not a ROS bag (bad magic line)")
-    version = head[len(MAGIC):].split(b"\n")[0].decode("ascii", "replace")
-    if version != "2.0":
-        raise InputError(path, f"ROS bag format {version} is older than 2.0 and not supported; rewrite it with "
-                               "ROS1's `rosbag filter in.bag out.bag True`, which writes format 2.0")
     try:
         return IndexedBag(path)
     except NoIndex:

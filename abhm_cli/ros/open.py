@@ -15,7 +15,7 @@ import yaml
 
 from abhm_cli.errors import InputError
 from abhm_cli.ros.bag import MAGIC as BAG_MAGIC
-from abhm_cli.ros.bag import open_bag
+from abhm_cli.ros.bag import OLD_MAGICS, open_bag
 from abhm_cli.ros.errors import damage_errors, describe
 from abhm_cli.ros.log import RosLog
 from abhm_cli.ros.mcap_file import McapLog
@@ -79,6 +79,7 @@ def _open_sqlite(path: Path, head: bytes, typestore: str) -> RosLog:
 
 FILE_KINDS = (  # the first whose magic the file starts with, else the first whose suffix it has
     _FileKind(BAG_MAGIC, ".bag", lambda path, head, _: open_bag(path, head)),
+    *(_FileKind(magic, ".bag", lambda path, head, _: open_bag(path, head)) for magic in OLD_MAGICS),
     _FileKind(MCAP_MAGIC, ".mcap", lambda path, _, typestore: McapLog(path, [path], "mcap (ros2)", typestore)),
     _FileKind(SQLITE_MAGIC, ".db3", _open_sqlite),
 )

@@ -28,7 +28,13 @@ def test_is_ros_log(tmp_path: Path) -> None:
     ("e.bag", b"", "empty file"),
     ("e.mcap", b"", "empty file"),
     ("e.db3", b"", "empty file"),
-    ("old.bag", b"#ROSBAG V1.2\n" + bytes(64), "format 1.2 is older than 2.0"),
+    ("old.bag", b"#ROSRECORD V1.2\n" + bytes(64), r"ROS bag format 1.2 \(#ROSRECORD V1.2\), which abhm does not "
+     r"read; convert it to format 2.0 with ROS 1's `rosbag reindex FILE`"),
+    ("older.bag", b"#ROSRECORD V1.1\n" + bytes(64), r"format 1.1 \(#ROSRECORD V1.1\), which abhm does not read and "
+     r"ROS 1's rosbag does not convert either"),
+    ("oldest.bag", b"#ROSLOG V1.0\n" + bytes(64), r"format 1.0 \(#ROSLOG V1.0\)"),
+    ("future.bag", b"#ROSBAG V3.0\n" + bytes(64), r"format 3.0 \(#ROSBAG V3.0\) is newer than 2.0"),
+    ("old_named.db3", b"#ROSRECORD V1.2\n" + bytes(64), r"ROS bag format 1.2"),  # the content decides
     ("j.bag", b"not a bag at all", "not a ROS bag"),
     ("j.mcap", b"not an mcap file", "not an MCAP file"),
     ("j.db3", b"not sqlite either", "not an SQLite database"),
