@@ -20,7 +20,7 @@ from typing import Any
 import click
 
 from abhm_cli import __version__, interrupts
-from abhm_cli.config import RosSettings
+from abhm_cli.config import InputSettings, RosSettings
 from abhm_cli.errors import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, AbhmError, TrainingInterrupted, UsageError
 
 
@@ -124,29 +124,38 @@ def _bounds(text: str | None) -> tuple[float, float, float, float] | None:
 
 input_files = click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 
-def _ros_option(setting: dataclasses.Field[Any]) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """The flag of one RosSettings field: its name with dashes, its type, choices and help text."""
-    kind = typing.get_type_hints(RosSettings)[setting.name]
+def _reader_option(section: type, setting: dataclasses.Field[Any]) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """The flag of one reading setting: its name with dashes, its type, choices and help text."""
+    kind = typing.get_type_hints(section)[setting.name]
     name, text = "--" + setting.name.replace("_", "-"), setting.metadata["help"]
+    more = {"metavar": setting.metadata["metavar"]} if "metavar" in setting.metadata else {}
     if kind is bool:
         return click.option(name, is_flag=True, default=None, help=text)
     if "choices" in setting.metadata:
         return click.option(name, type=click.Choice(list(setting.metadata["choices"])), help=text)
-    return click.option(name, type=float if kind is float else str, help=text)
+    if typing.get_origin(kind) is list:  # repeatable, each also a comma list; not given: None
+        return click.option(name, multiple=True, help=text, **more,
+                            callback=lambda _ctx, _param, given: [v for g in given for v in g.split(",") if v] or None)
+    return click.option(name, type=float if kind is float else str, help=text, **more)
 
 
-ROS_SETTINGS = dataclasses.fields(RosSettings)
+# The settings of reading logs that are flags of build, samples, evaluate and inspect: the fields of
+# these sections that carry help text (config.py), as (section name, field).
+READER_SETTINGS = [(name, f) for name, section in (("input", InputSettings), ("ros", RosSettings))
+                   for f in dataclasses.fields(section) if "help" in f.metadata]
 
 
 def ros_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    for setting in reversed(ROS_SETTINGS):
-        command = _ros_option(setting)(command)
+    """The reading options (ROS, time window, external poses) of a command."""
+    sections = {"input": InputSettings, "ros": RosSettings}
+    for name, setting in reversed(READER_SETTINGS):
+        command = _reader_option(sections[name], setting)(command)
     return command
 
 
 def _ros_flags(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Pop the ROS options out of a command's keyword arguments as dotted settings."""
-    return {f"ros.{setting.name}": kwargs.pop(setting.name) for setting in ROS_SETTINGS}
+    """Pop the reading options out of a command's keyword arguments as dotted settings."""
+    return {f"{name}.{setting.name}": kwargs.pop(setting.name) for name, setting in READER_SETTINGS}
 
 
 @click.group(cls=AbhmGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -164,7 +173,8 @@ FLAG_NAMES = {
     "samples.max_range": "--max-range", "train.seed": "--seed", "model.hinge_spacing": "--hinge-spacing",
     "train.iterations": "--iterations", "holdout.spec": "--holdout", "model.placement": "--placement",
     "model.aggregation_lengthscales": "--aggregate", "train.batch_size": "--batch-size", "train.threads": "--threads",
-    "samples.free_per_metre": "--free-per-metre", "ros.cloud_z_min": "--cloud-z-min", "ros.cloud_z_max": "--cloud-z-max",
+    "samples.free_per_metre": "--free-per-metre",
+    **{f"{name}.{f.name}": "--" + f.name.replace("_", "-") for name, f in READER_SETTINGS},
 }
 
 

@@ -15,7 +15,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any, Mapping
 
 import yaml
@@ -25,21 +25,50 @@ from abhm_cli.errors import InputError, UsageError
 PLACEMENTS = ("grid", "mc", "halton", "ghalton", "sobol")
 
 
+def _flag(default: Any, text: str, **more: Any) -> Any:
+    """A field that is also a command-line flag of the commands that read logs (build, samples,
+    evaluate, inspect): ``--`` + its name with dashes, ``text`` its help (cli.py derives them)."""
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={"help": text, **more})
+    return field(default=default, metadata={"help": text, **more})
+
+
 @dataclass
 class InputSettings:
+    """How every log is read (the fields with help text are also flags)."""
+
     # FLASER lines carry no beam angles: beam i of n at theta - fov/2 + i * fov/n ("ramos-ott",
     # the Intel benchmark convention), or spread over [-fov/2, +fov/2] inclusive ("inclusive").
     # "auto" uses ramos-ott for even counts (180, 360) and inclusive for odd ones (181, 361).
     flaser_angles: str = "auto"
     flaser_fov_deg: float = 180.0
+    start: str | None = _flag(None, "Skip scans before this time: an absolute stamp in seconds (the log's clock), "
+                                    "or +S for S seconds after the first scan.", metavar="TIME")
+    end: str | None = _flag(None, "Skip scans after this time: an absolute stamp in seconds, or +S after the "
+                                  "first scan.", metavar="TIME")
+    poses: str | None = _flag(None, "A TUM trajectory (timestamp tx ty tz qx qy qz qw, as evo writes it) that "
+                                    "gives the scans their poses, in place of the log's tf / odometry.",
+                                    metavar="FILE.tum")
+    poses_frame: str | None = _flag(None, "ROS: the frame whose poses --poses holds (default: the scan frame); "
+                                          "the log's static tf places the laser below it.", metavar="FRAME")
+
+    def validate(self, source: str | None, label: Callable[[str], str]) -> None:
+        from abhm_cli.time_window import check_window, parse_time
+
+        try:
+            start = parse_time(self.start, label("input.start"))
+            end = parse_time(self.end, label("input.end"))
+            check_window(start, end, (label("input.start"), label("input.end")))
+        except UsageError as exc:
+            raise UsageError(source, exc.message) from None
+        if self.poses_frame is not None and self.poses is None:
+            raise UsageError(source, f"{label('input.poses_frame')} names the frame of a --poses trajectory; "
+                                     "give --poses too")
+        if self.poses is not None and not self.poses.strip():
+            raise UsageError(source, f"{label('input.poses')} must name a file")
 
 
 POSE_SOURCES = ("auto", "tf", "odom", "pose")
-
-
-def _flag(default: Any, text: str, **more: Any) -> Any:
-    """A field that is also a command-line flag: ``--`` + its name with dashes, ``text`` its help."""
-    return field(default=default, metadata={"help": text, **more})
 
 
 @dataclass
@@ -47,17 +76,26 @@ class RosSettings:
     """How ROS logs become scans (formats/ros.md); the ROS options of build, samples, evaluate and
     inspect are these fields (cli.py derives them), validated here only."""
 
-    scan_topic: str | None = _flag(None, "ROS: the LaserScan / PointCloud2 topic (required when there are several).")
+    scan_topic: list[str] = _flag([], "ROS: the LaserScan / PointCloud2 topic (required when there are several); "
+                                      "repeat it, or give a comma list, to merge several (front and rear lidars).",
+                                  metavar="TOPIC")
     pose_source: str = _flag("auto", "ROS: where poses come from.", choices=POSE_SOURCES)
     pose_topic: str | None = _flag(None, "ROS: the odometry or pose topic, when several exist.")
-    fixed_frame: str | None = _flag(None, "ROS: the map frame (default: root of the tf tree above the scan frame).")
+    fixed_frame: str | None = _flag(None, "ROS: the map frame (default: root of the tf tree above the scan frame; "
+                                          "with --poses, the trajectory's frame, called map unless named here).")
     typestore: str = _flag("ros2_humble", "ROS: message definitions for bags that store none (default ros2_humble).")
     deskew: bool = _flag(False, "ROS: per-beam poses from time_increment.")
     cloud_z_min: float = _flag(-0.1, "PointCloud2: lowest height kept in the 2D slice (m).")
     cloud_z_max: float = _flag(0.1, "PointCloud2: highest height kept (m).")
     cloud_frame: str | None = _flag(None, "PointCloud2: frame the height band is applied in.")
 
-    def validate(self, source: str = "settings") -> None:
+    def __post_init__(self) -> None:
+        if self.scan_topic is None:
+            self.scan_topic = []
+        elif isinstance(self.scan_topic, str):
+            self.scan_topic = [t for t in self.scan_topic.replace(",", " ").split() if t]
+
+    def validate(self, source: str | None = "settings") -> None:
         if self.pose_source not in POSE_SOURCES:
             raise UsageError(source, f"ros.pose_source must be {', '.join(POSE_SOURCES[:-1])} or {POSE_SOURCES[-1]}, "
                                      f"not {self.pose_source!r}")
@@ -162,6 +200,11 @@ class Settings:
                                      f"raise model.cutoff or model.priors.lengthscale")
         parse_holdout(self.holdout.spec, source)
         self.ros.validate(source)
+        self.input.validate(source, label)
+        if self.input.poses is not None and (self.ros.pose_source != "auto" or self.ros.pose_topic):
+            given = label("ros.pose_source" if self.ros.pose_source != "auto" else "ros.pose_topic")
+            raise UsageError(source, f"{label('input.poses')} gives the poses: drop {given}, which chooses among the "
+                                     "log's own")
 
 
 # The prior lengthscale's default is this many hinge spacings (model/priors.py uses the same value).
@@ -286,6 +329,8 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
         inner = [a for a in args if a is not type(None)]
         return _coerce(value, inner[0], where)
     if origin is list:
+        if value is None:  # e.g. a setting that was optional in an earlier abhm (ros.scan_topic)
+            return []
         if isinstance(value, str):
             value = [v for v in value.replace(",", " ").split() if v]
         if not isinstance(value, (list, tuple)):

@@ -32,7 +32,8 @@ from abhm_cli.baselines.counting_grid import CountingGrid, CountingGridSettings
 from abhm_cli.baselines.hm import HilbertMap, HilbertMapSettings
 from abhm_cli.baselines.ogm import OccupancyGrid, OccupancyGridSettings
 from abhm_cli.baselines.validation import SPACING_MULTIPLES, LengthscaleChoice, choose_lengthscale, validation_mask
-from abhm_cli.config import MAX_SEED, Settings, resolve_settings
+from abhm_cli.config import MAX_SEED, Settings, changed_settings, resolve_settings
+from abhm_cli.read_scope import OWN_LOG_SETTINGS
 from abhm_cli.errors import InputError, UsageError
 from abhm_cli.formats.csv_points import read_points
 from abhm_cli.formats.ground_truth import GroundTruth, load_ground_truth
@@ -56,7 +57,7 @@ class EvaluateOptions:
     ground_truth_points: int = 200_000
     ogm_resolution: float = 0.1
     reliability_bins: int = 10
-    # ROS reading options for the test logs (dotted "ros.*" settings); default: the build's.
+    # Reading options for the test logs (dotted "ros.*" and "input.*" settings); default: the build's.
     ros_overrides: dict[str, Any] = field(default_factory=dict)
     # HM / BHM: hinges on the model's grid (spacing, bounds, cutoff); one fixed kernel lengthscale (m).
     # None: chosen among 0.5, 0.7, 1 hinge spacings by MNLL on held-out blocks of training scans.
@@ -109,11 +110,19 @@ class EvaluateOptions:
                            path="--baselines")
 
 
-def reading_settings(loaded: LoadedModel, options: EvaluateOptions) -> Settings:
-    """The build's settings, with the evaluation's ROS options on top."""
+def reading_settings(loaded: LoadedModel, options: EvaluateOptions, *, same_logs: bool = True) -> Settings:
+    """The build's settings, with the evaluation's reading options on top. For other logs than the
+    build's (``same_logs`` False) the build's time window and trajectory, which belong to its own
+    logs, are left out (``read_scope.OWN_LOG_SETTINGS``)."""
     base = loaded.settings
     overrides = {k: v for k, v in options.ros_overrides.items() if v is not None}
-    return resolve_settings(None, overrides, environ={}, base=base.to_dict()) if overrides else base
+    if same_logs:
+        return resolve_settings(None, overrides, environ={}, base=base.to_dict()) if overrides else base
+    data = base.to_dict()
+    for dotted in OWN_LOG_SETTINGS:
+        section, key = dotted.split(".")
+        data[section][key] = None
+    return resolve_settings(None, overrides, environ={}, base=data)
 
 
 class TrainingData:
@@ -263,11 +272,17 @@ def _test_set(loaded: LoadedModel, logs: list[Path], ground_truth: Path | None, 
         if held.size == 0:
             raise UsageError(loaded.path, "the model held no scans out (build with --holdout), so its own logs "
                              "cannot test it; give a separate test log or --ground-truth")
+        changed = [c for c in changed_settings(loaded.settings, settings) if c[0].startswith(("input.", "ros."))]
+        if changed:  # another window, topic or pose source numbers the scans differently
+            raise UsageError(loaded.path, f"the held-out scans are numbered as the build read its logs; "
+                                          f"{changed[0][0]} would change from {changed[0][1]!r} to {changed[0][2]!r}: "
+                                          "drop the option (or evaluate on another log)")
         held_set = set(held.tolist())
         scans = (s for s in iter_scans(inputs, settings) if s.index in held_set)
         points = evaluation_points(scans, options.seed, TEST_MAX_RANGE, TEST_FREE_MARGIN)
         points = _with_point_inputs(points, inputs, held_set)
         return TestSet("held-out", points, inputs, held)
+    settings = reading_settings(loaded, options, same_logs=False)
     points = evaluation_points(iter_scans(inputs, settings), options.seed, TEST_MAX_RANGE, TEST_FREE_MARGIN)
     points = _with_point_inputs(points, inputs, None)
     return TestSet("test-log", points, training, held)

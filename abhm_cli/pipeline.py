@@ -36,6 +36,8 @@ from abhm_cli.progress import Progress
 from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks
 from abhm_cli.scan import Samples, Scan
 from abhm_cli.locking import LOCK_FILE, directory_lock
+from abhm_cli.read_scope import SCAN_FORMATS, ReadScope, read_scope
+from abhm_cli.trajectory import PoseRecord
 from abhm_cli.train import Trainer, TrainingDiverged, TrainResult, history_array, likely_setting
 
 if TYPE_CHECKING:
@@ -84,42 +86,65 @@ def describe_inputs(paths: list[Path]) -> list[InputFile]:
     return files
 
 
+def scope_of(inputs: list[InputFile], settings: Settings) -> ReadScope:
+    """The time window and trajectory of a read of ``inputs`` (abhm_cli/read_scope.py)."""
+    return read_scope(settings.input, [(i.format, i.path) for i in inputs])
+
+
 def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats | None = None,
-               warnings: list[str] | None = None) -> Iterator[Scan]:
+               warnings: list[str] | None = None, skipped: dict[str, int] | None = None,
+               scope: ReadScope | None = None) -> Iterator[Scan]:
     """Scans of every log, re-indexed 0.. across files: CARMEN / CSV logs in the order given, then
-    all ROS logs merged in time. Recoverable damage (a text log cut mid-line) goes to ``warnings``."""
+    all ROS logs merged in time; only those in the time window, with the trajectory's poses when
+    there is one. Recoverable damage (a text log cut mid-line) goes to ``warnings``; CARMEN / CSV
+    scans skipped (outside the window or the trajectory) are counted in ``skipped``."""
+    scope = scope if scope is not None else scope_of(inputs, settings)
+    skipped = skipped if skipped is not None else {}
+
     def sources() -> Iterator[Scan]:
         for item in inputs:
-            if item.format in ("carmen", "csv-scans"):
+            if item.format in SCAN_FORMATS:
                 reader = CarmenReader(item.path, settings.input) if item.format == "carmen" \
                     else CsvScansReader(item.path)
-                yield from reader
+                yield from scope.text_scans(reader, skipped)
                 if warnings is not None:
                     warnings.extend(reader.warnings)
         ros = [i.path for i in inputs if i.format == "ros"]
         if ros:
-            yield from read_ros_scans(ros, settings.ros, ros_stats)
+            yield from read_ros_scans(ros, settings.ros, ros_stats, window=scope.window, poses=scope.poses,
+                                      poses_frame=scope.poses_frame)
+        if warnings is not None:
+            warnings.extend(w for w in scope.window.warnings if w not in warnings)
 
     for index, scan in enumerate(sources()):
         scan.index = index
         yield scan
 
 
-def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats) -> Samples:
-    """Labelled samples from every input: scans are sampled, labelled-point files taken as they are."""
+def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats,
+                 poses: PoseRecord | None = None, scope: ReadScope | None = None) -> Samples:
+    """Labelled samples from every input: scans are sampled, labelled-point files taken as they are.
+    ``poses`` records the pose of every scan used."""
+    scope = scope if scope is not None else scope_of(inputs, settings)
     parts = []
     if any(i.format != "csv-points" for i in inputs):
         ros_stats = RosStats()
         text_warnings: list[str] = []
-        scans = iter_scans(inputs, settings, ros_stats, text_warnings)
-        built = build_samples(scans, settings.samples, stats)
+        skipped: dict[str, int] = {}
+        scans = iter_scans(inputs, settings, ros_stats, text_warnings, skipped, scope)
+        built = build_samples(poses.watch(scans) if poses is not None else scans, settings.samples, stats)
         count_free(built, stats)
         parts.append(built)
+        stats.scans_skipped = dict(skipped)
         if ros_stats.scan_topic:
             stats.reader = ros_stats.summary()
-            stats.scans_skipped = dict(ros_stats.skipped)
+            for reason, count in ros_stats.skipped.items():
+                stats.scans_skipped[reason] = stats.scans_skipped.get(reason, 0) + count
             stats.warnings = list(ros_stats.warnings)
-        stats.warnings = text_warnings + stats.warnings
+            if poses is not None:
+                poses.fixed_frame = ros_stats.fixed_frame
+                poses.frame = ros_stats.scan_frames[0] if ros_stats.scan_frames else None
+        stats.warnings = text_warnings + [w for w in stats.warnings if w not in text_warnings]
     offset = stats.scans_read
     for item in inputs:
         if item.format == "csv-points":
@@ -145,7 +170,8 @@ CONFIG_FILE = "config.yaml"
 ELBO_FILE = "elbo.csv"
 ELBO_IMAGE = "elbo.png"
 STATE_FILE = "build.json"
-BUILD_FILES = (CONFIG_FILE, STATE_FILE, CHECKPOINT_FILE, ELBO_FILE, ELBO_IMAGE, MODEL_FILE)
+POSES_FILE = "poses.tum"   # the pose of every scan used, for evo (formats/tum.md)
+BUILD_FILES = (CONFIG_FILE, STATE_FILE, CHECKPOINT_FILE, ELBO_FILE, ELBO_IMAGE, POSES_FILE, MODEL_FILE)
 # What --resume may change: how long to train and how, not what is trained.
 RESUMABLE = ("train.iterations", "train.threads", "train.checkpoint_every")
 
@@ -162,6 +188,7 @@ class BuildResult:
     seconds: float
     sample_stats: SampleStats
     files: list[Path] = field(default_factory=list)
+    poses_written: int = 0   # rows of DIR/poses.tum
 
 
 def stored_settings(out_dir: Path) -> dict[str, Any] | None:
@@ -250,10 +277,12 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
                                       "or start over with --force")
         raise UsageError(out_dir, "output directory is not empty (use --force to overwrite, --resume to continue)")
     inputs = describe_inputs(paths)
+    scope = scope_of(inputs, settings)
     if resume:
-        _check_same_inputs(out_dir, inputs)
+        _check_same_inputs(out_dir, inputs, scope)
     stats = SampleStats()
-    samples = load_samples(inputs, settings, stats)
+    poses = PoseRecord()
+    samples = load_samples(inputs, settings, stats, poses, scope)
 
     holdout = parse_holdout(settings.holdout.spec)
     held = np.zeros(0, dtype=np.int64)
@@ -273,9 +302,13 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
             with atomic_open(out_dir / CONFIG_FILE) as handle:
                 handle.write(dump_yaml(settings))
             written = True
+            state: dict[str, Any] = {"inputs": [i.to_dict() for i in inputs], "settings": settings.to_dict()}
+            if scope.poses is not None:
+                state["poses"] = {"path": str(scope.poses.path), "sha256": sha256_of(scope.poses.path)}
             with atomic_open(out_dir / STATE_FILE) as handle:
-                json.dump({"inputs": [i.to_dict() for i in inputs], "settings": settings.to_dict()}, handle, indent=2)
-        return _train_and_save(out_dir, inputs, settings, samples, train, held, stats, resume, progress, started)
+                json.dump(state, handle, indent=2)
+        return _train_and_save(out_dir, inputs, settings, samples, train, held, stats, resume, progress, started,
+                               poses)
     except TrainingInterrupted:
         raise  # the settings and the last checkpoint stay: --resume continues
     except KeyboardInterrupt:
@@ -304,7 +337,7 @@ def _remove_build_files(out_dir: Path, written: bool) -> None:
 
 def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, samples: Samples, train: Samples,
                     held: np.ndarray, stats: SampleStats, resume: bool, progress: Progress | None,
-                    started: float) -> BuildResult:
+                    started: float, poses: PoseRecord) -> BuildResult:
     model_path = out_dir / MODEL_FILE
     checkpoint = out_dir / CHECKPOINT_FILE
     extent = train.extent_points()
@@ -355,7 +388,9 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
     except ValueError as exc:
         raise TrainingDiverged(None, f"training ended with a model abhm cannot use ({exc}); "
                                      f"{likely_setting(settings.train)}. No model was written.") from None
-    with OutputSet():  # the curve and the model appear together
+    with OutputSet():  # the curve, the poses used and the model appear together
+        with atomic_open(out_dir / POSES_FILE) as handle:
+            poses_written = poses.write(handle)
         with atomic_open(out_dir / ELBO_FILE) as handle:
             handle.write("step,elbo_per_point,nll_per_point,kl_per_point\n")
             for row in elbo:
@@ -364,9 +399,9 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
             render.save_image(render.line_plot(elbo[:, 0], elbo[:, 1], "ELBO per training point", "step", "ELBO / N"),
                               out_dir / ELBO_IMAGE)
         save_model(model_path, arrays, meta)
-    files = [model_path, out_dir / CONFIG_FILE, out_dir / ELBO_FILE, checkpoint]
+    files = [model_path, out_dir / CONFIG_FILE, out_dir / ELBO_FILE, out_dir / POSES_FILE, checkpoint]
     return BuildResult(out_dir, model_path, len(samples), len(train), int(held.shape[0]), model.hinges,
-                       result, time.monotonic() - started, stats, files)
+                       result, time.monotonic() - started, stats, files, poses_written)
 
 
 def _read_state(out_dir: Path) -> dict[str, Any] | None:
@@ -385,12 +420,16 @@ def _read_state(out_dir: Path) -> dict[str, Any] | None:
     return state
 
 
-def _check_same_inputs(out_dir: Path, inputs: list[InputFile]) -> None:
+def _check_same_inputs(out_dir: Path, inputs: list[InputFile], scope: ReadScope) -> None:
     state = _read_state(out_dir)
     if state is None:
         return
     if [s["sha256"] for s in state["inputs"]] != [i.sha256 for i in inputs]:
         raise UsageError(out_dir, "--resume with different input files than the interrupted build")
+    recorded = state.get("poses")
+    given = sha256_of(scope.poses.path) if scope.poses is not None else None
+    if (recorded.get("sha256") if isinstance(recorded, dict) else None) != given:
+        raise UsageError(out_dir, "--resume with a different --poses trajectory than the interrupted build")
 
 
 # -- samples -----------------------------------------------------------------------------------
@@ -490,10 +529,8 @@ def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
 
     settings.validate()  # every setting is checked before any input is read
     inputs = describe_inputs(paths)
+    scope = scope_of(inputs, settings)
     report: dict[str, Any] = {"files": []}
-    ros = [i.path for i in inputs if i.format == "ros"]
-    if ros:
-        report["ros"] = inspect_logs(ros, settings.ros)
     for item in inputs:
         if item.format == "ros":
             continue
@@ -502,8 +539,15 @@ def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
             points = read_points(item.path)
             entry.update(points=len(points), occupied=int(points.occupied.sum()), groups=int(np.unique(points.t).size))
         else:
-            entry.update(_scan_summary(iter_scans([item], settings)))
+            skipped: dict[str, int] = {}
+            entry.update(_scan_summary(iter_scans([item], settings, skipped=skipped, scope=scope)))
+            if skipped:
+                entry["skipped"] = skipped  # outside the window, or the trajectory
         report["files"].append(entry)
+    ros = [i.path for i in inputs if i.format == "ros"]
+    if ros:
+        report["ros"] = inspect_logs(ros, settings.ros, window=scope.window, poses=scope.poses,
+                                     poses_frame=scope.poses_frame)
     return report
 
 

@@ -27,6 +27,7 @@ class Scan:
     ranges: np.ndarray
     max_range: float = float("inf")
     source: str = ""
+    frame: str = ""   # the laser's frame (ROS header.frame_id); "" for CARMEN and CSV scans
 
     def __post_init__(self) -> None:
         self.angles = np.asarray(self.angles, dtype=np.float64)

@@ -100,7 +100,7 @@ def time_stages(path: Path, repeat: int) -> dict[str, float]:
 
     def records() -> None:
         with ros.open_ros_logs([path]) as logs:
-            for _ in ros.decoded_scans(logs[0], "/scan", ros.LASERSCAN, RosStats()):
+            for _ in ros.decoded_scans(logs[0], {"/scan": ros.LASERSCAN}, RosStats()):
                 pass
 
     def poses() -> None:

@@ -5,6 +5,22 @@
 input:
   flaser_angles: auto
   flaser_fov_deg: 180.0
+  # Time window (--start / --end): an absolute stamp in seconds, or '+S' (quoted: YAML reads +12.5
+  # unquoted as the number 12.5, an absolute stamp) for S seconds after the first scan.
+  start: null
+  end: null
+  poses: null        # a TUM trajectory (--poses traj.tum) giving the scan poses (formats/tum.md)
+  poses_frame: null  # ROS: the frame it gives the poses of (default: the scan frame)
+ros:
+  scan_topic: []     # one topic, or a list to merge several: [/front/scan, /rear/scan]
+  pose_source: auto  # auto, tf, odom or pose
+  pose_topic: null
+  fixed_frame: null
+  typestore: ros2_humble
+  deskew: false
+  cloud_z_min: -0.1
+  cloud_z_max: 0.1
+  cloud_frame: null
 samples:
   max_range: 40.0
   free_per_metre: 0.5

@@ -71,3 +71,25 @@ def test_ros_settings_are_validated_where_settings_are(ros, message) -> None:
         resolve_settings(flags={f"ros.{k}": v for k, v in ros.items()}, environ={})
     with pytest.raises(UsageError, match=message):
         resolve_settings(environ={f"ABHM_ROS_{k.upper()}": str(v) for k, v in ros.items()})
+
+
+def test_the_example_config_lists_every_setting_with_its_default() -> None:
+    from pathlib import Path
+
+    from abhm_cli.config import Settings, flatten, load_yaml
+
+    example = load_yaml(Path(__file__).resolve().parent.parent / "examples" / "config.yaml")
+    assert flatten(example) == flatten(Settings().to_dict())
+
+
+def test_reading_settings_window_topics_and_poses() -> None:
+    settings = resolve_settings(flags={"input.start": "+2.5", "input.end": "100", "ros.scan_topic": ["/a", "/b"]},
+                                environ={})
+    assert (settings.input.start, settings.input.end, settings.ros.scan_topic) == ("+2.5", "100", ["/a", "/b"])
+    settings = resolve_settings(environ={"ABHM_ROS_SCAN_TOPIC": "/front/scan,/rear/scan", "ABHM_INPUT_START": "+1"})
+    assert settings.ros.scan_topic == ["/front/scan", "/rear/scan"] and settings.input.start == "+1"
+    # a setting that was optional before (scan_topic: null in an older build's config.yaml) still loads
+    assert Settings.from_dict({"ros": {"scan_topic": None}}).ros.scan_topic == []
+    assert Settings.from_dict({"ros": {"scan_topic": "/scan"}}).ros.scan_topic == ["/scan"]
+    assert Settings.from_dict({"input": {"start": 12.5}}).input.start == "12.5"  # a YAML number: absolute
+    assert "'+2.5'" in dump_yaml(resolve_settings(flags={"input.start": "+2.5"}, environ={}))  # quoted back

@@ -21,7 +21,8 @@ from tests.faults import child, error_line, invoke, listing
 
 pytestmark = pytest.mark.slow
 LONG = ["--iterations", "400", "--hinge-spacing", "1.0", "--batch-size", "256", "--threads", "1"]
-BUILD_FILES = ["build.json", "checkpoint.npz", "config.yaml", "elbo.csv", "elbo.png", "model.npz"]
+BUILD_FILES = ["build.json", "checkpoint.npz", "config.yaml", "elbo.csv", "elbo.png", "model.npz",
+               "poses.tum"]
 PREDICT_FILES = ["map.png", "map_colour.png", "map_hinges.png", "map_nav2.pgm", "map_nav2.yaml",
                  "map_occupancy.npy", "map_raster.json", "map_variance.npy", "map_variance.png"]
 

@@ -145,7 +145,8 @@ def test_disk_full_during_a_build_names_the_file_and_keeps_what_resume_needs(
     assert listing(out) == ["build.json", "checkpoint.npz", "config.yaml"]  # no elbo.csv without its model
     result = invoke("build", fault_world, "-o", out, "--resume")
     assert result.exit_code == 0 and "resumed from step 20" in result.output
-    assert listing(out) == ["build.json", "checkpoint.npz", "config.yaml", "elbo.csv", "elbo.png", "model.npz"]
+    assert listing(out) == ["build.json", "checkpoint.npz", "config.yaml", "elbo.csv", "elbo.png", "model.npz",
+                            "poses.tum"]
 
 
 def test_disk_full_before_any_checkpoint_leaves_nothing(fault_world: Path, tmp_path: Path,
@@ -175,7 +176,8 @@ def test_stale_temporaries_do_not_make_a_directory_not_empty(fault_world: Path, 
         (out / name).write_bytes(b"")
     result = invoke("build", fault_world, "-o", out, *FAULT_FAST)
     assert result.exit_code == 0, result.output
-    assert listing(out) == ["build.json", "checkpoint.npz", "config.yaml", "elbo.csv", "elbo.png", "model.npz"]
+    assert listing(out) == ["build.json", "checkpoint.npz", "config.yaml", "elbo.csv", "elbo.png", "model.npz",
+                            "poses.tum"]
 
 
 def test_force_replaces_only_abhms_files_and_a_failure_leaves_the_rest(fault_world: Path, tmp_path: Path,
@@ -220,7 +222,7 @@ def test_resume_without_a_checkpoint_starts_from_the_stored_settings(fault_world
     out = tmp_path / "out"
     assert invoke("build", fault_world, "-o", out, *FAULT_FAST).exit_code == 0
     reference = np.load(out / "model.npz")["weight_mean"]
-    for name in ("model.npz", "checkpoint.npz", "elbo.csv", "elbo.png"):
+    for name in ("model.npz", "checkpoint.npz", "elbo.csv", "elbo.png", "poses.tum"):
         (out / name).unlink()  # what a kill right after the settings were written leaves
     result = invoke("build", fault_world, "-o", out, "--resume")
     assert result.exit_code == 0, result.output

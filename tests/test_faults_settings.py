@@ -90,6 +90,15 @@ def test_every_bad_setting_is_exit_2_before_reading_inputs(tmp_path: Path, case:
     (["--aggregate", "5,abc"], "--aggregate"),       # click.BadParameter territory: still exit 2
     (["--holdout", "blocks:nan:40"], "holdout"),
     (["--resume", "--force"], "--resume"),
+    (["--start", "soon"], "--start"),
+    (["--start", "nan"], "--start"),
+    (["--end", "+inf"], "--end"),
+    (["--end", "-5"], "--end"),
+    (["--start", "20", "--end", "10"], "--start"),
+    (["--start", "+5", "--end", "+5"], "--start"),
+    (["--poses-frame", "base_link"], "--poses-frame"),
+    (["--poses", "t.tum", "--pose-source", "odom"], "--poses"),
+    (["--poses", "t.tum", "--pose-topic", "/odom"], "--poses"),
 ])
 def test_bad_build_flags_are_exit_2_naming_the_flag(tmp_path: Path, flags: list[str], named: str) -> None:
     out = tmp_path / "out"
@@ -97,6 +106,22 @@ def test_bad_build_flags_are_exit_2_naming_the_flag(tmp_path: Path, flags: list[
     assert result.exit_code == 2, result.output
     assert named in error_line(result)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("section,value", [
+    ({"input": {"start": "+x"}}, "input.start"),
+    ({"input": {"start": 30.0, "end": 20.0}}, "input.start"),
+    ({"input": {"end": [1, 2]}}, "input.end"),
+    ({"input": {"poses_frame": "base_link"}}, "input.poses_frame"),
+    ({"input": {"poses": "t.tum"}, "ros": {"pose_source": "tf"}}, "input.poses"),
+    ({"ros": {"scan_topic": {"a": 1}}}, "ros.scan_topic"),
+])
+def test_bad_reading_settings_in_yaml_are_exit_2(tmp_path: Path, section: dict, value: str) -> None:
+    config = tmp_path / "bad.yaml"
+    config.write_text(yaml.safe_dump(section))
+    result = invoke("samples", tmp_path / "missing.log", "-o", tmp_path / "s.csv", "--config", config)
+    assert result.exit_code == 2, result.output
+    assert value in error_line(result) and listing(tmp_path) == ["bad.yaml"]
 
 
 @pytest.mark.parametrize("flags,named", [

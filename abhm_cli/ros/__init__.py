@@ -1,9 +1,10 @@
 """ROS inputs and outputs: ROS 1 bags, rosbag2 directories (sqlite3 or MCAP), bare .db3 and MCAP files.
 
-The contract is formats/ros.md. In short: one scan topic (LaserScan or PointCloud2) is streamed in
-stamp order across all the logs given; each scan gets the laser's pose in the fixed frame at its
-stamp from tf, an odometry topic or a pose topic (read first, in a separate pass: pose data is
-small); scans whose pose cannot be looked up are skipped and counted, never guessed.
+The contract is formats/ros.md. In short: one or several scan topics (LaserScan or PointCloud2) are
+streamed in stamp order across all the logs given; each scan gets its laser's pose in the fixed
+frame at its stamp from tf, an odometry topic, a pose topic (read first, in a separate pass: pose
+data is small) or an external TUM trajectory; scans whose pose cannot be looked up, or outside the
+time window, are skipped and counted, never guessed.
 
 Modules, in the order they build on each other (the settings are ``config.RosSettings``):
 
@@ -40,10 +41,12 @@ from abhm_cli.ros.messages import (
     typestore,
 )
 from abhm_cli.ros.open import is_ros_log, open_ros_log, open_ros_logs
-from abhm_cli.ros.plan import RosPlan, choose_scan_topic, plan_ros_read, read_tf, read_transforms, topics_of
+from abhm_cli.ros.plan import (RosPlan, ScanSource, choose_scan_topics, plan_ros_read, read_tf, read_transforms,
+                               topics_of)
 from abhm_cli.ros.scans import decoded_scans, read_ros_scans
 from abhm_cli.ros.stats import RosStats, Skip
-from abhm_cli.ros.tf import TransformBuffer, normalize_frame, pose_topic_buffer, quat_from_yaw, yaw_of
+from abhm_cli.ros.tf import (TransformBuffer, normalize_frame, pose_topic_buffer, quat_from_yaw, trajectory_buffer,
+                             yaw_of)
 from abhm_cli.ros.write import CONTAINERS, MESSAGES, write_ros_log
 
 __all__ = [
@@ -65,10 +68,11 @@ __all__ = [
     "RosPlan",
     "RosStats",
     "ScanRecord",
+    "ScanSource",
     "Skip",
     "TopicInfo",
     "TransformBuffer",
-    "choose_scan_topic",
+    "choose_scan_topics",
     "decoded_scans",
     "format_inspect",
     "inspect_logs",
@@ -83,6 +87,7 @@ __all__ = [
     "read_tf",
     "read_transforms",
     "topics_of",
+    "trajectory_buffer",
     "typestore",
     "write_ros_log",
     "yaw_of",

@@ -1,8 +1,9 @@
 """``abhm inspect``: what a ROS log holds for mapping, and whether ``build`` can make a map from it.
 
-Like ``ros2 bag info``, plus: the geometry of every scan topic, the tf tree, the pose source and
-fixed frame ``build`` would use (the same decisions, made by the same code), how many scans get a
-pose, and warnings that predict an empty map. The report is plain JSON-able data.
+Like ``ros2 bag info``, plus: the geometry of every scan topic, the tf tree, the scan topics, pose
+source and fixed frame ``build`` would use (the same decisions, made by the same code), how many
+scans of each topic lie in the time window and get a pose, and warnings that predict an empty map.
+The report is plain JSON-able data.
 """
 
 from __future__ import annotations
@@ -16,17 +17,23 @@ import numpy as np
 
 from abhm_cli.config import RosSettings
 from abhm_cli.errors import InputError
+from abhm_cli.formats.tum import Trajectory
 from abhm_cli.ros.decoders import cloud_points, header_of
 from abhm_cli.ros.log import RosLog
 from abhm_cli.ros.messages import LASERSCAN, ODOM_TYPES, POSE_TYPES, SCAN_TYPES, TF_TYPES
 from abhm_cli.ros.open import open_ros_logs
-from abhm_cli.ros.plan import RosPlan, choose_scan_topic, plan_ros_read, read_tf, topics_of
+from abhm_cli.ros.plan import RosPlan, choose_scan_topics, plan_ros_read, read_tf, topics_of
 from abhm_cli.ros.stats import RosStats
 from abhm_cli.ros.tf import TransformBuffer, normalize_frame
+from abhm_cli.time_window import TimeWindow
 
 
-def inspect_logs(paths: list[Path], settings: RosSettings) -> dict:
-    """The report behind ``abhm inspect`` (see the module docstring). Unreadable logs raise InputError."""
+def inspect_logs(paths: list[Path], settings: RosSettings, *, window: TimeWindow | None = None,
+                 poses: Trajectory | None = None, poses_frame: str | None = None) -> dict:
+    """The report behind ``abhm inspect`` (see the module docstring). Unreadable logs raise InputError.
+
+    ``window``, ``poses``, ``poses_frame``: as for ``read_ros_scans``.
+    """
     stats = RosStats()
     warnings: list[str] = []
     with open_ros_logs([Path(p) for p in paths], settings.typestore) as logs:
@@ -35,32 +42,36 @@ def inspect_logs(paths: list[Path], settings: RosSettings) -> dict:
                                  for topic, msgtype in sorted(topics_of(logs, SCAN_TYPES).items())]
         tf = read_tf(logs, stats)
         report["tf"] = _tf_entry(tf)
-        plan = _plan(logs, settings, stats, tf, warnings)
-        report["scan_topic"] = plan.scan_topic if plan else _chosen_scan_topic(logs, settings)
+        plan = _plan(logs, settings, stats, tf, warnings, poses, poses_frame)
+        chosen = [s.topic for s in plan.scans] if plan else _chosen_scan_topics(logs, settings)
+        report["scan_topic"] = chosen[0] if chosen else None
+        report["scan_topics_used"] = chosen
         report["poses"] = _poses_entry(logs, plan)
-        report["coverage"] = _coverage(logs, plan, warnings) if plan else None
+        report["coverage"] = _coverage(logs, plan, warnings, window) if plan else None
         for log in logs:
             warnings.extend(f"{log.path}: {w}" for w in log.warnings)
     warnings.extend(w for w in stats.warnings if w not in warnings)
+    if window is not None:
+        warnings.extend(w for w in window.warnings if w not in warnings)
     report["build"] = {"ok": bool(plan and report["coverage"] and report["coverage"]["with_pose"])}
     report["warnings"] = warnings
     return report
 
 
 def _plan(logs: Sequence[RosLog], settings: RosSettings, stats: RosStats, tf: TransformBuffer,
-          warnings: list[str]) -> RosPlan | None:
+          warnings: list[str], poses: Trajectory | None, poses_frame: str | None) -> RosPlan | None:
     try:
-        return plan_ros_read(logs, settings, stats, tf=tf)
+        return plan_ros_read(logs, settings, stats, tf=tf, poses=poses, poses_frame=poses_frame)
     except InputError as exc:
         warnings.append(f"build would fail: {exc.message}")
         return None
 
 
-def _chosen_scan_topic(logs: Sequence[RosLog], settings: RosSettings) -> str | None:
+def _chosen_scan_topics(logs: Sequence[RosLog], settings: RosSettings) -> list[str]:
     try:
-        return choose_scan_topic(logs, settings).topic
+        return [c.topic for c in choose_scan_topics(logs, settings)]
     except InputError:
-        return None
+        return []
 
 
 def _seconds(ns: int | None) -> float | None:
@@ -137,37 +148,49 @@ def _poses_entry(logs: Sequence[RosLog], plan: RosPlan | None) -> dict[str, Any]
         "topic": (plan.pose_topic or None) if plan else None,
         "fixed_frame": plan.fixed_frame if plan else None,
         "scan_frame": plan.scan_frame if plan else None,
+        "scan_frames": list(dict.fromkeys(s.frame for s in plan.scans)) if plan else [],
         "odometry_topics": sorted(topics_of(logs, ODOM_TYPES)),
         "pose_topics": sorted(topics_of(logs, POSE_TYPES)),
         "tf_topics": sorted(topics_of(logs, TF_TYPES)),
     }
 
 
-def _scan_stamps(logs: Sequence[RosLog], topic: str) -> tuple[np.ndarray, list[str]]:
+def _scan_stamps(logs: Sequence[RosLog], topics: Sequence[str]) -> tuple[np.ndarray, list[str], list[str]]:
+    """Stamps, frames and topics of the scan messages on ``topics`` (headers only)."""
     stamps: list[float] = []
     frames: list[str] = []
+    names: list[str] = []
     for log in logs:
-        for _, _, raw in log.messages([topic]):
+        for topic, _, raw in log.messages(topics):
             try:
                 stamp, frame = header_of(raw, log.ros1)
             except Exception:  # noqa: BLE001 - counted as scans without a pose
                 continue
             stamps.append(stamp)
-            frames.append(frame)
-    return np.array(stamps, dtype=np.float64), frames
+            frames.append(normalize_frame(frame))
+            names.append(topic)
+    return np.array(stamps, dtype=np.float64), frames, names
 
 
-def _coverage(logs: Sequence[RosLog], plan: RosPlan, warnings: list[str]) -> dict[str, Any]:
-    stamps, frames = _scan_stamps(logs, plan.scan_topic)
+def _coverage(logs: Sequence[RosLog], plan: RosPlan, warnings: list[str],
+              window: TimeWindow | None) -> dict[str, Any]:
+    topics = [s.topic for s in plan.scans]
+    stamps, frames, names = _scan_stamps(logs, topics)
+    inside = np.ones(stamps.shape[0], dtype=bool)
+    if window is not None and window.active and stamps.shape[0]:
+        window.resolve(float(stamps.min()))
+        inside = (stamps >= window.low) & (stamps <= window.high)
     valid = np.zeros(stamps.shape[0], dtype=bool)
     for frame in set(frames):
         idx = np.array([i for i, f in enumerate(frames) if f == frame], dtype=np.int64)
         valid[idx] = plan.buffer.lookup(plan.fixed_frame, frame, stamps[idx])[2]
         if not plan.buffer.can_transform(plan.fixed_frame, frame):
             warnings.append(f"scans in frame {frame!r} are not connected to the fixed frame {plan.fixed_frame!r}")
-    span = plan.buffer.coverage(plan.fixed_frame, plan.scan_frame)
+    valid &= inside
+    spans = [plan.buffer.coverage(plan.fixed_frame, s.frame) for s in plan.scans]
+    span = spans[0]
     n, k = int(stamps.shape[0]), int(valid.sum())
-    out = {
+    out: dict[str, Any] = {
         "scans": n,
         "with_pose": k,
         "scan_start": float(stamps.min()) if n else None,
@@ -175,11 +198,23 @@ def _coverage(logs: Sequence[RosLog], plan: RosPlan, warnings: list[str]) -> dic
         "pose_start": _finite(span[0]) if span else None,
         "pose_end": _finite(span[1]) if span else None,
     }
-    if n and k == 0:
-        warnings.append(f"none of the {n} scans on {plan.scan_topic} has a pose in {plan.fixed_frame}: the map "
+    if window is not None and window.active:
+        out["window"] = window.to_dict()
+        out["in_window"] = int(inside.sum())
+    of = np.array(names, dtype=object)
+    out["topics"] = [{"topic": s.topic, "frame": s.frame, "scans": int((of == s.topic).sum()),
+                      "with_pose": int(valid[of == s.topic].sum())} for s in plan.scans]
+    where = ", ".join(topics)
+    outside = n - int(inside.sum())
+    if n and outside == n and window is not None:
+        warnings.append(f"none of the {n} scans on {where} lies in the window {window.describe()}: the map "
                         f"would be empty ({_span_text(out)})")
-    elif k < n:
-        warnings.append(f"poses cover only {k} of the {n} scans on {plan.scan_topic}: {n - k} would be skipped "
+    elif n and k == 0:
+        warnings.append(f"none of the {n} scans on {where} has a pose in {plan.fixed_frame}: the map "
+                        f"would be empty ({_span_text(out)})")
+    elif k < n - outside:
+        warnings.append(f"poses cover only {k} of the {n - outside} scans on {where}"
+                        f"{' in the window' if outside else ''}: {n - outside - k} would be skipped "
                         f"({_span_text(out)})")
     return out
 
@@ -281,12 +316,20 @@ def _format_build(report: dict[str, Any]) -> list[str]:
     if poses["source"] is None:
         return ["Build would use: nothing (see the warnings)"]
     source = poses["source"] + (f" {poses['topic']}" if poses["topic"] else "")
+    frames = {t["topic"]: t["frame"] for t in cov["topics"]} if cov else {}
+    scans = ", ".join(f"{t} (frame {frames.get(t, poses['scan_frame'])})" for t in report["scan_topics_used"])
     lines = [
         "Build would use:",
-        f"  scans        {report['scan_topic']} (frame {poses['scan_frame']})",
+        f"  scans        {scans}",
         f"  poses        {source}",
         f"  fixed frame  {poses['fixed_frame']}",
     ]
     if cov:
-        lines.append(f"  coverage     {cov['with_pose']} of {cov['scans']} scans have a pose")
+        if "window" in cov:
+            lines.append(f"  window       {_num(cov['window']['from'])} .. {_num(cov['window']['to'])} s: "
+                         f"{cov['in_window']} of {cov['scans']} scans")
+        lines.append(f"  coverage     {cov['with_pose']} of {cov['scans']} scans have a pose"
+                     + (" in the window" if "window" in cov else ""))
+        if len(cov["topics"]) > 1:
+            lines += [f"    {t['topic']:<10}  {t['with_pose']} of {t['scans']}" for t in cov["topics"]]
     return lines

@@ -108,6 +108,7 @@ class ScanRecord:
     time_increment: float = 0.0
     range_min: float = 0.0
     points: np.ndarray | None = None     # PointCloud2: (N, 3) in the cloud's frame
+    topic: str = ""                      # the scan topic it came from
 
 
 class Definition(NamedTuple):

@@ -1,8 +1,9 @@
-"""What a read will use: the scan topic, the pose source and the fixed frame (formats/ros.md).
+"""What a read will use: the scan topics, the pose source and the fixed frame (formats/ros.md).
 
 The pose data (tf, odometry or pose topics) is read first, in a pass of its own: it is small (a
 few floats per sample) and every scan needs it for its pose lookup. ``plan_ros_read`` makes the
 choices ``build`` and ``inspect`` share, and fails early (InputError) when the map would be empty.
+An external trajectory (``--poses``, a TUM file) replaces the log's own pose data.
 """
 
 from __future__ import annotations
@@ -16,12 +17,15 @@ import numpy as np
 
 from abhm_cli.config import RosSettings
 from abhm_cli.errors import InputError
+from abhm_cli.formats.tum import Trajectory
 from abhm_cli.ros.errors import damage_errors
 from abhm_cli.ros.log import RosLog
 from abhm_cli.ros.messages import LASERSCAN, ODOM_TYPES, POSE_TYPES, SCAN_TYPES, TF_TYPES, PoseSample
 from abhm_cli.ros.open import open_ros_logs
 from abhm_cli.ros.stats import RosStats
-from abhm_cli.ros.tf import TransformBuffer, normalize_frame, pose_topic_buffer
+from abhm_cli.ros.tf import TransformBuffer, normalize_frame, pose_topic_buffer, trajectory_buffer
+
+TRAJECTORY_FRAME = "map"  # what the frame of a TUM trajectory is called unless --fixed-frame names it
 
 
 class TopicChoice(NamedTuple):
@@ -30,8 +34,8 @@ class TopicChoice(NamedTuple):
 
 
 class _PoseChoice(NamedTuple):
-    source: str  # tf, odom or pose
-    topic: str   # "" for tf
+    source: str  # tf, odom, pose or trajectory
+    topic: str   # "" for tf; the file for a trajectory
 
 
 class _EdgeKey(NamedTuple):
@@ -40,16 +44,40 @@ class _EdgeKey(NamedTuple):
     static: bool
 
 
+@dataclass(frozen=True)
+class ScanSource:
+    """One scan topic of a read: its type and the frame of its first message."""
+
+    topic: str
+    msgtype: str
+    frame: str
+
+
 @dataclass
 class RosPlan:
-    scan_topic: str
-    scan_type: str
-    scan_frame: str
+    scans: list[ScanSource]  # the scan topics, in the order given (at least one)
     pose_source: str
     pose_topic: str
     fixed_frame: str
     buffer: TransformBuffer  # the poses scans are looked up in
     tf: TransformBuffer      # all tf of the logs
+
+    @property
+    def scan_topic(self) -> str:
+        return self.scans[0].topic
+
+    @property
+    def scan_type(self) -> str:
+        return self.scans[0].msgtype
+
+    @property
+    def scan_frame(self) -> str:
+        return self.scans[0].frame
+
+    @property
+    def topics(self) -> dict[str, str]:
+        """topic -> msgtype of every scan topic."""
+        return {s.topic: s.msgtype for s in self.scans}
 
 
 def topics_of(logs: Sequence[RosLog], types: Sequence[str]) -> dict[str, str]:
@@ -148,27 +176,31 @@ def _list(names: Iterable[str]) -> str:
     return ", ".join(sorted(names)) or "none"
 
 
-def choose_scan_topic(logs: Sequence[RosLog], settings: RosSettings) -> TopicChoice:
-    """The scan topic: the one given, or the only one; InputError (listing the candidates) otherwise."""
+def choose_scan_topics(logs: Sequence[RosLog], settings: RosSettings) -> list[TopicChoice]:
+    """The scan topics: those given (in that order), or the only one; InputError (listing the
+    candidates) otherwise. Several topics in the log without ``scan_topic`` is an error too."""
     scans = topics_of(logs, SCAN_TYPES)
     everything = {t.name: t.msgtype for log in logs for t in log.topics.values()}
     if settings.scan_topic:
-        topic = settings.scan_topic
-        if topic not in everything:
-            raise InputError(where(logs), f"scan topic {topic} not found; scan topics: {_list(scans)}")
-        if everything[topic] not in SCAN_TYPES:
-            raise InputError(where(logs), f"topic {topic} is {everything[topic]}, not a scan type "
-                                          f"(LaserScan or PointCloud2); scan topics: {_list(scans)}")
-        if topic not in scans:
-            raise InputError(where(logs), f"scan topic {topic} has no messages")
-        return TopicChoice(topic, scans[topic])
+        chosen = []
+        for topic in dict.fromkeys(settings.scan_topic):  # each once, in the order given
+            if topic not in everything:
+                raise InputError(where(logs), f"scan topic {topic} not found; scan topics: {_list(scans)}")
+            if everything[topic] not in SCAN_TYPES:
+                raise InputError(where(logs), f"topic {topic} is {everything[topic]}, not a scan type "
+                                              f"(LaserScan or PointCloud2); scan topics: {_list(scans)}")
+            if topic not in scans:
+                raise InputError(where(logs), f"scan topic {topic} has no messages")
+            chosen.append(TopicChoice(topic, scans[topic]))
+        return chosen
     if not scans:
         listing = ", ".join(f"{k} ({v})" for k, v in sorted(everything.items())) or "none"
         raise InputError(where(logs), f"no scans: no sensor_msgs/LaserScan or PointCloud2 messages; topics: {listing}")
     if len(scans) > 1:
-        raise InputError(where(logs), f"several scan topics: {_list(scans)}; choose one with --scan-topic")
+        raise InputError(where(logs), f"several scan topics: {_list(scans)}; choose one with --scan-topic "
+                                      "(repeat it, or give a comma list, to merge several)")
     topic = next(iter(scans))
-    return TopicChoice(topic, scans[topic])
+    return [TopicChoice(topic, scans[topic])]
 
 
 def _first_frame(logs: Sequence[RosLog], topic: str, msgtype: str) -> str:
@@ -186,33 +218,74 @@ def _first_frame(logs: Sequence[RosLog], topic: str, msgtype: str) -> str:
 
 
 def plan_ros_read(logs: Sequence[RosLog], settings: RosSettings, stats: RosStats | None = None,
-                  tf: TransformBuffer | None = None) -> RosPlan:
-    """Choose the scan topic, the pose source and the fixed frame; raise InputError if there are no poses.
+                  tf: TransformBuffer | None = None, *, poses: Trajectory | None = None,
+                  poses_frame: str | None = None) -> RosPlan:
+    """Choose the scan topics, the pose source and the fixed frame; raise InputError if there are no
+    poses, or if a scan topic's frame is not connected to the fixed frame.
 
-    ``tf``: the logs' transforms when already read (see read_tf).
+    ``tf``: the logs' transforms when already read (see read_tf). ``poses``: an external trajectory
+    of ``poses_frame`` (default: the scan frame), used instead of the logs' pose data.
     """
-    topic, msgtype = choose_scan_topic(logs, settings)
-    frame = _first_frame(logs, topic, msgtype)
+    sources = [ScanSource(topic, msgtype, _first_frame(logs, topic, msgtype))
+               for topic, msgtype in choose_scan_topics(logs, settings)]
+    frame, topic = sources[0].frame, sources[0].topic
     if tf is None:
         tf = read_tf(logs, stats)
-    source, pose_topic = _choose_pose_source(logs, settings, tf, frame, topic)
-    if source == "tf":
-        buffer = tf
+    if poses is not None:
+        fixed = normalize_frame(settings.fixed_frame) if settings.fixed_frame else TRAJECTORY_FRAME
+        source, pose_topic = "trajectory", str(poses.path)
+        buffer = _trajectory_buffer(logs, tf, sources, poses, poses_frame, fixed)
     else:
-        buffer = _pose_topic_buffer(logs, tf, frame, source, pose_topic, stats)
-    fixed = normalize_frame(settings.fixed_frame) if settings.fixed_frame else (buffer.root_of(frame) or frame)
-    if not buffer.can_transform(fixed, frame):
-        raise InputError(where(logs), f"no poses: the scan frame {frame!r} is not connected to the fixed frame "
-                                      f"{fixed!r} ({_describe_tree(buffer)})")
+        source, pose_topic = _choose_pose_source(logs, settings, tf, frame, topic)
+        if source == "tf":
+            buffer = tf
+        else:
+            buffer = _pose_topic_buffer(logs, tf, frame, source, pose_topic, stats)
+        fixed = normalize_frame(settings.fixed_frame) if settings.fixed_frame else (buffer.root_of(frame) or frame)
+    for scan in sources:
+        if not buffer.can_transform(fixed, scan.frame):
+            on = f" of {scan.topic}" if len(sources) > 1 else ""
+            raise InputError(where(logs), f"no poses: the scan frame {scan.frame!r}{on} is not connected to the fixed "
+                                          f"frame {fixed!r} ({_describe_tree(buffer)})")
     if stats is not None:
-        if not buffer.is_dynamic_chain(fixed, frame):
-            stats.warn(f"the scan frame {frame!r} is connected to {fixed!r} by static transforms only: "
-                       "every scan gets the same pose")
-        stats.scan_topic, stats.scan_type = topic, msgtype
+        for scan in sources:
+            if not buffer.is_dynamic_chain(fixed, scan.frame):
+                stats.warn(f"the scan frame {scan.frame!r} is connected to {fixed!r} by static transforms only: "
+                           "every scan gets the same pose")
+        stats.scan_topic = ", ".join(s.topic for s in sources)
+        stats.scan_type = ", ".join(dict.fromkeys(s.msgtype for s in sources))
+        stats.scan_frames = list(dict.fromkeys(s.frame for s in sources))
         stats.pose_source, stats.pose_topic, stats.fixed_frame = source, pose_topic, fixed
         for w in buffer.warnings:
             stats.warn(w)
-    return RosPlan(topic, msgtype, frame, source, pose_topic, fixed, buffer, tf)
+    return RosPlan(sources, source, pose_topic, fixed, buffer, tf)
+
+
+def _trajectory_buffer(logs: Sequence[RosLog], tf: TransformBuffer, sources: list[ScanSource], poses: Trajectory,
+                       poses_frame: str | None, fixed: str) -> TransformBuffer:
+    """The buffer of an external trajectory: the logs' static tf below the trajectory's frame."""
+    frames = list(dict.fromkeys(s.frame for s in sources))
+    if poses_frame is None:
+        if len(frames) > 1:
+            raise InputError(where(logs), f"the scans are in frames {', '.join(frames)}: a trajectory gives the "
+                                          "poses of one frame; name it with --poses-frame (the frame the lasers "
+                                          "are mounted on, e.g. base_link)")
+        poses_frame = frames[0]
+    body = normalize_frame(poses_frame)
+    if body == fixed:
+        raise InputError(poses.path, f"the trajectory's frame and the frame it gives the poses of are both "
+                                     f"{fixed!r}; name the trajectory's frame with --fixed-frame")
+    try:
+        buffer = trajectory_buffer(tf, body, fixed, poses.stamps, poses.translations, poses.quaternions)
+    except ValueError as exc:
+        raise InputError(where(logs), f"--fixed-frame {fixed!r}: {exc}") from None
+    for scan in sources:
+        if body not in buffer.ancestors(scan.frame):
+            statics = ", ".join(f"{e.parent} -> {e.child}" for e in tf.edges() if e.static) or "none"
+            raise InputError(where(logs), f"the trajectory gives the poses of {body!r}, but the scan frame "
+                                          f"{scan.frame!r} does not hang from it through the log's static tf "
+                                          f"(static transforms: {statics}); see --poses-frame")
+    return buffer
 
 
 def _describe_tree(buffer: TransformBuffer) -> str:

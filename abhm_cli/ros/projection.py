@@ -43,7 +43,7 @@ def make_scan(rec: ScanRecord, t: np.ndarray, q: np.ndarray, plan: RosPlan, sett
         angles, ranges = deskewed
     elif not level(q):
         angles, ranges = _tilted_beams(angles, ranges, q, theta, rec.max_range)
-    return Scan(0, rec.stamp, x, y, theta, angles, ranges, rec.max_range, rec.source)
+    return Scan(0, rec.stamp, x, y, theta, angles, ranges, rec.max_range, rec.source, rec.frame)
 
 
 def _tilted_beams(angles: np.ndarray, ranges: np.ndarray, q: np.ndarray, theta: float,
@@ -116,4 +116,5 @@ def _cloud_scan(rec: ScanRecord, t: np.ndarray, q: np.ndarray, theta: float, pla
     angles = np.arctan2(local[:, 1], local[:, 0])
     ranges = np.hypot(local[:, 0], local[:, 1])
     order = np.argsort(angles, kind="stable")
-    return Scan(0, rec.stamp, float(t[0]), float(t[1]), theta, angles[order], ranges[order], math.inf, rec.source)
+    return Scan(0, rec.stamp, float(t[0]), float(t[1]), theta, angles[order], ranges[order], math.inf, rec.source,
+                rec.frame)

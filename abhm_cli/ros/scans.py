@@ -1,16 +1,17 @@
-"""Scan assembly: the scan topic of every log, decoded, in stamp order, with the laser's pose.
+"""Scan assembly: the scan topics of every log, decoded, in stamp order, with the laser's pose.
 
 ``read_ros_scans`` is the stream ``build`` reads (formats/ros.md, "The scans produced"). Per log the
-scan messages are decoded (``decoded_scans``) and held back in a small window to come out in stamp
-order; the logs are merged by stamp; then, in batches, the REP 117 range rules are applied and
-poses looked up for the whole batch at once. Memory does not grow with the log's length.
+scan messages of all the scan topics are decoded in one pass (``decoded_scans``) and held back in a
+small window to come out in stamp order; the logs are merged by stamp; scans outside the time
+window are dropped (the read stops after its end); then, in batches, the REP 117 range rules are
+applied and poses looked up for the whole batch at once. Memory does not grow with the log's length.
 """
 
 from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ import numpy as np
 from abhm_cli.batching import batched
 from abhm_cli.config import RosSettings
 from abhm_cli.errors import InputError
+from abhm_cli.formats.tum import Trajectory
 from abhm_cli.ros.decoders import cloud_points
 from abhm_cli.ros.errors import damage_errors
 from abhm_cli.ros.log import RosLog
@@ -28,39 +30,68 @@ from abhm_cli.ros.projection import make_scan
 from abhm_cli.ros.stats import RosStats, Skip
 from abhm_cli.ros.tf import TransformBuffer, normalize_frame, yaw_of
 from abhm_cli.scan import Scan
+from abhm_cli.time_window import TimeWindow
 
 BATCH = 2048          # scans per vectorised pose lookup and range check
 REORDER_WINDOW = 512  # scans held back per log to emit them in stamp order
 
 
-def read_ros_scans(paths: list[Path], settings: RosSettings, stats: RosStats | None = None) -> Iterator[Scan]:
+def read_ros_scans(paths: list[Path], settings: RosSettings, stats: RosStats | None = None, *,
+                   window: TimeWindow | None = None, poses: Trajectory | None = None,
+                   poses_frame: str | None = None) -> Iterator[Scan]:
     """Stream the scans of ROS logs, merged in stamp order, each with the laser pose in the fixed frame.
 
-    ``settings`` are validated ones (``Settings.validate`` checks them). Raises InputError up front
-    when there is no scan topic or no pose for it, and at the end when not one scan could be given
-    a pose. See formats/ros.md.
+    ``settings`` are validated ones (``Settings.validate`` checks them). ``window``: only scans with
+    a stamp inside it are used (the others are counted as skipped). ``poses``: an external
+    trajectory of ``poses_frame`` instead of the logs' pose data. Raises InputError up front when
+    there is no scan topic or no pose for it, and at the end when not one scan could be given a
+    pose. See formats/ros.md.
     """
     stats = stats if stats is not None else RosStats()
     if not paths:
         raise InputError(None, "no ROS log given")
     with open_ros_logs(paths, settings.typestore) as logs:
-        plan = plan_ros_read(logs, settings, stats)
-        streams = [
-            _in_stamp_order(decoded_scans(log, plan.scan_topic, plan.scan_type, stats), stats, str(log.path))
-            for log in logs
-        ]
+        plan = plan_ros_read(logs, settings, stats, poses=poses, poses_frame=poses_frame)
+        streams = [_in_stamp_order(decoded_scans(log, plan.topics, stats), stats, str(log.path)) for log in logs]
         _log_warnings(logs, stats)
         merged = streams[0] if len(streams) == 1 else heapq.merge(*streams, key=lambda r: r.stamp)
+        ended = [False]
+        if window is not None and window.active:
+            merged = _in_window(merged, window, stats, ended)
         used = 0
         for scan in _with_poses(merged, plan, settings, stats):
             used += 1
             yield scan
         _log_warnings(logs, stats)  # damage found while streaming
+        if ended[0]:  # the read stopped after the window: what it did not read is outside it too
+            total = sum(log.topics[t].count for log in logs for t in plan.topics if t in log.topics)
+            unread = total - stats.scans - stats.skipped_total
+            if unread > 0:
+                stats.skip(Skip.WINDOW, unread)
+                stats.messages = max(stats.messages, total)
+    if window is not None:
+        for w in window.warnings:
+            stats.warn(w)
     if used == 0:
         reasons = ", ".join(f"{v} {k}" for k, v in sorted(stats.skipped.items())) or "no scan messages"
         where = paths[0] if len(paths) == 1 else ", ".join(str(p) for p in paths)
-        raise InputError(where, f"no scan on {plan.scan_topic} has a pose in {plan.fixed_frame} ({reasons}); "
+        span = f" in the window {window.describe()}" if window is not None and window.active else ""
+        raise InputError(where, f"no scan on {stats.scan_topic}{span} has a pose in {plan.fixed_frame} ({reasons}); "
                                 "see `abhm inspect`")
+
+
+def _in_window(records: Iterator[ScanRecord], window: TimeWindow, stats: RosStats,
+               ended: list[bool]) -> Iterator[ScanRecord]:
+    """The records inside the window; after its end (the stream is in stamp order) the read stops
+    and ``ended[0]`` says so."""
+    for rec in records:
+        if window.inside(rec.stamp):
+            yield rec
+        elif window.past_end(rec.stamp):
+            ended[0] = True
+            return
+        else:
+            stats.skip(Skip.WINDOW)
 
 
 def _log_warnings(logs: Sequence[RosLog], stats: RosStats) -> None:
@@ -87,27 +118,29 @@ class _AngleCache:
         return angles
 
 
-def decoded_scans(log: RosLog, topic: str, msgtype: str, stats: RosStats) -> Iterator[ScanRecord]:
-    """The log's messages on ``topic`` (of ``msgtype``) decoded, in container order; undecodable
-    ones are counted as skipped (``malformed``)."""
-    if topic not in log.topics:
+def decoded_scans(log: RosLog, topics: Mapping[str, str], stats: RosStats) -> Iterator[ScanRecord]:
+    """The log's messages on ``topics`` (topic -> msgtype) decoded, in container order, in one pass;
+    undecodable ones are counted as skipped (``malformed``)."""
+    wanted = [t for t in topics if t in log.topics]
+    if not wanted:
         return
-    decode = log.decoder(topic)
+    decoders = {t: log.decoder(t) for t in wanted}
+    lasers = {t: topics[t] == LASERSCAN for t in wanted}
     source = log.path.name
     angles = _AngleCache()
-    laser = msgtype == LASERSCAN
     frame_in, frame_out = "", ""  # the last frame id and its normal form (frame ids repeat)
-    for _, _, raw in log.messages([topic]):
+    for topic, _, raw in log.messages(wanted):
         stats.messages += 1
         try:
-            if laser:
-                stamp, frame, amin, inc, tinc, rmin, rmax, r32 = decode(raw)
+            if lasers[topic]:
+                stamp, frame, amin, inc, tinc, rmin, rmax, r32 = decoders[topic](raw)
                 if frame != frame_in:
                     frame_in, frame_out = frame, normalize_frame(frame)
-                yield ScanRecord(stamp, frame_out, source, angles.get(amin, inc, r32.shape[0]), r32, rmax, tinc, rmin)
+                yield ScanRecord(stamp, frame_out, source, angles.get(amin, inc, r32.shape[0]), r32, rmax, tinc, rmin,
+                                 topic=topic)
             else:
-                cloud = cloud_points(decode(raw))
-                yield ScanRecord(cloud.stamp, normalize_frame(cloud.frame), source, points=cloud.points)
+                cloud = cloud_points(decoders[topic](raw))
+                yield ScanRecord(cloud.stamp, normalize_frame(cloud.frame), source, points=cloud.points, topic=topic)
         except damage_errors():
             stats.skip(Skip.MALFORMED)
 
@@ -198,7 +231,8 @@ def _with_poses(records: Iterator[ScanRecord], plan: RosPlan, settings: RosSetti
                 if rec.ranges is None or rec.ranges.shape[0] == 0:
                     stats.skip(Skip.EMPTY)
                     continue
-                scan = Scan(index, rec.stamp, xs[i], ys[i], yaws[i], rec.angles, rec.ranges, rec.max_range, rec.source)
+                scan = Scan(index, rec.stamp, xs[i], ys[i], yaws[i], rec.angles, rec.ranges, rec.max_range, rec.source,
+                            rec.frame)
             else:
                 made = make_scan(rec, trans[i], quats[i], plan, settings, stats)
                 if made is None:
@@ -207,6 +241,7 @@ def _with_poses(records: Iterator[ScanRecord], plan: RosPlan, settings: RosSetti
                 scan.index = index
             index += 1
             stats.scans += 1
+            stats.topics[rec.topic] = stats.topics.get(rec.topic, 0) + 1
             yield scan
 
 

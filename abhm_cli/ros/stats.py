@@ -11,6 +11,7 @@ from typing import Any
 class Skip(Enum):
     """Why a scan message did not become a scan (the keys of ``RosStats.skipped``)."""
 
+    WINDOW = "window"                # the stamp lies outside the --start / --end window
     EXTRAPOLATION = "extrapolation"  # the stamp lies outside the pose data (tf2 does not extrapolate)
     UNCONNECTED = "unconnected"      # the message's frame is not connected to the fixed frame
     EMPTY = "empty"                  # no beams (an empty LaserScan, or no cloud point in the height band)
@@ -25,8 +26,10 @@ class RosStats:
     scans: int = 0
     skipped: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
-    scan_topic: str = ""
+    scan_topic: str = ""             # the scan topics, comma-separated
     scan_type: str = ""
+    scan_frames: list[str] = field(default_factory=list)  # the frames of the scan topics, in their order
+    topics: dict[str, int] = field(default_factory=dict)  # scans used per scan topic
     pose_source: str = ""
     pose_topic: str = ""
     fixed_frame: str = ""
@@ -47,6 +50,9 @@ class RosStats:
 
     def summary(self) -> str:
         reasons = ", ".join(f"{k} {v}" for k, v in sorted(self.skipped.items())) or "none"
-        return (f"{self.scan_topic}: {self.messages} scan messages, {self.scans} used, skipped {reasons}; "
+        per_topic = ""
+        if len(self.topics) > 1:
+            per_topic = " (" + ", ".join(f"{t} {n}" for t, n in self.topics.items()) + ")"
+        return (f"{self.scan_topic}: {self.messages} scan messages, {self.scans} used{per_topic}, skipped {reasons}; "
                 f"poses from {self.pose_source}{' ' + self.pose_topic if self.pose_topic else ''} "
                 f"in {self.fixed_frame}")

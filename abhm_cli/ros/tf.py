@@ -384,3 +384,31 @@ def pose_topic_buffer(
     for key, rows in samples.items():
         buffer.add(key[0], bodies[key], rows[:, 0], rows[:, 1:4], rows[:, 4:8], static=False)
     return buffer, warnings
+
+
+# -- an external trajectory --------------------------------------------------------------------
+
+
+def trajectory_buffer(
+    tf: TransformBuffer,
+    body: str,
+    fixed: str,
+    stamps: np.ndarray,
+    translations: np.ndarray,
+    quaternions: np.ndarray,
+) -> TransformBuffer:
+    """A buffer of the static tf of ``tf`` plus a trajectory: the poses of ``body`` in ``fixed``,
+    as the dynamic transform ``fixed -> body``. A static parent ``body`` may have is dropped (the
+    trajectory replaces it); the static frames below ``body`` (the lasers) keep their transforms.
+    ValueError when ``fixed`` is itself a static frame below ``body``.
+    """
+    body, fixed = normalize_frame(body), normalize_frame(fixed)
+    buffer = TransformBuffer()
+    for edge in tf.edges():
+        if edge.static and edge.child != body:
+            t, q, _ = tf.lookup(edge.parent, edge.child, np.zeros(1))
+            buffer.add(edge.parent, edge.child, np.zeros(1), t, q, True)
+    if fixed in buffer.frames() and body in buffer.ancestors(fixed):
+        raise ValueError(f"is a frame below {body!r} in the log's static tf, so it cannot be the trajectory's frame")
+    buffer.add(fixed, body, stamps, translations, quaternions, static=False)
+    return buffer

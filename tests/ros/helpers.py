@@ -101,6 +101,14 @@ class Msgs:
             twist=t["geometry_msgs/msg/TwistWithCovariance"](
                 twist=t["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)))
 
+    def imu(self, stamp: float, frame: str) -> Any:
+        t = self.t
+        zero = t["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=9.81)
+        return t["sensor_msgs/msg/Imu"](
+            header=self.header(stamp, frame), orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+            orientation_covariance=np.zeros(9), angular_velocity=zero, angular_velocity_covariance=np.zeros(9),
+            linear_acceleration=zero, linear_acceleration_covariance=np.zeros(9))
+
     def cloud(self, stamp: float, frame: str, xyz: np.ndarray) -> Any:
         t = self.t
         pts = np.ascontiguousarray(xyz, dtype="<f4")
@@ -166,3 +174,44 @@ def minute_bag(path: Path, compression: str | None, extra: list[tuple[str, str, 
 
 
 INTEL = ["intel_gfs.bag", "intel_gfs_db3", "intel_gfs_mcap", "intel_gfs_mcap/intel_gfs_mcap.mcap"]
+
+
+# -- two lidars on one robot ------------------------------------------------------------------
+FRONT = (0.3, 0.1, 0.0)    # x, y, yaw of front_laser in base_link
+REAR = (-0.3, 0.0, math.pi)
+
+
+def robot_x(t: float) -> float:
+    """The robot (base_link) of ``two_lidar_bag`` drives along x at 0.5 m/s, heading 0.2 rad."""
+    return 0.5 * t
+
+
+def two_lidar_bag(path: Path, ros1: bool = False, tf: bool = True, n: int = 10) -> Path:
+    """/front (front_laser) at t = 0, 0.2, ...; /rear (rear_laser) at t = 0.1, 0.3, ...; both mounted
+    on base_link by tf_static; /tf odom -> base_link (moving, heading 0.2) unless ``tf`` is False."""
+    m = Msgs(ros1)
+    items = []
+    for i in range(n):
+        for topic, frame, t in (("/front", "front_laser", 0.2 * i), ("/rear", "rear_laser", 0.2 * i + 0.1)):
+            items.append((topic, LS, t, m.laserscan(t, frame, -1.0, 0.5, np.full(5, 3.0))))
+    if tf:
+        stamps = np.arange(0.0, 0.2 * n + 0.01, 0.05)
+        items += [("/tf", TF, float(s), m.tf(float(s), "odom", "base_link", (robot_x(float(s)), 0.0, 0.0),
+                                             np.array([0, 0, math.sin(0.1), math.cos(0.1)]))) for s in stamps]
+    for child, (x, y, yaw) in (("front_laser", FRONT), ("rear_laser", REAR)):
+        items.append(static_tf(m, "base_link", child, (x, y, 0.0), np.array([0, 0, math.sin(yaw / 2), math.cos(yaw / 2)])))
+    return write_custom(path, items, ros1=ros1)
+
+
+def mounted(base: tuple[float, float, float], mount: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The pose of a laser at ``mount`` (in base_link) when base_link is at ``base`` (2D)."""
+    bx, by, byaw = base
+    mx, my, myaw = mount
+    c, s = math.cos(byaw), math.sin(byaw)
+    return bx + c * mx - s * my, by + s * mx + c * my, math.remainder(byaw + myaw, math.tau)
+
+
+def tum_text(rows: list[tuple[float, float, float, float]]) -> str:
+    """TUM lines of planar poses (t, x, y, yaw)."""
+    return "# timestamp tx ty tz qx qy qz qw\n" + "".join(
+        f"{t!r} {x!r} {y!r} 0 0 0 {math.sin(yaw / 2)!r} {math.cos(yaw / 2)!r}\n" for t, x, y, yaw in rows)

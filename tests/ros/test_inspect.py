@@ -122,3 +122,44 @@ def test_mumble_and_nav2_predict_no_map(shared_data: Path) -> None:
     assert report["tf"]["tree"]["odom"] == "map" and report["poses"]["pose_topics"] == ["/amcl_pose"]
     assert any("no scans" in w for w in report["warnings"])
     assert "Scan topics: none" in format_inspect(report)
+
+
+def test_two_lidars_window_and_trajectory(tmp_path: Path) -> None:
+    from abhm_cli.formats.tum import read_tum
+    from abhm_cli.time_window import TimeWindow, parse_time
+    from tests.ros.helpers import tum_text, two_lidar_bag
+
+    path = two_lidar_bag(tmp_path / "two")
+    window = TimeWindow(parse_time("+0.5", "--start"), parse_time("+1.45", "--end"))
+    report = inspect_logs([path], RosSettings(scan_topic=["/front", "/rear"]), window=window)
+    assert report["scan_topics_used"] == ["/front", "/rear"] and report["scan_topic"] == "/front"
+    assert report["poses"]["scan_frames"] == ["front_laser", "rear_laser"]
+    cov = report["coverage"]
+    assert (cov["scans"], cov["in_window"], cov["with_pose"]) == (20, 10, 10)
+    assert cov["window"] == {"start": "+0.5", "end": "+1.45", "from": 0.5, "to": pytest.approx(1.45)}
+    assert cov["topics"] == [{"topic": "/front", "frame": "front_laser", "scans": 10, "with_pose": 5},
+                             {"topic": "/rear", "frame": "rear_laser", "scans": 10, "with_pose": 5}]
+    assert report["build"]["ok"] and report["warnings"] == []
+    text = format_inspect(report)
+    assert "scans        /front (frame front_laser), /rear (frame rear_laser)" in text
+    assert "window       0.500 .. 1.450 s: 10 of 20 scans" in text and "    /front      5 of 10" in text
+    # a trajectory of base_link covering the first second only
+    (tmp_path / "t.tum").write_text(tum_text([(0.0, 0.0, 0.0, 0.0), (1.0, 1.0, 0.0, 0.0)]))
+    report = inspect_logs([path], RosSettings(scan_topic=["/front", "/rear"]), poses=read_tum(tmp_path / "t.tum"),
+                          poses_frame="base_link")
+    assert (report["poses"]["source"], report["poses"]["fixed_frame"]) == ("trajectory", "map")
+    assert report["coverage"]["with_pose"] == 11 and report["coverage"]["pose_end"] == 1.0  # 0, 0.1, .. 1.0
+    assert any("poses cover only 11 of the 20 scans on /front, /rear" in w for w in report["warnings"])
+    window = TimeWindow(parse_time("100", "--start"), None)
+    report = inspect_logs([path], RosSettings(scan_topic="/rear"), window=window)
+    assert not report["build"]["ok"] and any("none of the 10 scans on /rear lies in the window" in w
+                                             for w in report["warnings"])
+
+
+def test_mumble_with_a_trajectory_would_build(shared_data: Path, tmp_path: Path) -> None:
+    from abhm_cli.formats.tum import read_tum
+    from tests.ros.helpers import tum_text
+
+    (tmp_path / "t.tum").write_text(tum_text([(1741395031.9, 0.0, 0.0, 0.0), (1741395052.0, 4.0, 0.0, 0.0)]))
+    report = inspect_logs([shared_data / "mumble" / "straight"], RosSettings(), poses=read_tum(tmp_path / "t.tum"))
+    assert report["build"]["ok"] and report["coverage"]["with_pose"] == 147 and report["warnings"] == []

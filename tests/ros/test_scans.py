@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from abhm_cli.errors import InputError
-from abhm_cli.ros import CONTAINERS, write_ros_log
+from abhm_cli.ros import CONTAINERS, RosSettings, RosStats, read_ros_scans, write_ros_log
+from abhm_cli.time_window import TimeWindow, parse_time
 from tests.ros.helpers import INTEL, LS, MAX, NAMES, Msgs, assert_poses, make_scans, moving_tf, read, static_tf, write_custom
 
 
@@ -146,3 +147,67 @@ def test_intel_ros_files_match_carmen(shared_data: Path) -> None:
         for a, b in zip(first, got):
             assert (a.t, a.x, a.y, a.theta) == (b.t, b.x, b.y, b.theta)
             np.testing.assert_array_equal(a.ranges, b.ranges)
+
+
+# -- the time window (--start / --end) ----------------------------------------------------------
+
+
+def read_window(paths: list[Path] | Path, start: str | None, end: str | None, **options: object):
+    window = TimeWindow(parse_time(start, "--start"), parse_time(end, "--end"))
+    stats = RosStats()
+    paths = paths if isinstance(paths, list) else [paths]
+    return list(read_ros_scans(paths, RosSettings(**options), stats, window=window)), stats, window
+
+
+def test_window_relative_and_absolute(tmp_path: Path) -> None:
+    scans = make_scans(20)  # t = 100.0, 100.1, ... 101.9
+    path = tmp_path / "log.bag"
+    write_ros_log(path, scans, container="ros1")
+    got, stats, window = read_window(path, "+0.5", "+1.2")
+    assert [s.t for s in got] == pytest.approx([100.5 + 0.1 * i for i in range(8)])
+    assert [s.index for s in got] == list(range(8))
+    assert (stats.messages, stats.scans, stats.skipped) == (20, 8, {"window": 12})
+    assert (window.low, window.high) == pytest.approx((100.5, 101.2))
+    assert_poses(got, scans[5:13])
+    got, stats, _ = read_window(path, "101.0", None)
+    assert [s.t for s in got] == pytest.approx([101.0 + 0.1 * i for i in range(10)]) and stats.skipped == {"window": 10}
+    got, stats, window = read_window(path, "50", "+0.15")
+    assert len(got) == 2 and window.warnings and "--start 50 is before the first scan" in stats.warnings[0]
+
+
+def test_window_stops_reading_after_its_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from abhm_cli.ros.log import RosLog
+
+    path = tmp_path / "log.mcap"
+    write_ros_log(path, make_scans(3000, beams=11), container="mcap")
+    seen = [0]
+    original = RosLog.messages
+
+    def counting(self, topics):  # type: ignore[no-untyped-def]
+        for item in original(self, topics):
+            if item.topic == "/scan":
+                seen[0] += 1
+            yield item
+
+    monkeypatch.setattr(RosLog, "messages", counting)
+    got, stats, _ = read_window(path, None, "+1")
+    assert len(got) == 11 and stats.skipped == {"window": 2989} and stats.messages == 3000
+    assert seen[0] < 1000  # the reorder window holds back 512: the rest of the log is never read
+
+
+def test_window_before_poses_and_across_logs(tmp_path: Path) -> None:
+    m = Msgs(False)
+    items = [("/scan", LS, float(s), m.laserscan(float(s), "laser", 0, 0.1, np.ones(3))) for s in np.arange(10.0)]
+    items += moving_tf(m, np.array([2.0, 6.5]), np.array([2.0, 6.5]))
+    items.append(static_tf(m, "base_link", "laser", (0, 0, 0), np.array([0, 0, 0, 1.0])))
+    got, stats, _ = read_window(write_custom(tmp_path / "part", items), "+1", "+4")
+    # 0 and 5..9 are outside the window; 1 is inside it but before the poses
+    assert [s.t for s in got] == [2.0, 3.0, 4.0] and stats.skipped == {"window": 6, "extrapolation": 1}
+    scans = make_scans(20)
+    write_ros_log(tmp_path / "a.bag", scans[10:], container="ros1")
+    write_ros_log(tmp_path / "b.mcap", scans[:10], container="mcap")
+    got, stats, _ = read_window([tmp_path / "a.bag", tmp_path / "b.mcap"], "+0.75", "+1.05")  # from b's first scan
+    assert [s.t for s in got] == pytest.approx([100.8, 100.9, 101.0])
+    with pytest.raises(InputError, match=r"a.bag: no scan on /scan in the window 1000 .. 2000 s has a pose in odom "
+                                         r"\(10 window\)"):
+        read_window(tmp_path / "a.bag", "1000", "2000")
