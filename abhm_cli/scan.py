@@ -27,6 +27,7 @@ class Scan:
     ranges: np.ndarray
     max_range: float = float("inf")
     source: str = ""
+    frame: str = ""   # the laser's frame (ROS header.frame_id); "" for CARMEN and CSV scans
 
     def __post_init__(self) -> None:
         self.angles = np.asarray(self.angles, dtype=np.float64)
@@ -34,6 +35,11 @@ class Scan:
         self.ranges = ranges if ranges.dtype == np.float32 else ranges.astype(np.float64, copy=False)
         if self.angles.shape != self.ranges.shape:
             raise ValueError(f"{self.angles.shape[0]} angles for {self.ranges.shape[0]} ranges")
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles (radians) brought into [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 @dataclass

@@ -73,3 +73,37 @@ def test_retired_settings_are_ignored_when_stored_and_refused_when_given(tmp_pat
     config.write_text("train:\n  neighbour_refresh: 50\n")
     with pytest.raises(UsageError, match="'train.neighbour_refresh' was removed in 0.2"):
         resolve_settings(config, environ={})
+
+
+@pytest.mark.parametrize("ros,message", [
+    ({"pose_source": "gps"}, "ros.pose_source must be auto, tf, odom or pose, not 'gps'"),
+    ({"cloud_z_min": 1.0, "cloud_z_max": 0.5}, "ros.cloud_z_min must not exceed ros.cloud_z_max"),
+    ({"typestore": "ros3_future"}, "unknown typestore 'ros3_future'; one of .*ros2_humble"),
+])
+def test_ros_settings_are_validated_where_settings_are(ros, message) -> None:
+    with pytest.raises(UsageError, match=message):
+        resolve_settings(flags={f"ros.{k}": v for k, v in ros.items()}, environ={})
+    with pytest.raises(UsageError, match=message):
+        resolve_settings(environ={f"ABHM_ROS_{k.upper()}": str(v) for k, v in ros.items()})
+
+
+def test_the_example_config_lists_every_setting_with_its_default() -> None:
+    from pathlib import Path
+
+    from abhm_cli.config import Settings, flatten, load_yaml
+
+    example = load_yaml(Path(__file__).resolve().parent.parent / "examples" / "config.yaml")
+    assert flatten(example) == flatten(Settings().to_dict())
+
+
+def test_reading_settings_window_topics_and_poses() -> None:
+    settings = resolve_settings(flags={"input.start": "+2.5", "input.end": "100", "ros.scan_topic": ["/a", "/b"]},
+                                environ={})
+    assert (settings.input.start, settings.input.end, settings.ros.scan_topic) == ("+2.5", "100", ["/a", "/b"])
+    settings = resolve_settings(environ={"ABHM_ROS_SCAN_TOPIC": "/front/scan,/rear/scan", "ABHM_INPUT_START": "+1"})
+    assert settings.ros.scan_topic == ["/front/scan", "/rear/scan"] and settings.input.start == "+1"
+    # a setting that was optional before (scan_topic: null in an older build's config.yaml) still loads
+    assert Settings.from_dict({"ros": {"scan_topic": None}}).ros.scan_topic == []
+    assert Settings.from_dict({"ros": {"scan_topic": "/scan"}}).ros.scan_topic == ["/scan"]
+    assert Settings.from_dict({"input": {"start": 12.5}}).input.start == "12.5"  # a YAML number: absolute
+    assert "'+2.5'" in dump_yaml(resolve_settings(flags={"input.start": "+2.5"}, environ={}))  # quoted back
