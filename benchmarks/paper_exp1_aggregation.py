@@ -45,8 +45,9 @@ def main() -> int:
     with c.workspace() as work:
         for kernels in variants:
             label = " + ".join(f"{l:g}" for l in kernels)
-            flags = c.intel_flags(**{"model.hinge_spacing": spacing, "model.learn_positions": False,
-                                     "model.aggregation_lengthscales": kernels}, **train)
+            flags = c.intel_flags(**{"model.hinge_spacing": spacing, "model.placement": "grid",  # the paper's grid
+                                     "model.learn_positions": False, "model.aggregation_lengthscales": kernels},
+                                  **train)
             run = c.measure_build([c.INTEL], flags, work / f"agg_{'_'.join(map(str, kernels))}", isolate=args.isolate)
             run.update(kernels=kernels, label=label, aggregated=len(kernels) > 1)
             results.append(run)

@@ -43,7 +43,9 @@ def main() -> int:
     with c.workspace() as work:
         for spacing in spacings:
             for variant in VARIANTS:
-                model = {"model.hinge_spacing": spacing, "model.learn_positions": variant == "learned",
+                # the paper's set-up: a grid over the map (not the data placement of abhm's default)
+                model = {"model.hinge_spacing": spacing, "model.placement": "grid",
+                         "model.learn_positions": variant == "learned",
                          "model.learn_lengthscales": variant == "learned" or not args.fixed_lengthscales}
                 run = c.measure_build([c.INTEL], c.intel_flags(**model, **train), work / f"{variant}_{spacing}",
                                       isolate=args.isolate)
