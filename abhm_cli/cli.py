@@ -18,7 +18,9 @@ from typing import Any
 import click
 
 from abhm_cli import __version__, interrupts
-from abhm_cli.errors import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, AbhmError, TrainingInterrupted, UsageError
+from abhm_cli.config import default_of
+from abhm_cli.errors import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, AbhmError, InputError, TrainingInterrupted,
+                             UsageError)
 
 
 def _fail(message: str, code: int) -> None:
@@ -90,12 +92,38 @@ def _info(message: str) -> None:
     click.echo(message, err=True)
 
 
+def _warn(message: str) -> None:
+    _info(f"Warning: {message}")
+
+
 def _report_input(stats: Any) -> None:
     if stats.reader:
         _info(f"read: {stats.reader}")
     for warning in stats.warnings:
-        _info(f"Warning: {warning}")
+        _warn(warning)
     _info(f"input: {stats.summary()}")
+
+
+def _json_out(data: Any) -> None:
+    """A machine-readable summary on stdout (every message goes to stderr)."""
+    click.echo(json.dumps(data, indent=2, default=_json_default))
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "item"):       # numpy scalars
+        return value.item()
+    if hasattr(value, "tolist"):     # numpy arrays
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+STDIO = "-"
+
+
+def _is_stdio(path: Path | None) -> bool:
+    return path is not None and str(path) == STDIO
 
 
 def _floats(text: str | None, option: str) -> list[float] | None:
@@ -119,18 +147,45 @@ def _bounds(text: str | None) -> tuple[float, float, float, float] | None:
     return values[0], values[1], values[2], values[3]
 
 
+def _shown(value: Any) -> str:
+    """A setting's default as help shows it."""
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, list):
+        return ",".join(str(v) for v in value) or "none"
+    return str(value)
+
+
+def setting_option(*decls: str, setting: str, help: str, **kwargs: Any) -> Callable[..., Any]:
+    """An option that sets one dotted setting: its help names the setting and shows its built-in
+    default (the effective value may come from --config or ABHM_* instead)."""
+    return click.option(*decls, help=f"{help}  [setting: {setting}; default: {_shown(default_of(setting))}]",
+                        show_default=False, **kwargs)
+
+
+CONFIG_HELP = "YAML settings file; `abhm config --defaults` prints every setting with its default and meaning."
+FORCE_HELP = "Overwrite the outputs of an earlier run (only abhm's own files)."
+JSON_HELP = "Print a machine-readable JSON summary on stdout (messages stay on stderr)."
+
 input_files = click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 
 ROS_OPTIONS = [
-    click.option("--scan-topic", help="ROS: the LaserScan / PointCloud2 topic (required when there are several)."),
-    click.option("--pose-source", type=click.Choice(["auto", "tf", "odom", "pose"]), help="ROS: where poses come from."),
-    click.option("--pose-topic", help="ROS: the odometry or pose topic, when several exist."),
-    click.option("--fixed-frame", help="ROS: the map frame (default: root of the tf tree above the scan frame)."),
-    click.option("--typestore", help="ROS: message definitions for bags that store none (default ros2_humble)."),
-    click.option("--deskew", is_flag=True, default=None, help="ROS: per-beam poses from time_increment."),
-    click.option("--cloud-z-min", type=float, help="PointCloud2: lowest height kept in the 2D slice (m)."),
-    click.option("--cloud-z-max", type=float, help="PointCloud2: highest height kept (m)."),
-    click.option("--cloud-frame", help="PointCloud2: frame the height band is applied in."),
+    setting_option("--scan-topic", setting="ros.scan_topic",
+                   help="ROS: the LaserScan / PointCloud2 topic (required when there are several)."),
+    setting_option("--pose-source", setting="ros.pose_source", type=click.Choice(["auto", "tf", "odom", "pose"]),
+                   help="ROS: where poses come from."),
+    setting_option("--pose-topic", setting="ros.pose_topic", help="ROS: the odometry or pose topic, when several exist."),
+    setting_option("--fixed-frame", setting="ros.fixed_frame",
+                   help="ROS: the map frame (none: the root of the tf tree above the scan frame)."),
+    setting_option("--typestore", setting="ros.typestore", help="ROS: message definitions for bags that store none."),
+    setting_option("--deskew", setting="ros.deskew", is_flag=True, default=None,
+                   help="ROS: per-beam poses from time_increment."),
+    setting_option("--cloud-z-min", setting="ros.cloud_z_min", type=float,
+                   help="PointCloud2: lowest height kept in the 2D slice (m)."),
+    setting_option("--cloud-z-max", setting="ros.cloud_z_max", type=float, help="PointCloud2: highest height kept (m)."),
+    setting_option("--cloud-frame", setting="ros.cloud_frame", help="PointCloud2: frame the height band is applied in."),
 ]
 ROS_KEYS = ("scan_topic", "pose_source", "pose_topic", "fixed_frame", "typestore", "deskew", "cloud_z_min",
             "cloud_z_max", "cloud_frame")
@@ -147,14 +202,64 @@ def _ros_flags(kwargs: dict[str, Any]) -> dict[str, Any]:
     return {f"ros.{key}": kwargs.pop(key) for key in ROS_KEYS}
 
 
-@click.group(cls=AbhmGroup, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="abhm")
+MAP_OPTIONS = [
+    click.option("--config", type=click.Path(path_type=Path),
+                 help="YAML settings file, over the settings stored in the model (its map section applies here; "
+                      "`abhm config --defaults` lists every setting)."),
+    setting_option("--occupied-thresh", setting="map.occupied_thresh", type=float, metavar="P",
+                   help="Cells with p >= P read occupied."),
+    setting_option("--free-thresh", setting="map.free_thresh", type=float, metavar="P",
+                   help="Known cells with p <= P read free (a trinary YAML always says nav2's 0.65 / 0.196)."),
+]
+
+
+def map_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    for option in reversed(MAP_OPTIONS):
+        command = option(command)
+    return command
+
+
+def _map_flags(occupied_thresh: float | None, free_thresh: float | None) -> dict[str, Any]:
+    return {"map.occupied_thresh": occupied_thresh, "map.free_thresh": free_thresh}
+
+
+VERSIONED = ("torch", "rosbags", "numpy", "mcap", "click", "pillow", "PyYAML", "zstandard", "lz4")
+
+
+def versions() -> str:
+    """abhm's version and those of Python and the libraries it runs on (for bug reports); read from
+    the installed packages' metadata, without importing them."""
+    from importlib import metadata
+    import platform
+
+    lines = [f"abhm {__version__}", f"python {platform.python_version()} ({platform.platform(terse=True)})"]
+    for name in VERSIONED:
+        try:
+            lines.append(f"{name.lower()} {metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            lines.append(f"{name.lower()} not installed")
+    return "\n".join(lines)
+
+
+def _print_version(ctx: click.Context, _param: click.Parameter, value: bool) -> None:
+    if not value or ctx.resilient_parsing:
+        return
+    click.echo(versions())
+    ctx.exit()
+
+
+@click.group(cls=AbhmGroup, context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
+@click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=_print_version,
+              help="Print the versions of abhm, Python, torch, rosbags, numpy and the other libraries, and exit.")
 def main() -> None:
-    """Continuous occupancy maps from lidar logs with Automorphing Bayesian Hilbert Maps."""
+    """Continuous occupancy maps from lidar logs with Automorphing Bayesian Hilbert Maps.
+
+    Shell completion (bash, zsh, fish): eval "$(_ABHM_COMPLETE=bash_source abhm)" (see the README).
+    """
     from abhm_cli.config import unknown_environment
 
     for warning in unknown_environment():
-        _info(f"Warning: {warning}")
+        _warn(warning)
 
 
 # The command-line flag of each dotted setting, to name it in messages as the user wrote it.
@@ -163,6 +268,7 @@ FLAG_NAMES = {
     "train.iterations": "--iterations", "holdout.spec": "--holdout", "model.placement": "--placement",
     "model.aggregation_lengthscales": "--aggregate", "train.batch_size": "--batch-size", "train.threads": "--threads",
     "samples.free_per_metre": "--free-per-metre", "ros.cloud_z_min": "--cloud-z-min", "ros.cloud_z_max": "--cloud-z-max",
+    "map.occupied_thresh": "--occupied-thresh", "map.free_thresh": "--free-thresh",
 }
 
 
@@ -176,33 +282,46 @@ def _sample_flags(max_range: float | None, seed: int | None) -> dict[str, Any]:
     return {"samples.max_range": max_range, "train.seed": seed}
 
 
+def _progress(label: str, total: int = 0) -> Any:
+    from abhm_cli.progress import Progress
+
+    return Progress(total, label)
+
+
 @main.command()
 @input_files
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Output directory.")
-@click.option("--config", type=click.Path(path_type=Path), help="YAML settings file (see examples/).")
-@click.option("--hinge-spacing", type=float, help="Metres between hinges at initialisation.")
-@click.option("--iterations", type=int, help="SVI steps.")
-@click.option("--seed", type=int, help="Seed for samples, split, hinges and training.")
-@click.option("--max-range", type=float, help="Beams at or beyond this (m) have no endpoint.")
-@click.option("--holdout", help="none, or blocks:PCT:LEN (e.g. blocks:0.1:40, the Intel protocol).")
-@click.option("--placement", type=click.Choice(["grid", "mc", "halton", "ghalton", "sobol"]), help="Hinge placement.")
-@click.option("--freeze-positions", is_flag=True, default=None, help="Keep hinges where they were placed.")
-@click.option("--freeze-lengthscales", is_flag=True, default=None, help="Keep lengthscales at the prior mode.")
-@click.option("--aggregate", help="Kernel aggregation: fixed lengthscales per hinge, e.g. 5,1,0.1.")
-@click.option("--batch-size", type=int, help="Points per SVI step.")
-@click.option("--threads", type=int, help="Torch CPU threads (0: torch's default).")
-@click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.npz.")
-@click.option("--force", is_flag=True, help="Overwrite an existing output directory.")
+@click.option("--config", type=click.Path(path_type=Path), help=CONFIG_HELP)
+@setting_option("--hinge-spacing", setting="model.hinge_spacing", type=float, metavar="M",
+                help="Metres between hinges at initialisation.")
+@setting_option("--iterations", setting="train.iterations", type=int, metavar="N", help="SVI steps.")
+@setting_option("--seed", setting="train.seed", type=int, help="Seed for samples, split, hinges and training.")
+@setting_option("--max-range", setting="samples.max_range", type=float, metavar="M",
+                help="Beams at or beyond this (m) have no endpoint, only free space.")
+@setting_option("--holdout", setting="holdout.spec", metavar="SPEC",
+                help="none, or blocks:PCT:LEN (e.g. blocks:0.1:40, the Intel protocol).")
+@setting_option("--placement", setting="model.placement", type=click.Choice(["grid", "mc", "halton", "ghalton", "sobol"]),
+                help="Hinge placement.")
+@click.option("--freeze-positions", is_flag=True, default=None, show_default=False,
+              help="Keep hinges where they were placed (setting model.learn_positions: false).")
+@click.option("--freeze-lengthscales", is_flag=True, default=None, show_default=False,
+              help="Keep lengthscales at the prior mode (setting model.learn_lengthscales: false).")
+@setting_option("--aggregate", setting="model.aggregation_lengthscales", metavar="L1,L2,...",
+                help="Kernel aggregation: fixed lengthscales per hinge, e.g. 5,1,0.1.")
+@setting_option("--batch-size", setting="train.batch_size", type=int, metavar="N", help="Points per SVI step.")
+@setting_option("--threads", setting="train.threads", type=int, metavar="N", help="Torch CPU threads (0: torch's default).")
+@click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.npz with the stored settings.")
+@click.option("--force", is_flag=True, help=FORCE_HELP)
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 @ros_options
 @handle_errors
 def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spacing: float | None,
           iterations: int | None, seed: int | None, max_range: float | None, holdout: str | None,
           placement: str | None, freeze_positions: bool | None, freeze_lengthscales: bool | None,
           aggregate: str | None, batch_size: int | None, threads: int | None, resume: bool, force: bool,
-          **ros: Any) -> None:
+          as_json: bool, **ros: Any) -> None:
     """Train an ABHM map from LOGS into OUT (model.npz, config.yaml, elbo.csv, checkpoint.npz)."""
     from abhm_cli import pipeline
-    from abhm_cli.progress import Progress
 
     flags = {
         **_sample_flags(max_range, seed),
@@ -220,22 +339,30 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
     base = pipeline.stored_settings(out_dir) if resume else None
     settings = _settings(config, flags, base)
     result = pipeline.build(list(logs), out_dir, settings, force=force, resume=resume,
-                            progress=Progress(settings.train.iterations))
+                            progress=_progress("train", settings.train.iterations))
     _report_input(result.sample_stats)
     _info(f"held out {result.held_out_scans} scans; trained on {result.train_samples} of {result.samples} samples "
           f"with {result.hinges} hinges, {result.train.steps} steps in {result.train.seconds:.1f} s"
           + (f" (resumed from step {result.train.resumed_from})" if result.train.resumed_from is not None else ""))
-    click.echo(str(result.model_path))
+    _info(f"observed {result.observation['cells']:,} cells of {result.observation['resolution']:g} m "
+          f"({result.observation['area_m2']:.1f} m^2) in frame {result.frame_id}")
+    if as_json:
+        _json_out(result.summary())
+    else:
+        click.echo(str(result.model_path))
 
 
 @main.command()
 @input_files
-@click.option("-o", "--out", required=True, type=click.Path(path_type=Path), help="Output CSV t,x,y,occupied.")
-@click.option("--config", type=click.Path(path_type=Path), help="YAML settings file.")
-@click.option("--max-range", type=float)
-@click.option("--seed", type=int)
-@click.option("--free-per-metre", type=float, help="Free samples per metre of beam.")
-@click.option("--force", is_flag=True)
+@click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
+              help="Output CSV t,x,y,occupied ('-': stdout).")
+@click.option("--config", type=click.Path(path_type=Path), help=CONFIG_HELP)
+@setting_option("--max-range", setting="samples.max_range", type=float, metavar="M",
+                help="Beams at or beyond this (m) have no endpoint, only free space.")
+@setting_option("--seed", setting="train.seed", type=int, help="Seed of the free points drawn along the beams.")
+@setting_option("--free-per-metre", setting="samples.free_per_metre", type=float, metavar="N",
+                help="Free samples per metre of beam.")
+@click.option("--force", is_flag=True, help=FORCE_HELP)
 @ros_options
 @handle_errors
 def samples(logs: tuple[Path, ...], out: Path, config: Path | None, max_range: float | None, seed: int | None,
@@ -245,49 +372,91 @@ def samples(logs: tuple[Path, ...], out: Path, config: Path | None, max_range: f
 
     settings = _settings(config, {**_sample_flags(max_range, seed), "samples.free_per_metre": free_per_metre,
                                   **_ros_flags(ros)})
-    stats = pipeline.write_samples(list(logs), out, settings, force=force)
+    target = sys.stdout if _is_stdio(out) else out
+    stats = pipeline.write_samples(list(logs), target, settings, force=force, progress=_progress("samples"))
     _report_input(stats)
-    click.echo(str(out))
+    if not _is_stdio(out):
+        click.echo(str(out))
 
 
 @main.command()
 @click.argument("model_path", metavar="MODEL", type=click.Path(path_type=Path))
 @click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
-              help="Output prefix for rasters, or the output CSV with --points.")
-@click.option("--resolution", type=float, default=0.05, show_default=True, help="Metres per cell.")
+              help="Output prefix for rasters, or the output CSV with --points ('-': stdout).")
+@click.option("--resolution", type=float, default=0.05, help="Metres per cell.")
 @click.option("--bounds", help="XMIN,YMIN,XMAX,YMAX (default: the extent of the training data).")
-@click.option("--points", "points_file", type=click.Path(path_type=Path), help="CSV x,y of query points.")
-@click.option("--nav2-mode", type=click.Choice(["trinary", "scale", "raw"]), default="trinary", show_default=True)
-@click.option("--force", is_flag=True)
+@click.option("--points", "points_file", type=click.Path(path_type=Path),
+              help="CSV x,y of query points ('-': stdin); writes x,y,occupancy,variance,known.")
+@click.option("--nav2-mode", type=click.Choice(["trinary", "scale", "raw"]), default="trinary",
+              help="The nav2 map image: trinary PGM (0 occupied, 254 free, 205 unknown), scale (RGBA PNG of the "
+                   "probabilities, unknown transparent) or raw (PGM of 100 p, 255 unknown).")
+@map_options
+@click.option("--force", is_flag=True, help=FORCE_HELP)
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 @handle_errors
 def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, points_file: Path | None,
-            nav2_mode: str, force: bool) -> None:
-    """Occupancy and variance from MODEL: rasters at any resolution, or at the points of a CSV."""
+            nav2_mode: str, config: Path | None, occupied_thresh: float | None, free_thresh: float | None,
+            force: bool, as_json: bool) -> None:
+    """Occupancy and variance from MODEL: rasters at any resolution, or at the points of a CSV.
+
+    Cells no training beam observed are published unknown, never free (see the README).
+    """
     from abhm_cli import pipeline
     from abhm_cli import predict as prediction
     from abhm_cli.atomic import check_writable
     from abhm_cli.formats.csv_points import read_query_points, write_predictions
+    from abhm_cli.publish import MapRule
 
     # Options first, before any input is read.
     if not (math.isfinite(resolution) and resolution > 0):
         raise UsageError("--resolution", f"must be a finite number of metres > 0, not {resolution!r}")
     given_bounds = _bounds(bounds)
-    if points_file is not None:
+    flags = _map_flags(occupied_thresh, free_thresh)
+    _settings(config, flags)
+    if _is_stdio(out) and points_file is None:
+        raise UsageError("-o", "'-' (stdout) needs --points: a raster is several files; give a prefix")
+    if as_json and _is_stdio(out):
+        raise UsageError("--json", "and -o - would both write to stdout; write the CSV to a file")
+    if points_file is not None and not _is_stdio(out):
         check_writable(out, force)
+    if points_file is not None and not _is_stdio(points_file) and not points_file.exists():
+        raise InputError(points_file, "no such file")  # before the model is loaded
     loaded = pipeline.open_model(model_path)
+    settings = loaded.map_settings(config, flags, labels=FLAG_NAMES)
+    rule = MapRule.from_settings(settings.map)
+    for warning in pipeline.map_warnings(loaded, rule):
+        _warn(warning)
     if points_file is not None:
-        xy = read_query_points(points_file)
-        p, v = prediction.predict_points(loaded.model, xy)
-        write_predictions(out, xy, p, v)
-        _info(f"{len(xy)} points")
-        click.echo(str(out))
+        source = sys.stdin if _is_stdio(points_file) else points_file
+        xy = read_query_points(source)
+        result = prediction.published_points(loaded.model, xy, rule, loaded.coverage)
+        target = sys.stdout if _is_stdio(out) else out
+        write_predictions(target, xy, result.occupancy, result.variance, result.known)
+        known = int(result.known.sum())
+        _info(f"{len(xy)} points, {known} known, {len(xy) - known} unknown")
+        if as_json:
+            _json_out({"model": str(model_path), "points": len(xy), "known": known, "file": str(out),
+                       "frame_id": loaded.frame_id, "map": rule.describe(loaded.coverage)})
+        elif not _is_stdio(out):
+            click.echo(str(out))
         return
     box = given_bounds or tuple(loaded.meta.get("data_bounds", loaded.meta["bounds"]))
     grid = prediction.RasterGrid(box, resolution)  # type: ignore[arg-type]
-    outputs = prediction.predict_raster(loaded.model, out, grid, nav2_mode=nav2_mode, force=force)
-    _info(f"raster {outputs.shape[1]} x {outputs.shape[0]} cells at {resolution:g} m")
-    for path in outputs.files:
-        click.echo(str(path))
+    ticker = _progress("predict").ticker("predict", "rows")
+    try:
+        outputs = prediction.predict_raster(loaded.model, out, grid, nav2_mode=nav2_mode, force=force,
+                                            on_tile=lambda done, total: ticker.update(done, total), rule=rule,
+                                            observation=loaded.coverage, frame_id=loaded.frame_id)
+    finally:
+        ticker.close()
+    counts = outputs.counts
+    _info(f"raster {outputs.shape[1]} x {outputs.shape[0]} cells at {resolution:g} m: {counts['free']:,} free, "
+          f"{counts['occupied']:,} occupied, {counts['unknown']:,} unknown")
+    if as_json:
+        _json_out({"model": str(model_path), **outputs.summary, "files": [str(p) for p in outputs.files]})
+    else:
+        for path in outputs.files:
+            click.echo(str(path))
 
 
 @main.command()
@@ -298,39 +467,53 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
 @click.option("--baselines", default="",
               help="Comma-separated baselines trained on the model's training scans and scored on the same points: "
                    "ogm (occupancy grid), hm (Hilbert map), bhm (Bayesian Hilbert map).")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=int, default=0,
               help="Seed of the test-point sampling and of the HM / BHM training points.")
-@click.option("--ogm-resolution", type=float, default=0.1, show_default=True)
-@click.option("--baseline-lengthscale", type=float, default=None,
+@click.option("--ogm-resolution", type=float, default=0.1, help="Cell size (m) of the occupancy-grid baseline.")
+@click.option("--baseline-lengthscale", type=float, default=None, show_default=False,
               help="Fixed kernel lengthscale (m) of hm and bhm. Default: chosen among 0.5, 0.7 and 1 hinge "
                    "spacings by MNLL on held-out blocks of the training scans.")
-@click.option("--map-resolution", type=float, default=0.05, show_default=True,
+@click.option("--map-resolution", type=float, default=0.05,
               help="Cell size (m) of the map metrics: wall precision / recall against a counting grid of the "
                    "training scans, IoU and passable doors against a ground truth.")
 @click.option("--no-map-metrics", is_flag=True, help="Skip the map metrics (AUC / MNLL only).")
-@click.option("--force", is_flag=True)
+@map_options
+@click.option("--force", is_flag=True, help=FORCE_HELP)
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP + " The whole report, as report.json.")
 @ros_options
 @handle_errors
 def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_truth: Path | None, baselines: str,
              seed: int, ogm_resolution: float, baseline_lengthscale: float | None, map_resolution: float,
-             no_map_metrics: bool, force: bool, **ros: Any) -> None:
+             no_map_metrics: bool, config: Path | None, occupied_thresh: float | None, free_thresh: float | None,
+             force: bool, as_json: bool, **ros: Any) -> None:
     """AUC / MNLL / calibration of MODEL on held-out scans, a test log, or a ground truth."""
     from abhm_cli import evaluate as evaluation
     from abhm_cli import pipeline
+    from abhm_cli.publish import MapRule
 
     options = evaluation.EvaluateOptions(seed=seed, baselines=[b.strip() for b in baselines.split(",") if b.strip()],
                                          ogm_resolution=ogm_resolution, baseline_lengthscale=baseline_lengthscale,
                                          map_resolution=None if no_map_metrics else map_resolution,
                                          ros_overrides=_ros_flags(ros))
     options.validate()  # before any input is read
+    flags = _map_flags(occupied_thresh, free_thresh)
+    _settings(config, flags)
     loaded = pipeline.open_model(model_path)
-    report = evaluation.evaluate(loaded, list(logs), out_dir, ground_truth=ground_truth, options=options, force=force)
+    options.map_rule = MapRule.from_settings(loaded.map_settings(config, flags, labels=FLAG_NAMES).map)
+    if options.map_resolution is not None:
+        for warning in pipeline.map_warnings(loaded, options.map_rule):
+            _warn(warning)
+    report = evaluation.evaluate(loaded, list(logs), out_dir, ground_truth=ground_truth, options=options, force=force,
+                                 progress=_progress("evaluate"))
     for r in report.data["results"]:
         secs = "" if r["build_seconds"] is None else f"  build {r['build_seconds']:.1f} s"
         _info(f"{r['method']}: AUC {r['auc']:.4f}  MNLL {r['mnll']:.4f}  ECE {r['ece']:.4f}{secs}")
     _report_map(report.data)
-    for path in report.files:
-        click.echo(str(path))
+    if as_json:
+        _json_out({**report.data, "files": [str(p) for p in report.files]})
+    else:
+        for path in report.files:
+            click.echo(str(path))
 
 
 def _report_map(data: dict[str, Any]) -> None:
@@ -362,20 +545,22 @@ def _report_map(data: dict[str, Any]) -> None:
               help="Log to write: .log (CARMEN), .csv (CSV scans), .bag (ROS1), .mcap (bare ROS2 MCAP) or a "
                    "name without suffix (rosbag2 directory, MCAP storage); the ground truth goes beside it.")
 @click.option("--format", "log_format", type=click.Choice(["carmen", "csv", "ros1", "ros2-sqlite3", "ros2-mcap",
-                                                           "mcap", "mcap-ros1"]), help="Default: from the suffix.")
-@click.option("--message", type=click.Choice(["laserscan", "pointcloud2"]), default="laserscan", show_default=True,
+                                                           "mcap", "mcap-ros1"]), show_default=False,
+              help="Log format. Default: from the suffix.")
+@click.option("--message", type=click.Choice(["laserscan", "pointcloud2"]), default="laserscan",
               help="ROS formats: the scan message type.")
-@click.option("--world", type=click.Choice(["rooms", "corridors", "clutter"]), default="rooms", show_default=True)
-@click.option("--width", type=float, default=30.0, show_default=True)
-@click.option("--height", type=float, default=20.0, show_default=True)
-@click.option("--scans", type=int, default=300, show_default=True)
-@click.option("--beams", type=int, default=181, show_default=True)
-@click.option("--max-range", type=float, default=12.0, show_default=True)
-@click.option("--noise", type=float, default=0.01, show_default=True, help="Range noise std dev (m).")
-@click.option("--dropout", type=float, default=0.01, show_default=True, help="Probability of a lost beam.")
-@click.option("--moving-objects", type=int, default=0, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--force", is_flag=True)
+@click.option("--world", type=click.Choice(["rooms", "corridors", "clutter"]), default="rooms",
+              help="Kind of world: rooms joined by doors, corridors, or a hall of clutter.")
+@click.option("--width", type=float, default=30.0, help="World width (m).")
+@click.option("--height", type=float, default=20.0, help="World height (m).")
+@click.option("--scans", type=int, default=300, help="Scans along the robot's path.")
+@click.option("--beams", type=int, default=181, help="Beams per scan, over 180 degrees.")
+@click.option("--max-range", type=float, default=12.0, help="Lidar range (m); beams reaching it are no-returns.")
+@click.option("--noise", type=float, default=0.01, help="Range noise std dev (m).")
+@click.option("--dropout", type=float, default=0.01, help="Probability of a lost beam.")
+@click.option("--moving-objects", type=int, default=0, help="Discs moving through the world (not in the truth).")
+@click.option("--seed", type=int, default=0, help="Seed of the world, the path and the noise.")
+@click.option("--force", is_flag=True, help=FORCE_HELP)
 @handle_errors
 def simulate(out: Path, log_format: str | None, message: str, world: str, width: float, height: float, scans: int, beams: int,
              max_range: float, noise: float, dropout: float, moving_objects: int, seed: int, force: bool) -> None:
@@ -394,15 +579,32 @@ def simulate(out: Path, log_format: str | None, message: str, world: str, width:
 @main.command()
 @input_files
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable report on stdout.")
-@click.option("--config", type=click.Path(path_type=Path), help="YAML settings file.")
+@click.option("--strict", is_flag=True,
+              help="Exit 3 (bad input) when build would fail on these logs, after the report.")
+@click.option("--config", type=click.Path(path_type=Path), help=CONFIG_HELP)
 @ros_options
 @handle_errors
-def inspect(logs: tuple[Path, ...], as_json: bool, config: Path | None, **ros: Any) -> None:
+def inspect(logs: tuple[Path, ...], as_json: bool, strict: bool, config: Path | None, **ros: Any) -> None:
     """What is in LOGS for mapping: topics, scan geometry, frames, the poses build would use, warnings."""
     from abhm_cli import pipeline
 
     report = pipeline.inspect(list(logs), _settings(config, _ros_flags(ros)))
-    click.echo(json.dumps(report, indent=2, default=str) if as_json else pipeline.format_inspection(report), )
+    click.echo(json.dumps(report, indent=2, default=str) if as_json else pipeline.format_inspection(report))
+    if strict and not report["build_ok"]:
+        raise InputError(", ".join(str(p) for p in logs), f"build would fail: {report['build_problem']}")
+
+
+@main.command("config")
+@click.option("--defaults", is_flag=True, help="Every setting with its built-in default (no --config, no ABHM_*).")
+@click.option("--config", type=click.Path(path_type=Path),
+              help="YAML settings file to resolve over the defaults (and under the ABHM_* environment).")
+@handle_errors
+def config_command(defaults: bool, config: Path | None) -> None:
+    """Print every setting with its meaning and range, as a YAML file --config accepts: the defaults,
+    or the effective settings (defaults < --config FILE < ABHM_* environment)."""
+    from abhm_cli.config import describe_settings
+
+    click.echo(describe_settings() if defaults else describe_settings(_settings(config, {})), nl=False)
 
 
 def run() -> None:
@@ -414,7 +616,7 @@ def run() -> None:
     interrupts.install_for_process()
     code: int = 0
     try:
-        main()
+        main(prog_name="abhm")
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
         if isinstance(exc.code, str):

@@ -11,6 +11,7 @@ import dataclasses
 import difflib
 import math
 import os
+import textwrap
 import types
 import typing
 from dataclasses import dataclass, field
@@ -32,6 +33,9 @@ class InputSettings:
     # "auto" uses ramos-ott for even counts (180, 360) and inclusive for odd ones (181, 361).
     flaser_angles: str = "auto"
     flaser_fov_deg: float = 180.0
+    # CARMEN and CSV logs name no frame: the frame their poses are in, recorded in the model and the
+    # rasters (ROS logs record their fixed frame instead).
+    frame_id: str = "map"
 
 
 @dataclass
@@ -95,6 +99,23 @@ class TrainSettings:
 
 
 @dataclass
+class ObservationSettings:
+    """The observation record a build stores in the model (abhm_cli/observation.py)."""
+
+    resolution: float = 0.05           # cell side (m) of the record of what the beams observed
+
+
+@dataclass
+class MapSettings:
+    """How predict and evaluate publish a map (formats/nav2-map.md): never free where nobody looked."""
+
+    occupied_thresh: float = 0.65       # p >= this: occupied
+    free_thresh: float = 0.25           # p <= this: free (if known)
+    min_observed_fraction: float = 0.5  # a cell is known when this share of it was observed (0: test off)
+    max_variance: float | None = 0.05   # ... and its predictive variance is at most this (None: test off)
+
+
+@dataclass
 class HoldoutSettings:
     # "none" or "blocks:PCT:LEN" (hold out PCT of scans as random blocks of LEN consecutive scans)
     spec: str = "none"
@@ -108,6 +129,8 @@ class Settings:
     model: ModelSettings = field(default_factory=ModelSettings)
     train: TrainSettings = field(default_factory=TrainSettings)
     holdout: HoldoutSettings = field(default_factory=HoldoutSettings)
+    observation: ObservationSettings = field(default_factory=ObservationSettings)
+    map: MapSettings = field(default_factory=MapSettings)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -142,6 +165,12 @@ class Settings:
         parse_holdout(self.holdout.spec, source)
         if self.ros.cloud_z_min > self.ros.cloud_z_max:
             raise UsageError(source, "ros.cloud_z_min must not exceed ros.cloud_z_max")
+        if self.map.free_thresh >= self.map.occupied_thresh:
+            raise UsageError(source, f"{label('map.free_thresh')} ({self.map.free_thresh:g}) must be below "
+                                     f"{label('map.occupied_thresh')} ({self.map.occupied_thresh:g})")
+        frame = self.input.frame_id
+        if not frame or frame != frame.strip() or any(c.isspace() for c in frame):
+            raise UsageError(source, f"input.frame_id must be a frame name without spaces, not {frame!r}")
 
 
 # The prior lengthscale's default is this many hinge spacings (model/priors.py uses the same value).
@@ -157,6 +186,7 @@ class Rule:
     low: float | None = None
     high: float | None = None
     open_low: bool = False
+    open_high: bool = False
     choices: tuple[str, ...] = ()
     optional: bool = False
     text: str = ""   # how the range reads in a message, when not "> low and <= high"
@@ -174,7 +204,7 @@ class Rule:
             if isinstance(item, float) and not math.isfinite(item):
                 raise UsageError(source, f"{dotted} must be a finite number, not {item!r}")
             too_low = self.low is not None and (item <= self.low if self.open_low else item < self.low)
-            too_high = self.high is not None and item > self.high
+            too_high = self.high is not None and (item >= self.high if self.open_high else item > self.high)
             if too_low or too_high:
                 raise UsageError(source, f"{dotted} must be {self.describe()}, not {item!r}")
 
@@ -182,7 +212,7 @@ class Rule:
         if self.text:
             return self.text
         low = "" if self.low is None else f"{'>' if self.open_low else '>='} {self.low:g}"
-        high = "" if self.high is None else f"<= {self.high:g}"
+        high = "" if self.high is None else f"{'<' if self.open_high else '<='} {self.high:g}"
         return " and ".join(p for p in (low, high) if p)
 
 
@@ -214,7 +244,115 @@ RULES: dict[str, Rule] = {
     "train.neighbour_refresh": Rule(low=1),
     "train.seed": Rule(low=0, high=MAX_SEED, text="an integer in [0, 2**63 - 1]"),
     "train.threads": Rule(low=0, high=1024, text="an integer in [0, 1024] (0: torch's default)"),
+    "observation.resolution": Rule(low=0, open_low=True, high=10),
+    "map.occupied_thresh": Rule(low=0, high=1, open_low=True, open_high=True),
+    "map.free_thresh": Rule(low=0, high=1, open_low=True, open_high=True),
+    "map.min_observed_fraction": Rule(low=0, high=1),
+    "map.max_variance": Rule(low=0, open_low=True, high=0.25, optional=True,
+                             text="> 0 and <= 0.25 (the largest variance of a probability), or null"),
 }
+
+
+# What every setting means: `abhm config --defaults` prints them with the defaults (a test checks
+# that every setting has one). Ranges come from RULES.
+HELP: dict[str, str] = {
+    "input.flaser_angles": "CARMEN FLASER beam angles (the lines carry none): ramos-ott puts beam i of n at "
+                           "theta - fov/2 + i fov/n (the Intel convention), inclusive spreads them over "
+                           "[-fov/2, +fov/2], auto takes ramos-ott for even beam counts and inclusive for odd",
+    "input.flaser_fov_deg": "CARMEN FLASER field of view (degrees)",
+    "input.frame_id": "the frame the poses of CARMEN and CSV logs are in (they name none; ROS logs record their "
+                      "fixed frame); stored in the model and the rasters, a warning when it is not map",
+    "ros.scan_topic": "ROS: the LaserScan / PointCloud2 topic (required when a log holds several)",
+    "ros.pose_source": "ROS: where poses come from (auto: tf when a moving tf chain holds the scan frame, else the one odometry / pose topic)",
+    "ros.pose_topic": "ROS: the odometry or pose topic, when several exist",
+    "ros.fixed_frame": "ROS: the map frame (null: the root of the tf tree above the scan frame)",
+    "ros.typestore": "ROS: message definitions for bags that store none (Humble-era sqlite3)",
+    "ros.deskew": "ROS: a pose per beam from time_increment",
+    "ros.cloud_z_min": "PointCloud2: lowest height kept in the 2D slice (m)",
+    "ros.cloud_z_max": "PointCloud2: highest height kept in the 2D slice (m)",
+    "ros.cloud_frame": "PointCloud2: frame the height band is applied in (null: the cloud's own)",
+    "samples.max_range": "beams at or beyond this (m) are no-returns: free points only, no endpoint",
+    "samples.free_per_metre": "free training samples per metre of beam, drawn uniformly",
+    "samples.hit_margin": "free samples stop this far (m) before the hit",
+    "samples.no_return_free_cap": "a no-return beam gives free samples (and observes cells) up to this distance (m)",
+    "samples.min_free_per_beam": "free samples per beam at least",
+    "model.hinge_spacing": "metres between hinges at initialisation",
+    "model.placement": "initial hinge placement",
+    "model.learn_positions": "learn the hinge positions (false: the stationary variant)",
+    "model.learn_lengthscales": "learn the lengthscales (false: fixed at the prior mode)",
+    "model.aggregation_lengthscales": "kernel aggregation: fixed lengthscales (m) on every hinge; empty: one learned "
+                                      "kernel per hinge (ABHM)",
+    "model.cutoff": "kernels are truncated beyond cutoff x the largest lengthscale on either axis",
+    "model.bounds_margin": "metres added around the samples' extent when placing hinges",
+    "model.priors.weight_mean": "prior mean of every weight",
+    "model.priors.weight_var": "prior variance of every weight",
+    "model.priors.lengthscale": "prior mode of the lengthscale (m; null: 0.7 x the hinge spacing)",
+    "model.priors.gamma_shape": "shape alpha of the Gamma prior on gamma = 1/(2 l^2)",
+    "model.priors.position_var": "variance of the hinge position prior (m^2; null: the hinge spacing squared)",
+    "train.iterations": "SVI steps",
+    "train.batch_size": "training points per step",
+    "train.learning_rate": "Adam's learning rate at the start (it decays to a tenth over the run)",
+    "train.checkpoint_every": "steps between checkpoints",
+    "train.warmup_fraction": "share of the steps that fit the weights only, before positions and lengthscales learn",
+    "train.neighbour_refresh": "steps between rebuilds of the hinges' spatial hash",
+    "train.seed": "seed of samples, split, hinge placement and training",
+    "train.threads": "torch CPU threads",
+    "holdout.spec": "none, or blocks:PCT:LEN: hold out PCT of the scans as random blocks of LEN consecutive scans",
+    "observation.resolution": "build: cell side (m) of the record of the cells the training beams observed, "
+                              "stored in the model and read at any output resolution",
+    "map.occupied_thresh": "predict / evaluate: p >= this reads occupied (a trinary YAML always says nav2's 0.65)",
+    "map.free_thresh": "predict / evaluate: p <= this reads free where known (a trinary YAML always says 0.196)",
+    "map.min_observed_fraction": "predict / evaluate: a cell is known when at least this share of its area was "
+                                 "observed (0: no observation test); unknown cells are never free",
+    "map.max_variance": "predict / evaluate: a cell whose predictive variance exceeds this is unknown (null: no "
+                        "variance test)",
+}
+
+
+def setting_names(obj: Any = None, prefix: str = "") -> list[str]:
+    """Every dotted setting name, in the order of the dataclasses."""
+    obj = Settings() if obj is None else obj
+    names: list[str] = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            names += setting_names(value, f"{prefix}{f.name}.")
+        else:
+            names.append(f"{prefix}{f.name}")
+    return names
+
+
+def default_of(dotted: str) -> Any:
+    return _get(Settings(), dotted)
+
+
+def describe_settings(settings: "Settings | None" = None) -> str:
+    """Every setting as commented YAML: what it means, its range, and its value (the defaults unless
+    ``settings`` is given). The text is itself a valid ``--config`` file."""
+    values = (settings or Settings()).to_dict()
+    lines = ["# abhm settings" + ("" if settings else ", each with its default") + ". Copy, edit, pass with --config FILE.yaml.",
+             "# Precedence: defaults < --config FILE.yaml < ABHM_<SECTION>_<KEY> environment < command-line flags.",
+             "# Every value is checked (finite, in its range) before any input is read; unknown keys are refused."]
+
+    def emit(node: Mapping[str, Any], prefix: str, depth: int) -> None:
+        for key, value in node.items():
+            dotted = f"{prefix}{key}"
+            indent = "  " * depth
+            if isinstance(value, Mapping):
+                lines.append(f"{indent}{key}:")
+                emit(value, f"{dotted}.", depth + 1)
+                continue
+            rule = RULES.get(dotted)
+            limits = ""
+            if rule is not None:
+                limits = f" ({'one of ' + ', '.join(rule.choices) if rule.choices else rule.describe()})"
+            lines.extend(textwrap.wrap(f"{HELP[dotted]}{limits}", 104, initial_indent=f"{indent}# ",
+                                       subsequent_indent=f"{indent}#   "))
+            text = yaml.safe_dump({key: value}, default_flow_style=True, width=1000).strip()[1:-1]
+            lines.append(f"{indent}{text}")
+
+    emit(values, "", 0)
+    return "\n".join(lines) + "\n"
 
 
 def _get(settings: Any, dotted: str) -> Any:

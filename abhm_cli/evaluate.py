@@ -37,10 +37,12 @@ from abhm_cli.errors import InputError, UsageError
 from abhm_cli.formats.csv_points import read_points
 from abhm_cli.formats.ground_truth import GroundTruth, load_ground_truth
 from abhm_cli.limits import require_memory
-from abhm_cli.map_metrics import DEFINITIONS as MAP_DEFINITIONS
+from abhm_cli.map_metrics import definitions as map_definitions
 from abhm_cli.model.hinges import grid_shape
 from abhm_cli.pipeline import InputFile, LoadedModel, describe_inputs, iter_scans, load_samples
-from abhm_cli.predict import predict_points, raster_tiles
+from abhm_cli.predict import predict_points, published_tiles
+from abhm_cli.progress import Progress
+from abhm_cli.publish import MapRule
 from abhm_cli.raster import RasterGrid
 from abhm_cli.samples import SampleStats, evaluation_points
 from abhm_cli.scan import LabelledPoints, Scan
@@ -66,6 +68,9 @@ class EvaluateOptions:
     bhm_iterations: int = 40            # EM iterations
     bhm_cg_iterations: int = 5          # conjugate-gradient steps per BHM mean update
     map_resolution: float | None = 0.05  # map metrics on cells of this size; None: no map metrics
+    # How the maps are published for the map metrics (thresholds, unknown tests); None: the model's
+    # stored map settings, as predict reads them.
+    map_rule: MapRule | None = None
 
     def validate(self) -> None:
         """Every option in range (UsageError naming it); runs before any input is read."""
@@ -307,18 +312,36 @@ class Report:
 
 
 def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_truth: Path | None = None,
-             options: EvaluateOptions | None = None, force: bool = False) -> Report:
+             options: EvaluateOptions | None = None, force: bool = False, progress: Progress | None = None) -> Report:
     options = options or EvaluateOptions()
+    ticker = progress.ticker("evaluate") if progress is not None else None
+    stages = ["test points", "ABHM", *options.baselines, *(["map metrics"] if options.map_resolution else [])]
+
+    def stage(name: str) -> None:
+        if ticker is not None:
+            ticker.update(stages.index(name), len(stages), note=name, force=True)
+
+    try:
+        return _evaluate(loaded, logs, out_dir, ground_truth, options, force, stage)
+    finally:
+        if ticker is not None:
+            ticker.close()
+
+
+def _evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, ground_truth: Path | None,
+              options: EvaluateOptions, force: bool, stage: Callable[[str], None]) -> Report:
     options.validate()
     options.check_memory(loaded)
     files = [out_dir / "report.json", out_dir / "report.md", out_dir / "roc.png"]
     for path in files:
         check_writable(path, force)
+    stage("test points")
     test_set = _test_set(loaded, logs, ground_truth, options)
     protocol, test, training, held = test_set.protocol, test_set.points, test_set.training, test_set.held
     if len(test) == 0:
         raise InputError(logs[0] if logs else ground_truth, "no test points (no valid beams shorter than 40 m)")
     y = test.occupied.astype(np.int64)
+    stage("ABHM")
     p, _ = predict_points(loaded.model, test.xy)
     info = loaded.meta.get("model", {})
     abhm_details = {"hinges": info.get("hinges"), "kernels_per_hinge": info.get("kernels_per_hinge"),
@@ -327,11 +350,14 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
                     "training_points": loaded.meta["training"].get("train_samples")}
     results = [score("ABHM", p, y, loaded.meta["training"].get("seconds"), options.reliability_bins, abhm_details)]
     curves = {"ABHM": (*metrics.roc_curve(p, y)[:2], results[0]["auc"])}
-    rasterisers: dict[str, Callable[[RasterGrid], np.ndarray]] = {"ABHM": lambda grid: _model_raster(loaded, grid)}
+    rule = options.map_rule or MapRule.from_settings(loaded.settings.map)
+    rasterisers: dict[str, Callable[[RasterGrid], np.ndarray]] = {
+        "ABHM": lambda grid: _model_raster(loaded, grid, rule)}
     data_for_baselines: TrainingData | None = None
     if options.baselines:
         data_for_baselines = TrainingData(training, loaded, held, options.seed)
         for name in options.baselines:
+            stage(name)
             baseline = BASELINES[name]
             if baseline.needs_points:
                 data_for_baselines.points()  # shared by the baselines, outside their build times
@@ -341,7 +367,7 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
             q = np.asarray(predictor(test.xy), dtype=np.float64)
             results.append(score(name.upper(), q, y, seconds, options.reliability_bins, details))
             curves[name.upper()] = (*metrics.roc_curve(q, y)[:2], results[-1]["auc"])
-            rasterisers[name.upper()] = functools.partial(map_evaluation.raster_from_points, predictor)
+            rasterisers[name.upper()] = functools.partial(_baseline_raster, loaded, predictor, rule)
     data = {
         "model": str(loaded.path),
         "protocol": protocol,
@@ -359,7 +385,8 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
     if data_for_baselines is not None:
         data["baselines"] = _baselines_description(options, data_for_baselines)
     if options.map_resolution is not None:
-        data["map"] = _map_geometry(loaded, test_set, options, rasterisers, results)
+        stage("map metrics")
+        data["map"] = _map_geometry(loaded, test_set, options, rasterisers, results, rule)
     with OutputSet():  # report.json, report.md and roc.png appear together
         with atomic_open(files[0]) as handle:
             json.dump(data, handle, indent=2, default=_json_default)
@@ -369,11 +396,19 @@ def evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, *, ground_tru
     return Report(data, files)
 
 
-def _model_raster(loaded: LoadedModel, grid: RasterGrid) -> np.ndarray:
+def _model_raster(loaded: LoadedModel, grid: RasterGrid, rule: MapRule) -> np.ndarray:
+    """The model's map on ``grid`` as predict publishes it (NaN unknown)."""
     out = np.empty(grid.shape, dtype=np.float32)
-    for rows, p, _ in raster_tiles(loaded.model, grid):
+    for rows, p, _ in published_tiles(loaded.model, grid, rule, loaded.coverage):
         out[rows] = p
     return out
+
+
+def _baseline_raster(loaded: LoadedModel, predictor: Predictor, rule: MapRule, grid: RasterGrid) -> np.ndarray:
+    """A baseline's map on ``grid``, published through the model's observation record (the baselines
+    train on the same scans; they have no variance test)."""
+    p = map_evaluation.raster_from_points(predictor, grid)
+    return rule.publish(p, None, loaded.coverage.fractions(grid))
 
 
 def _reference_grid(loaded: LoadedModel, test_set: TestSet, raster: RasterGrid) -> tuple[CountingGrid | None, str]:
@@ -393,7 +428,8 @@ def _reference_grid(loaded: LoadedModel, test_set: TestSet, raster: RasterGrid) 
 
 
 def _map_geometry(loaded: LoadedModel, test_set: TestSet, options: EvaluateOptions,
-                  rasterisers: dict[str, Callable[[RasterGrid], np.ndarray]], results: list[dict[str, Any]]) -> dict[str, Any]:
+                  rasterisers: dict[str, Callable[[RasterGrid], np.ndarray]], results: list[dict[str, Any]],
+                  rule: MapRule) -> dict[str, Any]:
     """The ``map`` section of the report; each method's figures go to its ``results`` entry as ``map``."""
     assert options.map_resolution is not None
     raster = map_evaluation.map_raster(loaded.meta.get("data_bounds", loaded.meta["bounds"]), options.map_resolution,
@@ -401,7 +437,8 @@ def _map_geometry(loaded: LoadedModel, test_set: TestSet, options: EvaluateOptio
     section: dict[str, Any] = {
         "resolution": raster.resolution, "bounds": list(raster.bounds), "shape": list(raster.shape),
         "raster": "the model's data bounds" + (", cells aligned to the ground truth's" if test_set.truth else ""),
-        "definitions": MAP_DEFINITIONS,
+        "definitions": map_definitions(rule.occupied_thresh, rule.free_thresh),
+        "publish": rule.describe(loaded.coverage),
     }
     too_big = map_evaluation.fits_in_memory(raster)
     if too_big:
@@ -414,7 +451,7 @@ def _map_geometry(loaded: LoadedModel, test_set: TestSet, options: EvaluateOptio
         section["reference"] = {**grid.summary(), "scans": "the model's training scans, its held-out scans removed"}
     if grid is None and test_set.truth is None:
         return section
-    scorer = map_evaluation.MapScorer(raster, grid, test_set.truth)
+    scorer = map_evaluation.MapScorer(raster, grid, test_set.truth, rule)
     if test_set.truth is not None:
         section["truth"] = scorer.truth_summary()
         if grid is not None:

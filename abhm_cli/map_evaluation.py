@@ -18,13 +18,15 @@ from abhm_cli import map_metrics
 from abhm_cli.baselines.counting_grid import CountingGrid
 from abhm_cli.formats.ground_truth import GroundTruth
 from abhm_cli.limits import format_bytes, memory_budget
+from abhm_cli.publish import MapRule
 from abhm_cli.raster import RasterGrid
 
 __all__ = ["MapScorer", "map_raster", "raster_from_points", "fits_in_memory", "BYTES_PER_CELL"]
 
-# beside the counting grid: reference, truth and observed masks (3) + one float32 raster (4) + the
+# beside the counting grid: reference, truth and observed masks (3) + one float32 raster (4), its
+# published copy and the observed fractions (4 + 4) + the
 # metric functions' temporaries (about 12 one-byte masks at the peak of the door and dilation steps)
-BYTES_PER_CELL = 20
+BYTES_PER_CELL = 28
 POINT_CHUNK = 1 << 18
 
 
@@ -56,8 +58,9 @@ def raster_from_points(predictor: Callable[[np.ndarray], np.ndarray], raster: Ra
     return out
 
 
-def _truth_on(raster: RasterGrid, truth: GroundTruth) -> tuple[np.ndarray, np.ndarray]:
-    """(occupied, observed) of the truth cell holding each raster cell's centre; off the truth: neither."""
+def _truth_on(raster: RasterGrid, truth: GroundTruth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(occupied, observed, inside) of the truth cell holding each raster cell's centre; off the truth:
+    neither occupied nor observed, and not inside."""
     xs, ys = raster.axis_centres()
     th, tw = truth.shape
     cols = np.floor((xs - truth.origin[0]) / truth.resolution)
@@ -65,29 +68,36 @@ def _truth_on(raster: RasterGrid, truth: GroundTruth) -> tuple[np.ndarray, np.nd
     col_in, row_in = (cols >= 0) & (cols < tw), (rows >= 0) & (rows < th)
     index = np.ix_(np.where(row_in, rows, 0).astype(np.intp), np.where(col_in, cols, 0).astype(np.intp))
     inside = row_in[:, None] & col_in[None, :]
-    return truth.occupied[index] & inside, truth.observed[index] & inside
+    return truth.occupied[index] & inside, truth.observed[index] & inside, inside
 
 
 class MapScorer:
-    """The reference wall map and the truth on ``raster``; ``score`` gives one method's figures."""
+    """The reference wall map and the truth on ``raster``; ``score`` gives one method's figures on a
+    published raster (NaN unknown), classified by ``rule``."""
 
-    def __init__(self, raster: RasterGrid, reference: CountingGrid | None, truth: GroundTruth | None) -> None:
+    def __init__(self, raster: RasterGrid, reference: CountingGrid | None, truth: GroundTruth | None,
+                 rule: MapRule | None = None) -> None:
         self.raster = raster
+        self.rule = rule or MapRule()
         self.reference = reference.occupied() if reference is not None else None
         self.truth = truth
         if truth is not None:
-            self.truth_occupied, self.truth_observed = _truth_on(raster, truth)
+            self.truth_occupied, self.truth_observed, self.truth_inside = _truth_on(raster, truth)
 
     def score(self, p: np.ndarray) -> dict[str, Any]:
-        occupied = p >= map_metrics.OCCUPIED_THRESH
-        out: dict[str, Any] = {"occupied_cells": int(occupied.sum())}
+        free, occupied = self.rule.classes(p)
+        out: dict[str, Any] = {"occupied_cells": int(occupied.sum()), "free_cells": int(free.sum()),
+                               "unknown_cells": int(p.size - occupied.sum() - free.sum())}
         if self.reference is not None:
             walls = map_metrics.wall_scores(occupied, self.reference)
             out.update(wall_precision=walls.precision, wall_recall=walls.recall, area_ratio=walls.area_ratio)
         if self.truth is not None:
             out["iou"] = map_metrics.occupied_iou(occupied, self.truth_occupied, self.truth_observed)
+            out["unknown_far"] = map_metrics.unexplored_unknown(free, occupied, self.truth_observed, self.truth_inside,
+                                                                self.raster.resolution)
+            out["free_clear"] = map_metrics.clear_free(free, self.truth_occupied, self.truth_observed,
+                                                       self.raster.resolution)
             if self.truth.doors is not None:
-                free, _ = map_metrics.trinary_classes(p)
                 passable = map_metrics.doors_passable(free, self.raster, self.truth.doors)
                 out.update(doors_passable=int(sum(passable)), doors=len(passable))
         return out

@@ -2,8 +2,9 @@
 ground truth, and doors a navigation map leaves passable. Plain functions on (H, W) arrays of one raster
 (row 0 at the lowest y; ``abhm_cli/raster.py``); nothing here reads files.
 
-Definitions (written into every evaluation report, ``DEFINITIONS``):
-- A map cell is occupied when p >= ``OCCUPIED_THRESH`` (0.65, nav2's occupied_thresh).
+Definitions (written into every evaluation report, ``definitions``), on a map as ``predict``
+publishes it (``abhm_cli/publish.py``: NaN where unknown, never free nor occupied):
+- A map cell is occupied when p >= the occupied threshold (``map.occupied_thresh``, 0.65).
 - Wall precision: the share of the map's occupied cells lying within ``PRECISION_CELLS`` (2) cells of a
   reference-occupied cell, distance counted in 4-neighbour steps (2 dilations by the 4-neighbourhood:
   0.1 m at 0.05 m cells). NaN when the map has no occupied cell.
@@ -11,8 +12,8 @@ Definitions (written into every evaluation report, ``DEFINITIONS``):
   map-occupied cell (0.05 m). NaN when the reference has none.
 - Area ratio: map-occupied cells / reference-occupied cells.
 - IoU: |map occupied and truth occupied| / |map occupied or truth occupied| over the cells considered.
-- Trinary map, as nav2's map_server reads a trinary image: free p <= 0.196, occupied p >= 0.65, else
-  unknown (``formats/nav2.trinary_classes``, the thresholds ``predict`` writes).
+- Trinary map, as ``predict`` classifies it: free p <= ``map.free_thresh`` (0.25) where known, occupied
+  p >= ``map.occupied_thresh``, else unknown.
 - A door is passable when a robot ``ROBOT_WIDTH`` (0.4 m) wide gets through it on free cells: the free
   cells are eroded by a disc of radius ROBOT_WIDTH / 2 (a cell stays when every cell whose centre is within
   that radius of its centre is free; cells off the raster are not free), and within a box around the door
@@ -33,8 +34,9 @@ from abhm_cli.formats.ground_truth import Door
 from abhm_cli.formats.nav2 import FREE_THRESH, OCCUPIED_THRESH, trinary_classes
 from abhm_cli.raster import RasterGrid
 
-__all__ = ["OCCUPIED_THRESH", "FREE_THRESH", "ROBOT_WIDTH", "DEFINITIONS", "WallScores", "dilate4",
-           "wall_scores", "occupied_iou", "erode_disc", "door_passable", "doors_passable", "trinary_classes"]
+__all__ = ["OCCUPIED_THRESH", "FREE_THRESH", "ROBOT_WIDTH", "definitions", "WallScores", "dilate4",
+           "wall_scores", "occupied_iou", "erode_disc", "door_passable", "doors_passable", "trinary_classes",
+           "unexplored_unknown", "clear_free"]
 
 PRECISION_CELLS = 2
 RECALL_CELLS = 1
@@ -42,20 +44,32 @@ ROBOT_WIDTH = 0.4          # metres: the free path a door must leave
 DOOR_SIDE = 0.1            # metres beyond the frame where a side of the door starts ...
 DOOR_BEYOND = 0.45         # ... and how far beyond the frame the box reaches
 DOOR_ALONG_MARGIN = 0.25   # metres either side of the opening, along the wall
+UNEXPLORED_DISTANCE = 0.5  # metres from anything the sensor saw: such cells must read unknown ...
+FREE_CLEARANCE = 0.15      # ... and observed free cells this far from a wall should read free
 
-DEFINITIONS = {
-    "occupied_cell": f"map cell with p >= {OCCUPIED_THRESH}",
-    "wall_precision": f"share of the map's occupied cells within {PRECISION_CELLS} 4-neighbour steps of a "
-                      "reference-occupied cell (0.1 m at 0.05 m cells)",
-    "wall_recall": f"share of reference-occupied cells within {RECALL_CELLS} 4-neighbour step of a map-occupied "
-                   "cell (0.05 m at 0.05 m cells)",
-    "area_ratio": "map-occupied cells / reference-occupied cells",
-    "iou": "|map occupied & truth occupied| / |map occupied | truth occupied| over the truth's observed cells",
-    "trinary": f"free p <= {FREE_THRESH}, occupied p >= {OCCUPIED_THRESH}, otherwise unknown (nav2 trinary)",
-    "door_passable": f"free cells eroded by a {ROBOT_WIDTH / 2:g} m disc connect the two sides of the door "
-                     f"({DOOR_SIDE:g}-{DOOR_BEYOND:g} m beyond its frame) within its opening widened by "
-                     f"{DOOR_ALONG_MARGIN:g} m each side",
-}
+
+def definitions(occupied_thresh: float, free_thresh: float) -> dict[str, str]:
+    """The definitions of the map metrics, with the thresholds that classified the maps."""
+    return {
+        "map": "every method's raster is published as predict publishes the model's: cells the model's observation "
+               "record leaves unknown (and, for ABHM, those failing the variance test) are neither occupied nor free",
+        "occupied_cell": f"map cell with p >= {occupied_thresh:g}",
+        "wall_precision": f"share of the map's occupied cells within {PRECISION_CELLS} 4-neighbour steps of a "
+                          "reference-occupied cell (0.1 m at 0.05 m cells)",
+        "wall_recall": f"share of reference-occupied cells within {RECALL_CELLS} 4-neighbour step of a map-occupied "
+                       "cell (0.05 m at 0.05 m cells)",
+        "area_ratio": "map-occupied cells / reference-occupied cells",
+        "iou": "|map occupied & truth occupied| / |map occupied | truth occupied| over the truth's observed cells",
+        "trinary": f"free p <= {free_thresh:g} and known, occupied p >= {occupied_thresh:g}, otherwise unknown (as "
+                   "predict writes a nav2 trinary map)",
+        "unknown_far": f"share of the truth's cells more than {UNEXPLORED_DISTANCE:g} m (centre to centre) from every "
+                       "cell the sensor observed that read unknown (never free, never occupied)",
+        "free_clear": f"share of the truth's observed free cells more than {FREE_CLEARANCE:g} m from every occupied "
+                      "cell that read free",
+        "door_passable": f"free cells eroded by a {ROBOT_WIDTH / 2:g} m disc connect the two sides of the door "
+                         f"({DOOR_SIDE:g}-{DOOR_BEYOND:g} m beyond its frame) within its opening widened by "
+                         f"{DOOR_ALONG_MARGIN:g} m each side",
+    }
 
 
 def dilate4(mask: np.ndarray, steps: int = 1) -> np.ndarray:
@@ -159,6 +173,25 @@ def door_passable(safe: np.ndarray, raster: RasterGrid, door: Door) -> bool:
         if (grown == reached).all():
             return False
         reached = grown
+
+
+def unexplored_unknown(free: np.ndarray, occupied: np.ndarray, observed: np.ndarray, inside: np.ndarray,
+                       resolution: float, distance: float = UNEXPLORED_DISTANCE) -> float:
+    """The share of the cells more than ``distance`` from every cell the sensor observed (on the truth
+    raster, ``inside``) that read unknown (neither ``free`` nor ``occupied``); NaN when there are none.
+    Distance between cell centres; off the raster counts as observed (a conservative border)."""
+    far = erode_disc(~observed & inside, distance / resolution) & inside
+    n = int(far.sum())
+    return float((far & ~free & ~occupied).sum() / n) if n else math.nan
+
+
+def clear_free(free: np.ndarray, truth_occupied: np.ndarray, observed: np.ndarray, resolution: float,
+               clearance: float = FREE_CLEARANCE) -> float:
+    """The share of the observed free cells of the truth more than ``clearance`` from every occupied
+    cell that read free; NaN when there are none."""
+    clear = erode_disc(~truth_occupied, clearance / resolution) & observed
+    n = int(clear.sum())
+    return float((clear & free).sum() / n) if n else math.nan
 
 
 def doors_passable(free: np.ndarray, raster: RasterGrid, doors: Sequence[Door],

@@ -13,7 +13,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 import torch
@@ -33,6 +33,7 @@ from abhm_cli.formats.ros import RosOptions, RosStats, is_ros_log, read_ros_scan
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model
 from abhm_cli.model.priors import Priors
+from abhm_cli.observation import BoundsCoverage, Coverage, ObservationRecord, observe_samples
 from abhm_cli.progress import Progress
 from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks
 from abhm_cli.scan import Samples, Scan
@@ -40,6 +41,7 @@ from abhm_cli.locking import LOCK_FILE, directory_lock
 from abhm_cli.train import Trainer, TrainingDiverged, TrainResult, history_array, likely_setting
 
 if TYPE_CHECKING:
+    from abhm_cli.publish import MapRule
     from abhm_cli.simulate import SimulationSettings
 
 
@@ -112,13 +114,31 @@ def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats 
         yield scan
 
 
-def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats) -> Samples:
+def counted(scans: Iterator[Scan], progress: Progress | None, label: str = "read") -> Iterator[Scan]:
+    """``scans`` with a counter of the scans read on the progress line (terminal only)."""
+    if progress is None or not progress.enabled:
+        yield from scans
+        return
+    ticker = progress.ticker(label, "scans")
+    count = 0
+    try:
+        for count, scan in enumerate(scans, 1):
+            if count % 64 == 0:
+                ticker.update(count)
+            yield scan
+        ticker.update(count, force=True)
+    finally:
+        ticker.close()
+
+
+def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats,
+                 progress: Progress | None = None) -> Samples:
     """Labelled samples from every input: scans are sampled, labelled-point files taken as they are."""
     parts = []
     if any(i.format != "csv-points" for i in inputs):
         ros_stats = RosStats()
         text_warnings: list[str] = []
-        scans = iter_scans(inputs, settings, ros_stats, text_warnings)
+        scans = counted(iter_scans(inputs, settings, ros_stats, text_warnings), progress)
         built = build_samples(scans, settings.samples, stats)
         count_free(built, stats)
         parts.append(built)
@@ -127,6 +147,7 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
             stats.scans_skipped = dict(ros_stats.skipped)
             stats.warnings = list(ros_stats.warnings)
         stats.warnings = text_warnings + stats.warnings
+        stats.frame_id = map_frame(inputs, settings, ros_stats.fixed_frame, stats.warnings)
     offset = stats.scans_read
     for item in inputs:
         if item.format == "csv-points":
@@ -144,6 +165,24 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
     return samples
 
 
+def map_frame(inputs: list[InputFile], settings: Settings, ros_frame: str, warnings: list[str]) -> str:
+    """The frame of the map: the fixed frame of the ROS logs, else ``input.frame_id`` (CARMEN and CSV
+    logs name none). Warns (into ``warnings``) when the inputs' frames differ or it is not ``map``."""
+    text_logs = any(i.format != "ros" for i in inputs)
+    frame = ros_frame or settings.input.frame_id
+    if ros_frame and text_logs and ros_frame != settings.input.frame_id:
+        warnings.append(f"the ROS logs are in frame {ros_frame!r}, the CARMEN / CSV logs in {settings.input.frame_id!r} "
+                        f"(input.frame_id): the map is recorded in {ros_frame!r}; are their poses in one frame?")
+    if frame != "map":
+        warnings.append(frame_warning(frame))
+    return frame
+
+
+def frame_warning(frame: str) -> str:
+    return (f"the map is in frame {frame!r}, not 'map': nav2's map_server publishes a map in its frame_id "
+            f"parameter (default map), so set frame_id: {frame} there or localise the robot in this frame")
+
+
 # -- build -------------------------------------------------------------------------------------
 MODEL_FILE = "model.npz"
 CHECKPOINT_FILE = "checkpoint.npz"
@@ -154,7 +193,11 @@ ELBO_IMAGE = "elbo.png"
 STATE_FILE = "build.json"
 BUILD_FILES = (CONFIG_FILE, STATE_FILE, CHECKPOINT_FILE, ELBO_FILE, ELBO_IMAGE, MODEL_FILE)
 # What --resume may change: how long to train and how, not what is trained.
-RESUMABLE = ("train.iterations", "train.threads", "train.checkpoint_every")
+# The observation record, the frame of CARMEN / CSV logs and the map settings do not change the
+# posterior: they may change too.
+RESUMABLE = ("train.iterations", "train.threads", "train.checkpoint_every", "observation.resolution",
+             "input.frame_id", "map.occupied_thresh", "map.free_thresh", "map.min_observed_fraction",
+             "map.max_variance")
 
 
 @dataclass
@@ -169,6 +212,17 @@ class BuildResult:
     seconds: float
     sample_stats: SampleStats
     files: list[Path] = field(default_factory=list)
+    frame_id: str = ""
+    observation: dict[str, Any] = field(default_factory=dict)   # the record's summary, as in the model
+
+    def summary(self) -> dict[str, Any]:
+        """What ``build --json`` prints."""
+        return {"model": str(self.model_path), "out_dir": str(self.out_dir), "files": [str(p) for p in self.files],
+                "frame_id": self.frame_id, "samples": self.samples, "train_samples": self.train_samples,
+                "held_out_scans": self.held_out_scans, "hinges": self.hinges, "steps": self.train.steps,
+                "resumed_from": self.train.resumed_from, "training_seconds": round(self.train.seconds, 3),
+                "seconds": round(self.seconds, 3), "observation": self.observation,
+                "input": self.sample_stats.to_dict(), "warnings": list(self.sample_stats.warnings)}
 
 
 def stored_settings(out_dir: Path) -> dict[str, Any] | None:
@@ -260,7 +314,7 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
     if resume:
         _check_same_inputs(out_dir, inputs)
     stats = SampleStats()
-    samples = load_samples(inputs, settings, stats)
+    samples = load_samples(inputs, settings, stats, progress)
 
     holdout = parse_holdout(settings.holdout.spec)
     held = np.zeros(0, dtype=np.int64)
@@ -354,9 +408,13 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
             "sample_stats": stats.to_dict(),
         },
     }
+    record = observe_samples(train, settings.observation.resolution)
+    meta["observation"] = record.summary()
+    meta["frame_id"] = stats.frame_id or settings.input.frame_id
     arrays = posterior_arrays(model)
     arrays["held_out_scans"] = held
     arrays["elbo"] = elbo
+    arrays["observed_runs"] = record.runs
     try:
         check_model(arrays, {"schema_version": SCHEMA_VERSION, **meta})  # never write a model predict refuses
     except ValueError as exc:
@@ -373,7 +431,7 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
         save_model(model_path, arrays, meta)
     files = [model_path, out_dir / CONFIG_FILE, out_dir / ELBO_FILE, checkpoint]
     return BuildResult(out_dir, model_path, len(samples), len(train), int(held.shape[0]), model.hinges,
-                       result, time.monotonic() - started, stats, files)
+                       result, time.monotonic() - started, stats, files, meta["frame_id"], meta["observation"])
 
 
 def _read_state(out_dir: Path) -> dict[str, Any] | None:
@@ -401,11 +459,14 @@ def _check_same_inputs(out_dir: Path, inputs: list[InputFile]) -> None:
 
 
 # -- samples -----------------------------------------------------------------------------------
-def write_samples(paths: list[Path], out: Path, settings: Settings, *, force: bool = False) -> SampleStats:
+def write_samples(paths: list[Path], out: Path | TextIO, settings: Settings, *, force: bool = False,
+                  progress: Progress | None = None) -> SampleStats:
+    """The labelled samples of ``paths`` as a CSV file, or to an open text stream (``-o -``)."""
     ros_options(settings)  # every setting is checked before any input is read
-    check_writable(out, force)
+    if isinstance(out, Path):
+        check_writable(out, force)
     stats = SampleStats()
-    samples = load_samples(describe_inputs(paths), settings, stats)
+    samples = load_samples(describe_inputs(paths), settings, stats, progress)
     write_points(out, samples.materialise(settings.train.seed))
     return stats
 
@@ -426,6 +487,32 @@ class LoadedModel:
     def settings(self) -> Settings:
         return Settings.from_dict(self.meta["settings"], source=str(self.path))
 
+    @property
+    def observation(self) -> ObservationRecord | None:
+        """The record of the cells the training beams observed (None: a schema 1 model has none)."""
+        if "observation" not in self.meta:
+            return None
+        return ObservationRecord(float(self.meta["observation"]["resolution"]), self.arrays["observed_runs"])
+
+    @property
+    def coverage(self) -> Coverage:
+        """What the map counts as observed: the record, or for a schema 1 model the hinges' bounds."""
+        record = self.observation
+        return record if record is not None else BoundsCoverage(tuple(self.meta["bounds"]))  # type: ignore[arg-type]
+
+    @property
+    def frame_id(self) -> str | None:
+        """The frame of the map (None: a schema 1 model does not say)."""
+        return self.meta.get("frame_id")
+
+    def map_settings(self, config: Path | None = None, flags: dict[str, Any] | None = None,
+                     labels: dict[str, str] | None = None) -> Settings:
+        """The settings that publish this model's map: the build's (stored in the model) < ``config``
+        < ABHM_* environment < ``flags``, validated."""
+        from abhm_cli.config import resolve_settings
+
+        return resolve_settings(config, flags, base=self.meta["settings"], labels=labels)
+
 
 def open_model(path: Path) -> LoadedModel:
     arrays, meta = load_model(path)
@@ -438,6 +525,24 @@ def open_model(path: Path) -> LoadedModel:
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise InputError(path, f"corrupt model: {exc}") from None
     return LoadedModel(path, model, meta, arrays)
+
+
+def map_warnings(loaded: LoadedModel, rule: "MapRule") -> list[str]:
+    """What a user publishing this model's map must be told: its frame, and a missing record."""
+    from abhm_cli.publish import NO_RECORD_WARNING
+
+    out = []
+    if loaded.frame_id is None:
+        out.append(f"{loaded.path}: the model does not record its frame (model schema 1); the map is in the frame "
+                   f"of its training poses")
+    elif loaded.frame_id != "map":
+        out.append(frame_warning(loaded.frame_id))
+    if loaded.observation is None:
+        what = ("only cells outside the hinges' bounds" + (f" or with a predictive variance above {rule.max_variance:g}"
+                if rule.max_variance is not None else " (map.max_variance is off: unexplored space inside may "
+                                                      "read free)") + " are unknown")
+        out.append(NO_RECORD_WARNING.format(path=loaded.path, what=what))
+    return out
 
 
 # -- simulate ----------------------------------------------------------------------------------
@@ -510,7 +615,23 @@ def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
             entry.update(points=len(points), occupied=int(points.occupied.sum()), groups=int(np.unique(points.t).size))
         else:
             entry.update(_scan_summary(iter_scans([item], settings)))
+            entry["frame_id"] = settings.input.frame_id
         report["files"].append(entry)
+    problems = []
+    for entry in report["files"]:
+        if entry.get("scans") == 0:
+            problems.append(f"{entry['path']}: no scans")
+        if entry.get("points") == 0:
+            problems.append(f"{entry['path']}: no labelled points")
+    if "ros" in report and not report["ros"]["build"]["ok"]:
+        fails = [w for w in report["ros"]["warnings"] if w.startswith("build would fail")]
+        problems.append(fails[0].removeprefix("build would fail: ") if fails else
+                        next(iter(report["ros"]["warnings"]), "no scan gets a pose"))
+    ros_frame = (report.get("ros") or {}).get("poses", {}).get("fixed_frame")
+    report["frame_id"] = ros_frame or settings.input.frame_id
+    report["warnings"] = [frame_warning(report["frame_id"])] if report["frame_id"] != "map" else []
+    report["build_ok"] = not problems
+    report["build_problem"] = problems[0] if problems else None
     return report
 
 
@@ -549,4 +670,10 @@ def format_inspection(report: dict[str, Any]) -> str:
         lines.append("")
     if "ros" in report:
         lines.append(format_inspect(report["ros"]))
+    if lines and lines[-1] != "":
+        lines.append("")
+    lines.append(f"Map frame: {report['frame_id']}")
+    lines += [f"  warning: {w}" for w in report["warnings"]]
+    if not report["build_ok"]:
+        lines.append(f"Build would fail: {report['build_problem']}")
     return "\n".join(lines).rstrip() + "\n"

@@ -1,5 +1,8 @@
 """Query a trained model: rasters at any resolution (computed in tiles) and arbitrary points.
 
+What is written is the map as published (``abhm_cli/publish.py``): the model's probability where a
+cell is known or reads occupied, NaN (unknown) elsewhere; the variance is the model's everywhere.
+
 Raster convention (``abhm_cli/raster.py``): cell (row i, column j) covers [xmin + j*res, xmin + (j+1)*res)
 x [ymin + i*res, ...); row 0 is the lowest y. Every output is streamed tile by tile, highest rows first (the
 order of the images' rows): probabilities and variances to float32 ``.npy`` files by plain writes at each
@@ -24,12 +27,15 @@ import torch
 from abhm_cli import render
 from abhm_cli.atomic import OutputSet, atomic_open, atomic_path, check_writable, named_handle
 from abhm_cli.errors import UsageError
-from abhm_cli.formats.nav2 import Nav2ImageWriter, nav2_image_path, write_nav2_yaml
+from abhm_cli.formats.nav2 import NAV2_UNKNOWN, Nav2ImageWriter, nav2_image_path, write_nav2_yaml, yaml_thresholds
 from abhm_cli.formats.png import PngWriter
 from abhm_cli.limits import format_bytes, require_memory
 from abhm_cli.model.abhm import ABHM
 from abhm_cli.model.neighbours import CellTable
+from abhm_cli.observation import Coverage
+from abhm_cli.publish import MapRule
 from abhm_cli.raster import RasterGrid
+from abhm_cli.render import NAN_RGB, UNKNOWN_GREY
 
 TILE_CELLS = 1 << 18
 MAX_CELLS = 2_000_000_000
@@ -39,6 +45,31 @@ def predict_points(model: ABHM, xy: np.ndarray, table: CellTable | None = None) 
     table = table or model.table()
     p, v = model.predict(torch.as_tensor(np.asarray(xy, dtype=np.float64), dtype=torch.float32), table)
     return p.numpy().astype(np.float64), v.numpy().astype(np.float64)
+
+
+@dataclass
+class PublishedPoints:
+    occupancy: np.ndarray   # (N,) float64, NaN where unknown
+    variance: np.ndarray    # (N,) float64, the model's
+    known: np.ndarray       # (N,) bool: passed the unknown tests (MapRule.known)
+
+
+def published_points(model: ABHM, xy: np.ndarray, rule: MapRule, observation: Coverage | None,
+                     table: CellTable | None = None) -> PublishedPoints:
+    """The published map at arbitrary points (what ``predict --points`` writes): a point is observed
+    when the record's cell holding it is."""
+    p, v = predict_points(model, xy, table)
+    observed = observation.contains(xy).astype(np.float32) if observation is not None else None
+    known = rule.known(observed, v)
+    return PublishedPoints(rule.publish(p, v, observed), v, np.ones(len(p), dtype=bool) if known is None else known)
+
+
+def published_tiles(model: ABHM, grid: RasterGrid, rule: MapRule, observation: Coverage | None, *,
+                    top_down: bool = False) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
+    """``raster_tiles`` with the occupancy published (NaN where unknown)."""
+    for rows, p, v in raster_tiles(model, grid, top_down=top_down):
+        observed = observation.fractions(grid, rows) if observation is not None else None
+        yield rows, rule.publish(p, v, observed), v
 
 
 def raster_tiles(model: ABHM, grid: RasterGrid, *, top_down: bool = False) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
@@ -60,6 +91,8 @@ class PredictOutputs:
     files: list[Path]
     shape: tuple[int, int]
     cells: int
+    counts: dict[str, int]      # free, occupied and unknown cells of the published map
+    summary: dict               # what _raster.json holds
 
 
 def output_paths(prefix: Path, nav2_mode: str) -> dict[str, Path]:
@@ -120,9 +153,13 @@ DISK_BYTES_PER_CELL = 8
 
 
 def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: str = "trinary",
-                   force: bool = False, on_tile: Callable[[int, int], None] | None = None) -> PredictOutputs:
+                   force: bool = False, on_tile: Callable[[int, int], None] | None = None,
+                   rule: MapRule | None = None, observation: Coverage | None = None,
+                   frame_id: str | None = None) -> PredictOutputs:
     """Every raster output of ``predict``, computed and written tile by tile (memory bounded by the
-    tile, whatever the raster's size) and committed together: all the files appear, or none."""
+    tile, whatever the raster's size) and committed together: all the files appear, or none.
+    The occupancy outputs are the map as ``rule`` publishes it with ``observation``."""
+    rule = rule or MapRule()
     h, w = grid.shape
     if h * w > MAX_CELLS:
         raise UsageError("--resolution", f"a raster of {w} x {h} cells is more than {MAX_CELLS:,}; use a coarser "
@@ -131,7 +168,8 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
     require_memory(rows_per_tile * w * BYTES_PER_TILE_CELL, f"predicting a raster {w} cells wide (tiles of "
                    f"{rows_per_tile} x {w} cells)", "use smaller --bounds or a coarser --resolution", path="--resolution")
     paths = output_paths(prefix, nav2_mode)
-    nav2_image_path(paths["nav2_yaml"], nav2_mode, grid.resolution, grid.origin)  # the map's parameters first
+    nav2_image_path(paths["nav2_yaml"], nav2_mode, grid.resolution, grid.origin, rule.occupied_thresh,
+                    rule.free_thresh)  # the map's parameters first
     for path in paths.values():
         check_writable(path, force)
     _require_disk(paths["occupancy_npy"].parent, h * w * DISK_BYTES_PER_CELL, f"two float32 rasters of {w} x {h} cells")
@@ -145,9 +183,11 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
                 _staged(paths["nav2_image"]) as (_, nav2_file):
             occ, var = NpyWriter(occ_file, (h, w)), NpyWriter(var_file, (h, w))
             grey, colour = PngWriter(grey_file, w, h, "L"), PngWriter(colour_file, w, h, "RGB")
-            nav2 = Nav2ImageWriter(nav2_file, w, h, nav2_mode)
+            nav2 = Nav2ImageWriter(nav2_file, w, h, nav2_mode, rule.occupied_thresh, rule.free_thresh)
             done = 0
-            for rows, p, v in raster_tiles(model, grid, top_down=True):  # images have the highest y on top
+            counts = {"free": 0, "occupied": 0, "unknown": 0}
+            tiles = published_tiles(model, grid, rule, observation, top_down=True)  # images: highest y on top
+            for rows, p, v in tiles:
                 occ.write_rows(rows.start, p)
                 var.write_rows(rows.start, v)
                 grey.write_rows(render.grey_pixels(p)[::-1])
@@ -156,6 +196,8 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
                 index = np.arange(rows.start, rows.stop)
                 variance_sample.append(v[index % sample[0] == 0][:, :: sample[1]])
                 background.append((rows.start, p[index % step == 0][:, ::step]))
+                for key, value in rule.counts(p).items():
+                    counts[key] += value
                 done += rows.stop - rows.start
                 if on_tile:
                     on_tile(done, h)
@@ -172,7 +214,8 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
                     r1 = min(h, r0 + rows_per_tile)
                     image.write_rows(render.variance_pixels(var.read_rows(var_tmp, r0, r1 - r0), vmax)[::-1])
                 image.close()
-        write_nav2_yaml(paths["nav2_yaml"], paths["nav2_image"].name, nav2_mode, grid.resolution, grid.origin)
+        write_nav2_yaml(paths["nav2_yaml"], paths["nav2_image"].name, nav2_mode, grid.resolution, grid.origin,
+                        rule.occupied_thresh, rule.free_thresh)
         with torch.no_grad():
             positions = model.position_mean.numpy().copy()
         lengthscales = model.lengthscales().mean(axis=1)
@@ -182,11 +225,18 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
                 grid.bounds[2] - grid.bounds[0], grid.bounds[3] - grid.bounds[1])), background=faint),
             paths["hinges"],
         )
+        summary = {"bounds": list(grid.bounds), "resolution": grid.resolution, "origin": list(grid.origin),
+                   "shape": [h, w], "row0": "lowest y", "frame_id": frame_id,
+                   "nav2": {"mode": nav2_mode, "yaml_thresholds": list(yaml_thresholds(nav2_mode, rule.occupied_thresh,
+                                                                                       rule.free_thresh))},
+                   "map": rule.describe(observation), "cells": counts,
+                   "observation": observation.summary() if observation is not None else None,
+                   "unknown_in": {"occupancy_npy": "NaN", "grey_png": UNKNOWN_GREY, "colour_png": list(NAN_RGB),
+                                  "nav2": NAV2_UNKNOWN[nav2_mode]},
+                   "files": {k: p.name for k, p in paths.items()}}
         with atomic_open(paths["raster_json"]) as handle:
-            json.dump({"bounds": list(grid.bounds), "resolution": grid.resolution, "origin": list(grid.origin),
-                       "shape": [h, w], "row0": "lowest y", "files": {k: p.name for k, p in paths.items()}},
-                      handle, indent=2)
-    return PredictOutputs(list(paths.values()), (h, w), h * w)
+            json.dump(summary, handle, indent=2)
+    return PredictOutputs(list(paths.values()), (h, w), h * w, counts, summary)
 
 
 def _require_disk(directory: Path, need: int, what: str) -> None:

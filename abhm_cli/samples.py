@@ -42,6 +42,7 @@ class SampleStats:
     reader: str = ""                                              # what a ROS read used (topic, poses)
     scans_skipped: dict[str, int] = field(default_factory=dict)   # scans the reader could not use, by reason
     warnings: list[str] = field(default_factory=list)             # recoverable damage in the inputs
+    frame_id: str = ""                                            # the fixed frame of the poses
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)

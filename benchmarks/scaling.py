@@ -214,7 +214,8 @@ def _verdict(value: bool | None) -> str:
 
 # -- (c) predict -------------------------------------------------------------------------------
 def predict_task(spec: dict[str, Any]) -> dict[str, Any]:
-    """In a child: time raster_tiles and predict_raster over a cells x cells raster, and numpy."""
+    """In a child: time raster_tiles and predict_raster (the map as `abhm predict` publishes it, with
+    the model's observation record) over a cells x cells raster, and numpy."""
     import numpy as np
     import torch
 
@@ -237,7 +238,11 @@ def predict_task(spec: dict[str, Any]) -> dict[str, Any]:
         pass
     compute = time.monotonic() - started
     started = time.monotonic()
-    outputs = predict_raster(loaded.model, Path(spec["out"]) / "map", grid, force=True)
+    from abhm_cli.publish import MapRule
+
+    rule = MapRule.from_settings(loaded.settings.map)   # what `abhm predict` publishes
+    outputs = predict_raster(loaded.model, Path(spec["out"]) / "map", grid, force=True, rule=rule,
+                             observation=loaded.coverage, frame_id=loaded.frame_id)
     whole = time.monotonic() - started
     x = np.random.default_rng(0).random(1 << 22, dtype=np.float32)
     buf = np.empty_like(x)

@@ -1,38 +1,108 @@
-# Every abhm setting with its default. Copy, edit, and pass with --config FILE.yaml.
-# Precedence: defaults < this file < ABHM_* environment < command-line flags.
-# null means 'derived from the hinge spacing' (see the README's priors table).
-# Every value is checked (finite, in its range: RULES in abhm_cli/config.py) before any input is read.
+# abhm settings, each with its default. Copy, edit, pass with --config FILE.yaml.
+# Precedence: defaults < --config FILE.yaml < ABHM_<SECTION>_<KEY> environment < command-line flags.
+# Every value is checked (finite, in its range) before any input is read; unknown keys are refused.
 input:
+  # CARMEN FLASER beam angles (the lines carry none): ramos-ott puts beam i of n at theta - fov/2 + i
+  #   fov/n (the Intel convention), inclusive spreads them over [-fov/2, +fov/2], auto takes ramos-ott
+  #   for even beam counts and inclusive for odd (one of auto, ramos-ott, inclusive)
   flaser_angles: auto
+  # CARMEN FLASER field of view (degrees) (> 0 and <= 360)
   flaser_fov_deg: 180.0
+  # the frame the poses of CARMEN and CSV logs are in (they name none; ROS logs record their fixed
+  #   frame); stored in the model and the rasters, a warning when it is not map
+  frame_id: map
+ros:
+  # ROS: the LaserScan / PointCloud2 topic (required when a log holds several)
+  scan_topic: null
+  # ROS: where poses come from (auto: tf when a moving tf chain holds the scan frame, else the one
+  #   odometry / pose topic) (one of auto, tf, odom, pose)
+  pose_source: auto
+  # ROS: the odometry or pose topic, when several exist
+  pose_topic: null
+  # ROS: the map frame (null: the root of the tf tree above the scan frame)
+  fixed_frame: null
+  # ROS: message definitions for bags that store none (Humble-era sqlite3)
+  typestore: ros2_humble
+  # ROS: a pose per beam from time_increment
+  deskew: false
+  # PointCloud2: lowest height kept in the 2D slice (m)
+  cloud_z_min: -0.1
+  # PointCloud2: highest height kept in the 2D slice (m)
+  cloud_z_max: 0.1
+  # PointCloud2: frame the height band is applied in (null: the cloud's own)
+  cloud_frame: null
 samples:
+  # beams at or beyond this (m) are no-returns: free points only, no endpoint (> 0)
   max_range: 40.0
+  # free training samples per metre of beam, drawn uniformly (>= 0)
   free_per_metre: 0.5
+  # free samples stop this far (m) before the hit (>= 0)
   hit_margin: 0.1
+  # a no-return beam gives free samples (and observes cells) up to this distance (m) (>= 0)
   no_return_free_cap: 10.0
+  # free samples per beam at least (>= 0)
   min_free_per_beam: 1
 model:
+  # metres between hinges at initialisation (> 0)
   hinge_spacing: 0.35
+  # initial hinge placement (one of grid, mc, halton, ghalton, sobol)
   placement: grid
+  # learn the hinge positions (false: the stationary variant)
   learn_positions: true
+  # learn the lengthscales (false: fixed at the prior mode)
   learn_lengthscales: true
+  # kernel aggregation: fixed lengthscales (m) on every hinge; empty: one learned kernel per hinge
+  #   (ABHM) (> 0)
   aggregation_lengthscales: []
+  # kernels are truncated beyond cutoff x the largest lengthscale on either axis (> 0 and <= 10)
   cutoff: 3.0
+  # metres added around the samples' extent when placing hinges (>= 0)
   bounds_margin: 1.0
   priors:
+    # prior mean of every weight
     weight_mean: 0.0
+    # prior variance of every weight (> 0)
     weight_var: 100.0
+    # prior mode of the lengthscale (m; null: 0.7 x the hinge spacing) (> 0)
     lengthscale: null
+    # shape alpha of the Gamma prior on gamma = 1/(2 l^2) (> 0)
     gamma_shape: 2.0
+    # variance of the hinge position prior (m^2; null: the hinge spacing squared) (> 0)
     position_var: null
 train:
+  # SVI steps (>= 0)
   iterations: 3000
+  # training points per step (>= 1)
   batch_size: 4096
+  # Adam's learning rate at the start (it decays to a tenth over the run) (> 0)
   learning_rate: 0.05
+  # steps between checkpoints (>= 1)
   checkpoint_every: 500
+  # share of the steps that fit the weights only, before positions and lengthscales learn (>= 0 and <=
+  #   1)
   warmup_fraction: 0.2
+  # steps between rebuilds of the hinges' spatial hash (>= 1)
   neighbour_refresh: 50
+  # seed of samples, split, hinge placement and training (an integer in [0, 2**63 - 1])
   seed: 0
+  # torch CPU threads (an integer in [0, 1024] (0: torch's default))
   threads: 0
 holdout:
+  # none, or blocks:PCT:LEN: hold out PCT of the scans as random blocks of LEN consecutive scans
   spec: none
+observation:
+  # build: cell side (m) of the record of the cells the training beams observed, stored in the model and
+  #   read at any output resolution (> 0 and <= 10)
+  resolution: 0.05
+map:
+  # predict / evaluate: p >= this reads occupied (a trinary YAML always says nav2's 0.65) (> 0 and < 1)
+  occupied_thresh: 0.65
+  # predict / evaluate: p <= this reads free where known (a trinary YAML always says 0.196) (> 0 and <
+  #   1)
+  free_thresh: 0.25
+  # predict / evaluate: a cell is known when at least this share of its area was observed (0: no
+  #   observation test); unknown cells are never free (>= 0 and <= 1)
+  min_observed_fraction: 0.5
+  # predict / evaluate: a cell whose predictive variance exceeds this is unknown (null: no variance
+  #   test) (> 0 and <= 0.25 (the largest variance of a probability), or null)
+  max_variance: 0.05

@@ -47,7 +47,7 @@ def test_build_writes_model_config_and_elbo(built: Path, world: Path) -> None:
         meta = json.loads(str(data["meta"]))
         assert data["held_out_scans"].size == 10  # round(0.2 * 60 / 10) = 1 block of 10
         assert data["position_mean"].shape[1] == 2
-    assert meta["schema_version"] == 1 and meta["seed"] == 3
+    assert meta["schema_version"] == 2 and meta["seed"] == 3 and meta["frame_id"] == "map"
     assert meta["inputs"][0]["name"] == "world.log" and len(meta["inputs"][0]["sha256"]) == 64
     assert meta["training"]["steps"] == 40 and meta["holdout"]["spec"] == "blocks:0.2:10"
     assert meta["settings"]["model"]["hinge_spacing"] == 0.8
@@ -87,7 +87,8 @@ def test_predict_raster_outputs(built: Path, tmp_path: Path) -> None:
     occupancy = np.load(tmp_path / "out" / "map_occupancy.npy")
     variance = np.load(tmp_path / "out" / "map_variance.npy")
     assert occupancy.shape == variance.shape == (16, 20) and occupancy.dtype == np.float32
-    assert np.all((occupancy >= 0) & (occupancy <= 1)) and np.all(variance >= 0)
+    known = ~np.isnan(occupancy)            # NaN: unknown (no training beam observed the cell)
+    assert known.any() and np.all((occupancy[known] >= 0) & (occupancy[known] <= 1)) and np.all(variance >= 0)
     nav2 = yaml.safe_load((tmp_path / "out" / "map_nav2.yaml").read_text())
     assert nav2["resolution"] == 0.25 and nav2["origin"][:2] == [0.0, 0.0] and nav2["free_thresh"] <= 0.196
     for name in ("map.png", "map_colour.png", "map_variance.png", "map_hinges.png", "map_nav2.pgm"):
@@ -102,8 +103,9 @@ def test_predict_points_keeps_order(built: Path, tmp_path: Path) -> None:
     out = tmp_path / "p.csv"
     assert invoke("predict", built / "model.npz", "--points", query, "-o", out).exit_code == 0
     lines = out.read_text().splitlines()
-    assert lines[0] == "x,y,occupancy,variance" and len(lines) == 4
+    assert lines[0] == "x,y,occupancy,variance,known" and len(lines) == 4
     assert [[float(v) for v in ln.split(",")[:2]] for ln in lines[1:]] == [[1, 1], [-50, -50], [2.5, 3]]
+    assert lines[2].split(",")[2] == "nan" and lines[2].endswith(",0")   # nobody looked at (-50, -50)
 
 
 def test_evaluate_held_out_and_ground_truth(built: Path, world: Path, tmp_path: Path) -> None:

@@ -91,7 +91,8 @@ def test_held_out_report_has_wall_figures_against_the_training_scans(logs, tmp_p
     assert section["reference"]["scans_used"] == 40 and section["reference"]["occupied_cells"] > 100
     for row in report["results"]:
         figures = row["map"]
-        assert set(figures) == {"occupied_cells", "wall_precision", "wall_recall", "area_ratio"}
+        assert set(figures) == {"occupied_cells", "free_cells", "unknown_cells", "wall_precision", "wall_recall",
+                                "area_ratio"}
         assert 0 <= figures["wall_precision"] <= 1 and 0 <= figures["wall_recall"] <= 1
         assert figures["area_ratio"] == figures["occupied_cells"] / section["reference"]["occupied_cells"]
     # the same figures from the parts: the model's raster and the counting grid of its training scans
@@ -100,7 +101,7 @@ def test_held_out_report_has_wall_figures_against_the_training_scans(logs, tmp_p
     held = set(model.held_out_scans.tolist())
     grid = CountingGrid(raster).integrate(s for s in iter_scans(describe_inputs([logs[0]]), model.settings)
                                           if s.index not in held)
-    scores = wall_scores(p >= 0.65, grid.occupied())
+    scores = wall_scores(p >= 0.65, grid.occupied())   # published or not, p >= 0.65 reads occupied
     assert (scores.precision, scores.recall, scores.map_cells) == tuple(
         report["results"][0]["map"][k] for k in ("wall_precision", "wall_recall", "occupied_cells"))
     text = (tmp_path / "r" / "report.md").read_text()

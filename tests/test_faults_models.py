@@ -95,6 +95,7 @@ META_CASES: list[tuple[str, Any]] = [
     ("bounds", [10, 10, 0, 0]), ("bounds", [0, 0, math.nan, 1]), ("bounds", [0, 0, 1]), ("bounds", "0,0,1,1"),
     ("data_bounds", [5, 5, 0, 0]), ("seed", -1), ("seed", "0"), ("inputs", "w.log"), ("inputs", [{"name": 1}]),
     ("priors", {"weight_var": -1}), ("settings", []), ("model", None), ("training", []),
+    ("frame_id", ""), ("frame_id", 3), ("frame_id", None), ("observation", None), ("observation", []),
 ]
 
 
@@ -111,6 +112,8 @@ def test_tampered_metadata_is_a_corrupt_model(fault_model: Path, tmp_path: Path,
     (("model", "kernels_per_hinge"), 2), (("model", "aggregated"), "no"), (("priors", "weight_var"), math.nan),
     (("priors", "position_var"), 0.0), (("priors", "lengthscale"), -0.7), (("holdout", "scans"), 3),
     (("settings", "train"), {"learning_rate": "fast"}), (("training", "steps"), -5), (("training", "seconds"), math.nan),
+    (("observation", "resolution"), 0), (("observation", "resolution"), "0.05"), (("observation", "runs"), -1),
+    (("observation", "runs"), 10**12), (("observation", "cells"), 7), (("settings", "map"), {"free_thresh": 0.9}),
 ])
 def test_tampered_nested_metadata_is_a_corrupt_model(fault_model: Path, tmp_path: Path, path: tuple[str, str],
                                                      value: Any) -> None:
@@ -175,6 +178,12 @@ ARRAY_CASES: list[tuple[str, Any, str]] = [
     ("elbo", np.zeros((5, 3)), "shape"),
     ("position_mean", None, "missing arrays"),
     ("weight_mean", np.array([object()], dtype=object), "object"),
+    ("observed_runs", None, "missing arrays"),
+    ("observed_runs", "int64", "int64"),
+    ("observed_runs", "reverse", "not sorted"),
+    ("observed_runs", "empty_run", "empty or reversed run"),
+    ("observed_runs", "far", "beyond"),
+    ("observed_runs", "ravel", "shape"),
 ]
 
 
@@ -187,8 +196,12 @@ def test_tampered_arrays_are_a_corrupt_model(fault_model: Path, tmp_path: Path, 
             "negate": lambda a: -np.abs(a) - 1, "nan": lambda a: np.where(np.arange(a.size).reshape(a.shape) == 0, np.nan, a),
             "huge": lambda a: a * 1e20, "drift": lambda a: a + 1e4, "collapse": lambda a: a + 200,
             "extra_row": lambda a: np.concatenate([a, a[:1]]), "flat": lambda a: a.reshape(a.shape[0], -1),
+            "reverse": lambda a: a[::-1].copy(), "empty_run": lambda a: np.column_stack([a[:, 0], a[:, 1], a[:, 1]]),
+            "far": lambda a: np.concatenate([a[:-1], [[a[-1, 0], 2**30 + 100, 2**30 + 100 + a[-1, 2] - a[-1, 1]]]]),
+            "ravel": lambda a: a.ravel(),
         }.get(change, lambda a: a.astype(change))(original)
-        value = value.astype(original.dtype) if change in ("negate", "nan", "huge", "drift", "collapse") else value
+        value = value.astype(original.dtype) if change in ("negate", "nan", "huge", "drift", "collapse", "reverse",
+                                                           "empty_run", "far") else value
     else:
         value = change
     assert_refused(tampered(fault_model, tmp_path / "t.npz", arrays={name: value}), tmp_path, fragment)
@@ -393,9 +406,20 @@ def test_a_model_written_before_this_release_still_loads_and_predicts(golden: Pa
     model = golden / "model_v0.1_tiny.npz"  # written by abhm 0.1.0 at commit ead0196
     arrays, meta = load_model(model)
     assert meta["schema_version"] == 1 and arrays["position_mean"].shape == (meta["model"]["hinges"], 2)
-    result = invoke("predict", model, "-o", tmp_path / "map", "--resolution", "0.25")
+    result = invoke("predict", model, "-o", tmp_path / "map", "--resolution", "0.25", "--bounds", "-2,-2,8,7")
     assert result.exit_code == 0, result.output
     assert len(listing(tmp_path)) == 9
+    # no observation record: a warning, and cells beyond the hinges' bounds read unknown
+    assert "no observation record" in result.output and "does not record its frame" in result.output
+    raster = json.loads((tmp_path / "map_raster.json").read_text())
+    assert raster["frame_id"] is None and "hinges' bounds" in raster["map"]["known"]
+    occupancy = np.load(tmp_path / "map_occupancy.npy")
+    xmin, ymin, xmax, ymax = meta["bounds"]
+    xs = -2 + (np.arange(occupancy.shape[1]) + 0.5) * 0.25
+    ys = -2 + (np.arange(occupancy.shape[0]) + 0.5) * 0.25
+    outside = ((xs[None, :] < xmin - 0.25) | (xs[None, :] > xmax + 0.25)
+               | (ys[:, None] < ymin - 0.25) | (ys[:, None] > ymax + 0.25))
+    assert outside.any() and (np.isnan(occupancy[outside]) | (occupancy[outside] >= 0.65)).all()
 
 
 def test_a_real_old_checkpoint_is_refused_not_unpickled(interrupted_build: Path, fault_world: Path,

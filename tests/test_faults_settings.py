@@ -107,6 +107,10 @@ def test_bad_build_flags_are_exit_2_naming_the_flag(tmp_path: Path, flags: list[
     (["--bounds", "10,10,0,0"], "--bounds"),
     (["--bounds", "0,0,1"], "--bounds"),
     (["--bounds", "a,b,c,d"], "--bounds"),
+    (["--free-thresh", "0.7"], "--free-thresh"),
+    (["--free-thresh", "nan"], "--free-thresh"),
+    (["--occupied-thresh", "1.0"], "--occupied-thresh"),
+    (["--occupied-thresh", "0.1", "--free-thresh", "0.1"], "--free-thresh"),
 ])
 def test_bad_predict_options_are_exit_2_before_the_model_is_read(tmp_path: Path, flags: list[str], named: str) -> None:
     result = invoke("predict", tmp_path / "missing.npz", "-o", tmp_path / "map", *flags)
@@ -121,6 +125,8 @@ def test_bad_predict_options_are_exit_2_before_the_model_is_read(tmp_path: Path,
     (["--seed", "-1"], "--seed"),
     (["--baselines", "ogm,xyz"], "--baselines"),
     (["--baselines", "hm", "--baseline-lengthscale", "inf"], "lengthscale"),
+    (["--free-thresh", "0"], "--free-thresh"),
+    (["--occupied-thresh", "-1"], "--occupied-thresh"),
 ])
 def test_bad_evaluate_options_are_exit_2_before_the_model_is_read(tmp_path: Path, flags: list[str], named: str) -> None:
     result = invoke("evaluate", tmp_path / "missing.npz", tmp_path / "missing.log", "-o", tmp_path / "r", *flags)

@@ -227,13 +227,17 @@ def test_query_malformed(golden: Path, tmp_path: Path) -> None:
 
 def test_predictions_follow_query_order(golden: Path, tmp_path: Path) -> None:
     xy = read_query_points(golden / "query.csv")
-    occupancy = np.array([0.93, 0.5, 0.02, 0.93])
+    occupancy = np.array([0.93, np.nan, 0.02, 0.93])      # NaN: the second point is unknown
     variance = np.array([0.01, 0.25, 0.005, 0.01])
     out = tmp_path / "pred.csv"
     write_predictions(out, xy, occupancy, variance)
     assert out.read_text() == (golden / "predictions.csv").read_text()
     got_xy, got_occ, got_var = read_predictions(out)
-    assert np.array_equal(got_xy, xy) and np.array_equal(got_occ, occupancy) and np.array_equal(got_var, variance)
+    assert np.array_equal(got_xy, xy) and np.array_equal(got_occ, occupancy, equal_nan=True)
+    assert np.array_equal(got_var, variance)
+    # the files of abhm 0.1 (no known column) still read
+    old_xy, old_occ, _ = read_predictions(golden / "predictions_v0.1.csv")
+    assert np.array_equal(old_xy, xy) and old_occ.tolist() == [0.93, 0.5, 0.02, 0.93]
 
 
 def test_predictions_and_query_round_trip_exactly(tmp_path: Path) -> None:

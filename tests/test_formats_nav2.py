@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import inspect
 from pathlib import Path
 
 import numpy as np
@@ -47,13 +46,23 @@ def test_golden_sample_reads_as_map_server_does(golden: Path) -> None:
     assert raw_occ[0, 3] == pytest.approx(50 / 255)  # unknown grey 205 -> 0.19608 > 0.196
 
 
-def test_free_thresh_default_avoids_the_unknown_trap(tmp_path: Path) -> None:
-    default = inspect.signature(nav2.write_nav2_map).parameters["free_thresh"].default
-    assert default <= 0.196 < 50 / 255
-    with pytest.raises(UsageError, match="free"):
-        nav2.write_nav2_map(tmp_path / "m.yaml", GOLDEN_PROB, 0.1, (0, 0), free_thresh=0.25)
-    assert not list(tmp_path.iterdir())
-    # A map described with nav2's saver default 0.25 turns unknown into free: the trap itself.
+def test_trinary_yaml_says_nav2s_thresholds_whatever_classified_the_map(tmp_path: Path) -> None:
+    """navigation2 #5278: classify with the user's thresholds, write 0.65 / 0.196 into a trinary YAML."""
+    prob = np.array([[0.0, 0.2, 0.24, 0.3, 0.45, 0.55, 0.7, NAN]])
+    nav2.write_nav2_map(tmp_path / "m.yaml", prob, 0.1, (0, 0), occupied_thresh=0.5, free_thresh=0.25)
+    meta = yaml.safe_load((tmp_path / "m.yaml").read_text())
+    assert (meta["occupied_thresh"], meta["free_thresh"]) == (0.65, 0.196)
+    cells, _ = nav2.read_nav2_map(tmp_path / "m.yaml")  # as map_server reads it
+    np.testing.assert_array_equal(cells, [[0.0, 0.0, 0.0, NAN, NAN, 1.0, 1.0, NAN]])
+    # the classes are the user's (free p <= 0.25, occupied p >= 0.5) and unknown never reads free
+    nav2.write_nav2_map(tmp_path / "s.yaml", prob, 0.1, (0, 0), mode="scale", occupied_thresh=0.5, free_thresh=0.25)
+    meta = yaml.safe_load((tmp_path / "s.yaml").read_text())
+    assert (meta["occupied_thresh"], meta["free_thresh"]) == (0.5, 0.25)   # scale: map_server applies them
+
+
+def test_the_unknown_trap_of_a_trinary_yaml_with_free_thresh_0_25(tmp_path: Path) -> None:
+    """A trinary map described with nav2's saver default 0.25 turns unknown (grey 205) into free:
+    the trap abhm avoids by always writing 0.196."""
     nav2.write_nav2_map(tmp_path / "m.yaml", GOLDEN_PROB, 0.1, (0, 0))
     text = (tmp_path / "m.yaml").read_text().replace("free_thresh: 0.196", "free_thresh: 0.25")
     (tmp_path / "m.yaml").write_text(text)
@@ -170,8 +179,10 @@ def test_bad_write_arguments(tmp_path: Path) -> None:
         nav2.write_nav2_map(tmp_path / "m.yaml", GOLDEN_PROB, 0.1, (0, 0), mode="fancy")
     with pytest.raises(UsageError, match="resolution"):
         nav2.write_nav2_map(tmp_path / "m.yaml", GOLDEN_PROB, 0.0, (0, 0))
-    with pytest.raises(UsageError, match="1/255"):
+    with pytest.raises(UsageError, match="0 < free_thresh < occupied_thresh < 1"):
         nav2.write_nav2_map(tmp_path / "m.yaml", GOLDEN_PROB, 0.1, (0, 0), free_thresh=0.0)
+    with pytest.raises(UsageError, match="0 < free_thresh < occupied_thresh < 1"):
+        nav2.write_nav2_map(tmp_path / "m.yaml", GOLDEN_PROB, 0.1, (0, 0), free_thresh=0.7)
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         nav2.write_nav2_map(tmp_path / "m.yaml", GOLDEN_PROB * 2, 0.1, (0, 0))
     assert not list(tmp_path.iterdir())

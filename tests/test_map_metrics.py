@@ -148,5 +148,5 @@ def test_doors_in_any_direction() -> None:
 
 
 def test_definitions_name_the_thresholds() -> None:
-    text = " ".join(map_metrics.DEFINITIONS.values())
-    assert "0.65" in text and "0.196" in text and "0.2 m disc" in text
+    text = " ".join(map_metrics.definitions(0.6, 0.2).values())
+    assert "p >= 0.6" in text and "p <= 0.2" in text and "0.2 m disc" in text and "unknown" in text

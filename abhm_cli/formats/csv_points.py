@@ -8,6 +8,7 @@ by one, to name the first bad line.
 
 from __future__ import annotations
 
+import io
 import math
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -23,7 +24,9 @@ from abhm_cli.scan import LabelledPoints
 
 POINTS_COLUMNS = ("t", "x", "y", "occupied")
 QUERY_COLUMNS = ("x", "y")
-PREDICTION_COLUMNS = ("x", "y", "occupancy", "variance")
+PREDICTION_COLUMNS = ("x", "y", "occupancy", "variance", "known")
+OLD_PREDICTION_COLUMNS = PREDICTION_COLUMNS[:4]  # abhm before 0.2: no known column, no unknown points
+STDIN_NAME = "<stdin>"
 _CHUNK_ROWS = 100_000
 
 # A row check returns None or what is wrong with the row (values already parsed as floats).
@@ -36,35 +39,51 @@ def read_points(path: Path) -> LabelledPoints:
     return LabelledPoints(data[:, 0], data[:, 1], data[:, 2], data[:, 3].astype(np.uint8))
 
 
-def write_points(path: Path, points: LabelledPoints) -> None:
-    """Write labelled points with header ``t,x,y,occupied``, atomically, in the order given.
+def write_points(path: Path | IO[str], points: LabelledPoints) -> None:
+    """Write labelled points with header ``t,x,y,occupied``, atomically, in the order given (or to
+    an open text stream, e.g. stdout).
 
     The ``scan`` column is not written: a reader regroups points by ``t``.
     """
     columns = (points.t, points.x, points.y, points.occupied.astype(np.int64))
-    _write_table(Path(path), POINTS_COLUMNS, columns)
+    _write_table(path, POINTS_COLUMNS, columns)
 
 
-def read_query_points(path: Path) -> np.ndarray:
-    """Read query points (header ``x,y``) as an (N, 2) float64 array, in file order."""
+def read_query_points(path: Path | IO[str]) -> np.ndarray:
+    """Read query points (header ``x,y``) as an (N, 2) float64 array, in file order; ``path`` may be
+    an open text stream (stdin: read whole, errors name it ``<stdin>``)."""
+    if not isinstance(path, (str, Path)):
+        return _read_stream(path, QUERY_COLUMNS, _finite_xy_ok, _check_finite_xy)
     return _read_table(Path(path), QUERY_COLUMNS, _finite_xy_ok, _check_finite_xy)
 
 
-def write_predictions(path: Path, xy: np.ndarray, occupancy: np.ndarray, variance: np.ndarray) -> None:
-    """Write one ``x,y,occupancy,variance`` row per query point, in the order given, atomically."""
+def write_predictions(path: Path | IO[str], xy: np.ndarray, occupancy: np.ndarray, variance: np.ndarray,
+                      known: np.ndarray | None = None) -> None:
+    """Write one ``x,y,occupancy,variance,known`` row per query point, in the order given, atomically
+    (or to an open text stream). ``occupancy`` is NaN where unknown; ``known`` (default: where it is
+    not NaN) is written as 1 / 0."""
     xy = np.asarray(xy, dtype=np.float64)
     occupancy = np.asarray(occupancy, dtype=np.float64).reshape(-1)
     variance = np.asarray(variance, dtype=np.float64).reshape(-1)
+    flags = ~np.isnan(occupancy) if known is None else np.asarray(known, dtype=bool).reshape(-1)
     if xy.ndim != 2 or xy.shape[1] != 2:
         raise ValueError(f"xy must have shape (N, 2), not {xy.shape}")
-    if not xy.shape[0] == occupancy.shape[0] == variance.shape[0]:
-        raise ValueError(f"{xy.shape[0]} points, {occupancy.shape[0]} occupancies, {variance.shape[0]} variances")
-    _write_table(Path(path), PREDICTION_COLUMNS, (xy[:, 0], xy[:, 1], occupancy, variance))
+    if not xy.shape[0] == occupancy.shape[0] == variance.shape[0] == flags.shape[0]:
+        raise ValueError(f"{xy.shape[0]} points, {occupancy.shape[0]} occupancies, {variance.shape[0]} variances, "
+                         f"{flags.shape[0]} known flags")
+    _write_table(path, PREDICTION_COLUMNS, (xy[:, 0], xy[:, 1], occupancy, variance, flags.astype(np.int64)))
 
 
 def read_predictions(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read a predictions CSV back as ``(xy (N, 2), occupancy (N,), variance (N,))``."""
-    data = _read_table(Path(path), PREDICTION_COLUMNS, _finite_xy_ok, _check_finite_xy)
+    """Read a predictions CSV back as ``(xy (N, 2), occupancy (N,), variance (N,))`` (occupancy NaN
+    where unknown); files of abhm before 0.2 (no ``known`` column) read too."""
+    path = Path(path)
+    require_file(path)
+    with open_text(path) as handle:
+        header = next((line for line in handle if not is_ignorable(line)), "")
+    columns = PREDICTION_COLUMNS if [f.strip() for f in header.split(",")] == list(PREDICTION_COLUMNS) \
+        else OLD_PREDICTION_COLUMNS
+    data = _read_table(path, columns, _finite_xy_ok, _check_finite_xy)
     return data[:, :2].copy(), data[:, 2].copy(), data[:, 3].copy()
 
 
@@ -104,14 +123,25 @@ def _check_finite_xy(values: Sequence[float], fields: Sequence[str]) -> str | No
 
 # --- reading ---------------------------------------------------------------------------------------
 
-def _read_table(path: Path, columns: tuple[str, ...], table_ok: Callable[[np.ndarray], bool], row_check: RowCheck) -> np.ndarray:
-    require_file(path)
-    with open_text(path) as handle:
+def _read_stream(stream: IO[str], columns: tuple[str, ...], table_ok: Callable[[np.ndarray], bool],
+                 row_check: RowCheck) -> np.ndarray:
+    """A table from a stream read whole (stdin), through the same parsers as a file."""
+    text = stream.read()
+    return _read_table(Path(STDIN_NAME), columns, table_ok, row_check, opener=lambda: io.StringIO(text))
+
+
+def _read_table(path: Path, columns: tuple[str, ...], table_ok: Callable[[np.ndarray], bool], row_check: RowCheck,
+                opener: Callable[[], IO[str]] | None = None) -> np.ndarray:
+    """Parse a table (``opener``: fresh handles on text that is not a file, e.g. stdin)."""
+    if opener is None:
+        require_file(path)
+        opener = lambda: open_text(path)  # noqa: E731
+    with opener() as handle:
         _read_header(handle, path, columns)
         data = _fast_parse(handle, len(columns))
     if data is not None and table_ok(data):
         return data
-    return _slow_parse(path, columns, row_check)
+    return _slow_parse(path, columns, row_check, opener)
 
 
 def _read_header(handle: IO[str], path: Path, columns: tuple[str, ...]) -> int:
@@ -140,10 +170,11 @@ def _fast_parse(handle: IO[str], ncols: int) -> np.ndarray | None:
     return data if data.shape[1] == ncols else None
 
 
-def _slow_parse(path: Path, columns: tuple[str, ...], row_check: RowCheck) -> np.ndarray:
+def _slow_parse(path: Path, columns: tuple[str, ...], row_check: RowCheck,
+                opener: Callable[[], IO[str]]) -> np.ndarray:
     """Parse line by line; raise InputError at the first bad line, else return the table."""
     rows: list[list[float]] = []
-    with open_text(path) as handle:
+    with opener() as handle:
         header_line = _read_header(handle, path, columns)
         for lineno, line in enumerate(handle, header_line + 1):
             if is_ignorable(line):
@@ -168,14 +199,22 @@ def _number(path: Path, lineno: int, name: str, text: str) -> float:
 
 # --- writing ---------------------------------------------------------------------------------------
 
-def _write_table(path: Path, columns: tuple[str, ...], data: Sequence[np.ndarray]) -> None:
+def _write_table(path: Path | IO[str], columns: tuple[str, ...], data: Sequence[np.ndarray]) -> None:
+    """A table to ``path`` atomically, or to an open text stream as it is computed."""
     lengths = {len(c) for c in data}
     if len(lengths) > 1:
         raise ValueError(f"columns {', '.join(columns)} have different lengths {sorted(lengths)}")
-    with atomic_open(path, "w", encoding="utf-8", newline="\n") as out:
-        out.write(",".join(columns) + "\n")
-        for chunk in _row_chunks(data):
-            out.write(chunk)
+    if not isinstance(path, (str, Path)):
+        _write_rows(path, columns, data)
+        return
+    with atomic_open(Path(path), "w", encoding="utf-8", newline="\n") as out:
+        _write_rows(out, columns, data)
+
+
+def _write_rows(out: IO[str], columns: tuple[str, ...], data: Sequence[np.ndarray]) -> None:
+    out.write(",".join(columns) + "\n")
+    for chunk in _row_chunks(data):
+        out.write(chunk)
 
 
 def _row_chunks(data: Sequence[np.ndarray]) -> Iterator[str]:

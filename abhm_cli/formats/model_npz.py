@@ -24,8 +24,12 @@ from abhm_cli.errors import InputError
 from abhm_cli.formats.npz_reader import NpzError, NpzReader
 from abhm_cli.limits import require_memory
 from abhm_cli.model.abhm import POSTERIOR_ARRAYS
+from abhm_cli.observation import ObservationRecord
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+# Schema 2 added the observation record (``observed_runs``, meta ``observation``) and ``frame_id``;
+# schema 1 files still load, with no record (abhm_cli/publish.py says what predict does then).
+RECORD_SCHEMA = 2
 REQUIRED_META = ("schema_version", "abhm_version", "settings", "priors", "radius", "bounds", "inputs", "seed",
                  "model", "training")
 PRIOR_KEYS = ("weight_mean", "weight_var", "gamma_shape", "gamma_rate", "position_var", "lengthscale")
@@ -102,7 +106,7 @@ def _read(npz: NpzReader, path: Path) -> tuple[dict[str, np.ndarray], dict[str, 
     return arrays, meta
 
 
-OPTIONAL_ARRAYS = ("held_out_scans", "elbo")
+OPTIONAL_ARRAYS = ("held_out_scans", "elbo")  # observed_runs is required where meta has observation
 
 
 def _shape_text(shape: tuple[int | None, ...]) -> str:
@@ -129,6 +133,8 @@ def expected_arrays(meta: dict[str, Any]) -> dict[str, tuple[str, tuple[int | No
         "held_out_scans": ("int64", (meta["holdout"]["scans"],) if "holdout" in meta else (None,)),
         "elbo": ("float64", (None, 4)),
     }
+    if isinstance(meta.get("observation"), dict):
+        out["observed_runs"] = ("int32", (meta["observation"]["runs"], 3))
     assert set(POSTERIOR_ARRAYS) <= set(out)
     return out
 
@@ -213,6 +219,22 @@ def check_meta(meta: Any) -> None:
     training = meta["training"]
     if not isinstance(training, dict):
         raise ValueError("training must be a mapping")
+    if version >= RECORD_SCHEMA:
+        for key in ("observation", "frame_id"):
+            if key not in meta:
+                raise ValueError(f"metadata lacks {key} (schema {version})")
+    if "frame_id" in meta and not (isinstance(meta["frame_id"], str) and meta["frame_id"]):
+        raise ValueError(f"frame_id must be a frame name, not {_brief(meta['frame_id'])}")
+    if "observation" in meta:
+        observation = meta["observation"]
+        if not isinstance(observation, dict):
+            raise ValueError("observation must be a mapping")
+        if not (_finite(observation.get("resolution")) and observation["resolution"] > 0):
+            raise ValueError(f"observation.resolution must be a finite number > 0, not "
+                             f"{_brief(observation.get('resolution'))}")
+        for key in ("runs", "cells"):
+            if not (_is_int(observation.get(key)) and observation[key] >= 0):
+                raise ValueError(f"observation.{key} must be an integer >= 0, not {_brief(observation.get(key))}")
     for key in ("steps", "samples", "train_samples"):
         if key in training and not (_is_int(training[key]) and training[key] >= 0):
             raise ValueError(f"training.{key} must be an integer >= 0, not {_brief(training[key])}")
@@ -253,3 +275,8 @@ def check_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     held = arrays.get("held_out_scans")
     if held is not None and held.size and int(held.min()) < 0:
         raise ValueError("negative held-out scan indices")
+    if "observation" in meta:
+        record = ObservationRecord(float(meta["observation"]["resolution"]), np.asarray(arrays["observed_runs"]))
+        record.validate()
+        if record.cells != meta["observation"]["cells"]:
+            raise ValueError(f"observed_runs hold {record.cells} cells, the metadata says {meta['observation']['cells']}")

@@ -24,7 +24,8 @@ from abhm_cli.errors import InputError, UsageError
 from abhm_cli.formats.png import PngWriter
 
 __all__ = ["write_nav2_map", "read_nav2_map", "trinary_classes", "Nav2ImageWriter", "nav2_image_path",
-           "write_nav2_yaml", "MODES", "MAX_TRINARY_FREE_THRESH", "OCCUPIED_THRESH", "FREE_THRESH"]
+           "write_nav2_yaml", "yaml_thresholds", "MODES", "MAX_TRINARY_FREE_THRESH", "OCCUPIED_THRESH",
+           "FREE_THRESH", "NAV2_UNKNOWN"]
 
 MODES = ("trinary", "scale", "raw")
 OCCUPIED_PIXEL = 0
@@ -36,9 +37,12 @@ RAW_UNKNOWN_PIXEL = 255
 MAX_TRINARY_FREE_THRESH = 0.196
 # ... and it reads free grey 254 as 1/255, which must stay below free_thresh to read as free.
 MIN_TRINARY_FREE_THRESH = 1.0 / 255.0
-# What predict writes (nav2's saver writes the same pair into every trinary YAML).
+# What every trinary YAML says, whatever thresholds classified the map (nav2's map_saver does the same
+# since navigation2 #5278): its pixels are 0 / 254 / 205, and these thresholds read them back.
 OCCUPIED_THRESH = 0.65
 FREE_THRESH = MAX_TRINARY_FREE_THRESH
+# The pixel value of an unknown cell in each mode (scale: alpha 0).
+NAV2_UNKNOWN = {"trinary": UNKNOWN_PIXEL, "scale": "alpha 0", "raw": RAW_UNKNOWN_PIXEL}
 REQUIRED_KEYS = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
 
 
@@ -50,7 +54,9 @@ def write_nav2_map(yaml_path: Path, prob: np.ndarray, resolution: float, origin:
                    unknown: np.ndarray | None = None) -> Path:
     """Write ``prob`` as a map_server map; returns the image path (same stem as ``yaml_path``).
 
-    trinary (PGM): p >= occupied_thresh -> 0, p <= free_thresh -> 254, otherwise 205; raw (PGM):
+    ``occupied_thresh`` / ``free_thresh`` classify the cells; a trinary YAML always says nav2's 0.65 /
+    0.196 (``yaml_thresholds``). trinary (PGM): p >= occupied_thresh -> 0, p <= free_thresh -> 254,
+    otherwise 205; raw (PGM):
     round(100 p), the occupancy percent map_server passes through, 255 unknown; scale (RGBA PNG):
     grey round(255 (1 - p)), alpha 0 where unknown. NaN or ``unknown`` cells are unknown.
     The image and the YAML are committed together (atomic.OutputSet), so a YAML never names a
@@ -80,10 +86,18 @@ def nav2_image_path(yaml_path: Path, mode: str, resolution: float, origin: tuple
     return image_path
 
 
+def yaml_thresholds(mode: str, occupied_thresh: float, free_thresh: float) -> tuple[float, float]:
+    """(occupied_thresh, free_thresh) the YAML says: the trinary pixels' fixed pair, else those that
+    classified the map (map_server thresholds and rescales a scale map with them; raw ignores them)."""
+    return (OCCUPIED_THRESH, FREE_THRESH) if mode == "trinary" else (occupied_thresh, free_thresh)
+
+
 def write_nav2_yaml(yaml_path: Path, image_name: str, mode: str, resolution: float, origin: tuple[float, float],
                     occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> None:
+    """The map YAML; the thresholds are those that classified the map (see ``yaml_thresholds``)."""
+    occupied, free = yaml_thresholds(mode, occupied_thresh, free_thresh)
     with atomic_open(yaml_path, "w", encoding="utf-8") as handle:
-        handle.write(_yaml_text(image_name, mode, resolution, origin, occupied_thresh, free_thresh))
+        handle.write(_yaml_text(image_name, mode, resolution, origin, occupied, free))
 
 
 class Nav2ImageWriter:
@@ -147,16 +161,10 @@ def _check_parameters(path: Path, resolution: float, origin: tuple[float, float]
         bad("map resolution must be a positive number of metres per pixel")
     if len(origin) != 2 or not all(math.isfinite(float(v)) for v in origin):
         bad("map origin must be two finite numbers (x, y)")
-    if not 0.0 <= free < occupied <= 1.0:
-        bad(f"need 0 <= free_thresh < occupied_thresh <= 1, got {free} and {occupied}")
-    if mode == "trinary":
-        if free > MAX_TRINARY_FREE_THRESH:
-            bad(f"free_thresh {free} > {MAX_TRINARY_FREE_THRESH}: map_server would read unknown (grey 205, "
-                f"occupancy 0.19608) as free; use {MAX_TRINARY_FREE_THRESH} or lower")
-        if free <= MIN_TRINARY_FREE_THRESH:
-            bad(f"free_thresh {free} must exceed 1/255 or map_server reads free (grey 254) as unknown")
-        if occupied >= 1.0:
-            bad("occupied_thresh must be below 1 or map_server reads occupied (black) as unknown")
+    # The classification thresholds; a trinary YAML says 0.65 / 0.196 whatever they are, which reads
+    # the pixels back exactly (the 0.196 trap below cannot arise).
+    if not 0.0 < free < occupied < 1.0:
+        bad(f"need 0 < free_thresh < occupied_thresh < 1, got {free} and {occupied}")
 
 
 def trinary_classes(p: np.ndarray, occupied_thresh: float = OCCUPIED_THRESH,

@@ -1,0 +1,346 @@
+"""The observation record: which parts of the plane some beam of the training scans observed.
+
+A cell of side ``resolution`` (anchored at the origin of the fixed frame: cell (i, j) covers
+[j r, (j + 1) r) x [i r, (i + 1) r)) is *observed* when a training beam swept through it up to its
+endpoint, or holds an endpoint (a no-return beam sweeps up to ``samples.no_return_free_cap``, as far
+as its free samples go; a labelled-point input observes the cells of its points). The cells a segment
+passes through are found exactly, from the grid lines it crosses: at each crossing both cells beside
+it are observed, plus the cells of its two ends.
+
+The record is stored as runs along rows, ``(row, start, stop)`` with ``stop`` exclusive, sorted and
+disjoint: memory follows the observed area (12 bytes a run, a few runs a row), never a bounding
+box, so an outlier pose costs its own beams' cells and nothing more. While it is built, the cells
+are kept as sorted unique 64-bit keys (8 bytes a cell), merged chunk by chunk.
+
+Queries work at any resolution: ``contains`` for points (the cell holding the point), ``fractions``
+for a raster (the share of each raster cell's area covered by observed cells, exact from the runs).
+Numpy only, no I/O; the model file stores ``runs`` as ``observed_runs`` (formats/model-npz.md).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from abhm_cli.limits import require_memory
+from abhm_cli.raster import RasterGrid
+from abhm_cli.scan import Samples
+
+__all__ = ["ObservationRecord", "ObservationBuilder", "BoundsCoverage", "Coverage", "observe_samples", "RULE", "MAX_INDEX"]
+
+RULE = ("a cell is observed when a training beam swept through it up to its endpoint (no-return beams: up to "
+        "samples.no_return_free_cap) or holds an endpoint, or holds a labelled training point")
+# Cells further than this (in cells) from the origin are dropped: their keys would not fit 32 bits.
+MAX_INDEX = 2**30
+_OFFSET = np.int64(2**30)   # rows and columns lie in (-2**30, 2**30): keys stay below 2**63
+_LOW = np.int64(0xFFFFFFFF)
+CHUNK_ENTRIES = 1 << 20   # cell entries per vectorised traversal step
+MERGE_BYTES_PER_CELL = 24  # a merge holds the keys, their concatenation and unique's sorted copy
+
+
+def _keys(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """int64 keys ordered by row, then column."""
+    return ((rows.astype(np.int64) + _OFFSET) << np.int64(32)) | (cols.astype(np.int64) + _OFFSET)
+
+
+def _split_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return (keys >> np.int64(32)) - _OFFSET, (keys & _LOW) - _OFFSET
+
+
+class ObservationBuilder:
+    """Collects observed cells from segments and points; ``record()`` gives the runs."""
+
+    def __init__(self, resolution: float) -> None:
+        if not (math.isfinite(resolution) and resolution > 0):
+            raise ValueError(f"observation resolution must be a positive number of metres, not {resolution!r}")
+        self.resolution = float(resolution)
+        self._merged = np.zeros(0, dtype=np.int64)
+        self._pending: list[np.ndarray] = []
+        self._pending_size = 0
+        self.segments = 0
+        self.dropped = 0   # segments or points beyond MAX_INDEX cells from the origin
+
+    def _add_keys(self, keys: np.ndarray) -> None:
+        if keys.size == 0:
+            return
+        keys = np.unique(keys)
+        self._pending.append(keys)
+        self._pending_size += keys.size
+        if self._pending_size > max(self._merged.size, CHUNK_ENTRIES):  # amortised: each key is merged O(log) times
+            self._merge()
+
+    def _merge(self) -> None:
+        if self._pending:
+            cells = self._merged.size + self._pending_size
+            require_memory(cells * MERGE_BYTES_PER_CELL, f"the observation record ({cells:,} cells of "
+                           f"{self.resolution:g} m so far)", "use a coarser observation.resolution",
+                           path="observation.resolution")
+            self._merged = np.unique(np.concatenate([self._merged, *self._pending]))
+            self._pending, self._pending_size = [], 0
+
+    def add_points(self, x: np.ndarray, y: np.ndarray) -> None:
+        """Observe the cells holding these points."""
+        u = np.floor(np.asarray(x, dtype=np.float64) / self.resolution)
+        v = np.floor(np.asarray(y, dtype=np.float64) / self.resolution)
+        with np.errstate(invalid="ignore"):
+            inside = (np.abs(u) < MAX_INDEX) & (np.abs(v) < MAX_INDEX)
+        self.dropped += int(u.size - np.count_nonzero(inside))
+        self._add_keys(_keys(v[inside], u[inside]))
+
+    def add_segments(self, ox: np.ndarray, oy: np.ndarray, dx: np.ndarray, dy: np.ndarray,
+                     length: np.ndarray) -> None:
+        """Observe every cell the segments origin + d (dx, dy), d in [0, length], pass through."""
+        r = self.resolution
+        u0 = np.asarray(ox, dtype=np.float64) / r
+        v0 = np.asarray(oy, dtype=np.float64) / r
+        reach = np.maximum(np.asarray(length, dtype=np.float64), 0.0) / r
+        du = np.asarray(dx, dtype=np.float64) * reach
+        dv = np.asarray(dy, dtype=np.float64) * reach
+        u1, v1 = u0 + du, v0 + dv
+        with np.errstate(invalid="ignore"):
+            ok = (np.isfinite(u0) & np.isfinite(v0) & np.isfinite(u1) & np.isfinite(v1)
+                  & (np.maximum(np.abs(u0), np.abs(u1)) < MAX_INDEX) & (np.maximum(np.abs(v0), np.abs(v1)) < MAX_INDEX))
+        self.dropped += int(ok.size - np.count_nonzero(ok))
+        if not ok.all():
+            u0, v0, u1, v1, du, dv = u0[ok], v0[ok], u1[ok], v1[ok], du[ok], dv[ok]
+        self.segments += int(u0.size)
+        if u0.size == 0:
+            return
+        # the two ends
+        self._add_keys(_keys(np.floor(np.concatenate([v0, v1])), np.floor(np.concatenate([u0, u1]))))
+        # grid lines crossed: integers k with min < k < max, per axis
+        lo_u, hi_u = np.minimum(u0, u1), np.maximum(u0, u1)
+        lo_v, hi_v = np.minimum(v0, v1), np.maximum(v0, v1)
+        nx = np.maximum(np.ceil(hi_u) - np.floor(lo_u) - 1, 0).astype(np.int64)
+        ny = np.maximum(np.ceil(hi_v) - np.floor(lo_v) - 1, 0).astype(np.int64)
+        per = nx + ny
+        ends = np.cumsum(per)
+        start = 0
+        while start < per.size:
+            before = int(ends[start - 1]) if start else 0
+            stop = max(start + 1, int(np.searchsorted(ends, before + CHUNK_ENTRIES, side="right")))
+            part = slice(start, stop)
+            self._crossings(u0[part], v0[part], du[part], dv[part], lo_u[part], nx[part], axis=0)
+            self._crossings(v0[part], u0[part], dv[part], du[part], lo_v[part], ny[part], axis=1)
+            start = stop
+
+    def _crossings(self, a0: np.ndarray, b0: np.ndarray, da: np.ndarray, db: np.ndarray, lo: np.ndarray,
+                   count: np.ndarray, axis: int) -> None:
+        """Cells on both sides of every line a = k crossed (axis 0: a is the column coordinate u)."""
+        total = int(count.sum())
+        if total == 0:
+            return
+        seg = np.repeat(np.arange(count.size), count)
+        j = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+        k = np.floor(lo)[seg] + 1 + j
+        b = np.floor(b0[seg] + (k - a0[seg]) * (db[seg] / da[seg]))
+        both = np.concatenate([k - 1, k])
+        other = np.concatenate([b, b])
+        if axis == 0:
+            self._add_keys(_keys(other, both))
+        else:
+            self._add_keys(_keys(both, other))
+
+    def record(self) -> "ObservationRecord":
+        self._merge()
+        return ObservationRecord.from_keys(self.resolution, self._merged)
+
+
+BEAMS_PER_STEP = 1 << 18
+
+
+def observe_samples(samples: Samples, resolution: float) -> "ObservationRecord":
+    """The record of training samples: every beam from its laser to its endpoint (a no-return beam
+    to ``no_return_free_cap``), given free segments over their length, and the cells of the labelled
+    points (the beams' endpoints among them)."""
+    builder = ObservationBuilder(resolution)
+    beams = samples.beams
+    if beams is not None:
+        for start in range(0, len(beams), BEAMS_PER_STEP):
+            part = slice(start, start + BEAMS_PER_STEP)
+            scan, r, hit = beams.scan[part], beams.r[part], beams.hit[part]
+            length = np.where(hit, r, np.minimum(r, np.float32(beams.no_return_free_cap)))
+            builder.add_segments(beams.scan_x[scan], beams.scan_y[scan], beams.dx[part], beams.dy[part], length)
+    else:
+        free = samples.free
+        for start in range(0, len(free), BEAMS_PER_STEP):
+            part = slice(start, start + BEAMS_PER_STEP)
+            scan = free.scan[part]
+            builder.add_segments(free.scan_x[scan], free.scan_y[scan], free.dx[part], free.dy[part], free.length[part])
+    points = samples.points
+    builder.add_points(points.x, points.y)
+    return builder.record()
+
+
+@dataclass(frozen=True)
+class ObservationRecord:
+    """Observed cells of side ``resolution`` as row runs: ``runs`` (K, 3) int32 ``(row, start, stop)``,
+    sorted by row then start, disjoint and not touching (a row's adjacent cells form one run)."""
+
+    resolution: float
+    runs: np.ndarray
+
+    @staticmethod
+    def from_keys(resolution: float, keys: np.ndarray) -> "ObservationRecord":
+        keys = np.asarray(keys, dtype=np.int64)
+        if keys.size == 0:
+            return ObservationRecord(resolution, np.zeros((0, 3), dtype=np.int32))
+        rows, cols = _split_keys(keys)
+        new = np.ones(keys.size, dtype=bool)
+        new[1:] = (rows[1:] != rows[:-1]) | (cols[1:] != cols[:-1] + 1)
+        first = np.flatnonzero(new)
+        last = np.append(first[1:], keys.size) - 1
+        runs = np.stack([rows[first], cols[first], cols[last] + 1], axis=1).astype(np.int32)
+        return ObservationRecord(float(resolution), runs)
+
+    @staticmethod
+    def from_cells(resolution: float, cells: Iterable[tuple[int, int]]) -> "ObservationRecord":
+        """From (row, column) pairs, in any order (tests and small tools)."""
+        pairs = np.array(list(cells), dtype=np.int64).reshape(-1, 2)
+        return ObservationRecord.from_keys(resolution, np.unique(_keys(pairs[:, 0], pairs[:, 1])))
+
+    def validate(self) -> None:
+        """ValueError unless ``runs`` is what ``from_keys`` makes (a model file is checked with it)."""
+        if not (math.isfinite(self.resolution) and self.resolution > 0):
+            raise ValueError(f"observation resolution must be positive, not {self.resolution!r}")
+        runs = self.runs
+        if runs.ndim != 2 or runs.shape[1] != 3 or runs.dtype != np.int32:
+            raise ValueError(f"observed_runs must be (K, 3) int32, not {runs.dtype} {runs.shape}")
+        if runs.size == 0:
+            return
+        rows, start, stop = (runs[:, i].astype(np.int64) for i in range(3))
+        if np.any(stop <= start):
+            raise ValueError("observed_runs holds an empty or reversed run")
+        if np.any(np.abs(runs.astype(np.int64)) > MAX_INDEX + 1):
+            raise ValueError(f"observed_runs holds cells beyond {MAX_INDEX} cells from the origin")
+        later = (rows[1:] > rows[:-1]) | ((rows[1:] == rows[:-1]) & (start[1:] > stop[:-1]))
+        if not later.all():
+            raise ValueError("observed_runs are not sorted, disjoint runs")
+
+    @property
+    def cells(self) -> int:
+        return int((self.runs[:, 2].astype(np.int64) - self.runs[:, 1]).sum())
+
+    @property
+    def area(self) -> float:
+        """Observed area in square metres."""
+        return self.cells * self.resolution ** 2
+
+    def nbytes(self) -> int:
+        return int(self.runs.nbytes)
+
+    def summary(self) -> dict[str, object]:
+        return {"resolution": self.resolution, "runs": int(self.runs.shape[0]), "cells": self.cells,
+                "area_m2": round(self.area, 3), "rule": RULE}
+
+    # -- queries -------------------------------------------------------------------------------
+    @functools.cached_property
+    def _lookup(self) -> tuple[int, int, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Run starts as int64 keys on a compact row-major index (row - first row) * stride +
+        (column - col0), with the runs' starts, lengths and the observed length before each run."""
+        runs = self.runs.astype(np.int64)
+        first_row, last_row = int(runs[:, 0].min()), int(runs[:, 0].max())
+        col0 = int(runs[:, 1].min()) - 1
+        stride = int(runs[:, 2].max()) - col0 + 1
+        keys = (runs[:, 0] - first_row) * stride + (runs[:, 1] - col0)
+        lengths = runs[:, 2] - runs[:, 1]
+        before = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        return first_row, last_row, col0, stride, keys, runs[:, 1], lengths, before
+
+    def _covered_before(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """G(row, u): the observed length (in cells) of every run in rows below ``row``, plus that of
+        row ``row`` left of the column coordinate ``u`` (a float). Differences within a row are the
+        observed length between two column coordinates, exactly."""
+        first_row, last_row, col0, stride, keys, starts, lengths, before = self._lookup
+        rows = rows.astype(np.int64)
+        rel_row = np.clip(rows - first_row, -1, last_row - first_row + 1)
+        rel_col = np.clip(np.floor(u) - col0, 0, stride - 1).astype(np.int64)
+        idx = np.searchsorted(keys, rel_row * stride + rel_col, side="right") - 1
+        safe = np.maximum(idx, 0)
+        same_row = self.runs[safe, 0].astype(np.int64) == rows
+        partial = np.clip(u - starts[safe], 0.0, lengths[safe])
+        return np.where(idx >= 0, before[safe] + np.where(same_row, partial, lengths[safe]), 0.0)
+
+    def contains(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) bool: whether the cell holding each point is observed."""
+        pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if self.runs.size == 0 or pts.shape[0] == 0:
+            return np.zeros(pts.shape[0], dtype=bool)
+        with np.errstate(invalid="ignore"):
+            u = np.floor(pts[:, 0] / self.resolution)
+            v = np.floor(pts[:, 1] / self.resolution)
+            finite = np.isfinite(u) & np.isfinite(v) & (np.abs(u) < MAX_INDEX) & (np.abs(v) < MAX_INDEX)
+        u, v = np.where(finite, u, 0.0), np.where(finite, v, 0.0)
+        runs = self.runs.astype(np.int64)
+        query = _keys(v, u)
+        starts = _keys(runs[:, 0], runs[:, 1])
+        idx = np.searchsorted(starts, query, side="right") - 1
+        safe = np.maximum(idx, 0)
+        hit = (idx >= 0) & (runs[safe, 0] == v) & (u < runs[safe, 2])
+        return hit & finite
+
+    def fractions(self, grid: RasterGrid, rows: slice | None = None) -> np.ndarray:
+        """(n_rows, W) float32: the share of each raster cell's area that is observed, for the raster
+        rows ``rows`` (all by default; row 0 is the lowest y, as every raster here). Exact: the
+        record's rows overlapping a raster row are weighted by their share of its height, and each
+        one's observed length between the raster's column edges comes from its runs."""
+        h, w = grid.shape
+        r0, r1, _ = (rows or slice(0, h)).indices(h)
+        out = np.zeros((max(0, r1 - r0), w), dtype=np.float32)
+        if self.runs.size == 0 or out.size == 0:
+            return out
+        res, cell = grid.resolution, self.resolution
+        xmin, ymin = grid.origin
+        edges_u = (xmin + np.arange(w + 1) * res) / cell
+        span = int(math.ceil(res / cell)) + 1              # record rows a raster row can overlap
+        block = max(1, CHUNK_ENTRIES // (span * (w + 1)))  # raster rows per vectorised step
+        for b0 in range(r0, r1, block):
+            b1 = min(r1, b0 + block)
+            index = np.arange(b0, b1)
+            y_lo = (ymin + index * res) / cell
+            y_hi = (ymin + (index + 1) * res) / cell
+            ks = np.floor(y_lo)[:, None] + np.arange(span)[None, :]                      # (n, span)
+            weight = np.clip(np.minimum(y_hi[:, None], ks + 1) - np.maximum(y_lo[:, None], ks), 0.0, None)
+            rows_k, which = np.unique(ks, return_inverse=True)    # each record row's lengths once
+            g = self._covered_before(np.repeat(rows_k, w + 1), np.tile(edges_u, rows_k.size))
+            length = np.diff(g.reshape(rows_k.size, w + 1), axis=1)                     # (unique rows, W)
+            covered = np.einsum("ns,nsw->nw", weight, length[which.reshape(ks.shape)])   # in record cells^2
+            out[b0 - r0:b1 - r0] = np.clip(covered * (cell / res) ** 2, 0.0, 1.0)
+        return out
+
+
+@dataclass(frozen=True)
+class BoundsCoverage:
+    """What stands in for the record of a model that has none (schema 1): every cell inside the
+    hinges' bounds counts as observed, none outside (beyond the hinges the model says nothing but
+    its bias, with a variance too small for the variance test to notice)."""
+
+    bounds: tuple[float, float, float, float]
+
+    def contains(self, xy: np.ndarray) -> np.ndarray:
+        pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        xmin, ymin, xmax, ymax = self.bounds
+        with np.errstate(invalid="ignore"):
+            return (pts[:, 0] >= xmin) & (pts[:, 0] < xmax) & (pts[:, 1] >= ymin) & (pts[:, 1] < ymax)
+
+    def fractions(self, grid: RasterGrid, rows: slice | None = None) -> np.ndarray:
+        h, w = grid.shape
+        r0, r1, _ = (rows or slice(0, h)).indices(h)
+        xmin, ymin = grid.origin
+        res = grid.resolution
+        x0 = xmin + np.arange(w) * res
+        y0 = ymin + np.arange(r0, r1) * res
+        fx = np.clip(np.minimum(x0 + res, self.bounds[2]) - np.maximum(x0, self.bounds[0]), 0.0, res) / res
+        fy = np.clip(np.minimum(y0 + res, self.bounds[3]) - np.maximum(y0, self.bounds[1]), 0.0, res) / res
+        return (fy[:, None] * fx[None, :]).astype(np.float32)
+
+    def summary(self) -> dict[str, object]:
+        return {"bounds": list(self.bounds), "rule": "no observation record (model schema 1): the hinges' bounds "
+                                                     "count as observed"}
+
+
+Coverage = ObservationRecord | BoundsCoverage

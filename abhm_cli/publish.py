@@ -1,0 +1,94 @@
+"""What a published map says about each cell: occupied, free or unknown.
+
+The model gives every point a probability p and a predictive variance; the observation record
+(``abhm_cli/observation.py``) gives the share of each cell that the training beams observed. A cell is
+*known* when that share is at least ``min_observed_fraction`` and, when ``max_variance`` is set, its
+variance is at most ``max_variance``. The published occupancy is p where the cell is known or reads
+occupied (p >= ``occupied_thresh``: calling a cell occupied never sends a robot anywhere), and NaN,
+unknown, everywhere else. The published map then reads occupied where p >= ``occupied_thresh``, free
+where p <= ``free_thresh``, unknown otherwise: a cell no beam observed is never free.
+
+A model without an observation record (schema 1, written before it existed) counts the cells inside
+its hinges' bounds as observed (``observation.BoundsCoverage``), so the variance test does the work
+there: the caller warns.
+
+Every map output (``predict``'s images, nav2 map, ``.npy`` rasters and point queries, the Python
+API, ``evaluate``'s map metrics) goes through ``MapRule.publish``, so they agree cell for cell.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from abhm_cli.config import MapSettings
+from abhm_cli.observation import Coverage, ObservationRecord
+
+__all__ = ["MapRule", "NO_RECORD_WARNING"]
+
+NO_RECORD_WARNING = ("{path}: the model has no observation record (written by abhm before 0.2, model schema 1): "
+                     "{what}; rebuild it to mark the cells no beam observed as unknown")
+
+
+@dataclass(frozen=True)
+class MapRule:
+    occupied_thresh: float = 0.65
+    free_thresh: float = 0.25
+    min_observed_fraction: float = 0.5
+    max_variance: float | None = 0.05
+
+    @classmethod
+    def from_settings(cls, settings: MapSettings) -> "MapRule":
+        return cls(**asdict(settings))
+
+    def known(self, observed: np.ndarray | None, variance: np.ndarray | None) -> np.ndarray | None:
+        """Cells that pass the tests (None: no test applies, every cell is known). ``observed``: the
+        observed share of each cell (None: no observation test); ``variance``: the predictive variance."""
+        known: np.ndarray | None = None
+        if observed is not None and self.min_observed_fraction > 0:
+            known = np.asarray(observed) >= self.min_observed_fraction
+        if variance is not None and self.max_variance is not None:
+            with np.errstate(invalid="ignore"):
+                low = np.asarray(variance) <= self.max_variance
+            known = low if known is None else known & low
+        return known
+
+    def publish(self, p: np.ndarray, variance: np.ndarray | None = None,
+                observed: np.ndarray | None = None) -> np.ndarray:
+        """The published occupancy: p (its float type kept, at least float32), NaN where unknown (see the
+        module docstring)."""
+        p = np.asarray(p)
+        out = p.astype(np.result_type(p.dtype, np.float32), copy=True)
+        known = self.known(observed, variance)
+        if known is not None:
+            with np.errstate(invalid="ignore"):
+                out[~known & ~(out >= self.occupied_thresh)] = np.nan
+        return out
+
+    def classes(self, published: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(free, occupied) masks of a published raster; NaN is neither."""
+        with np.errstate(invalid="ignore"):
+            occupied = published >= self.occupied_thresh
+            free = published <= self.free_thresh
+        return free, occupied
+
+    def counts(self, published: np.ndarray) -> dict[str, int]:
+        free, occupied = self.classes(published)
+        n_free, n_occupied = int(np.count_nonzero(free)), int(np.count_nonzero(occupied))
+        return {"free": n_free, "occupied": n_occupied, "unknown": int(published.size) - n_free - n_occupied}
+
+    def describe(self, coverage: Coverage | None) -> dict[str, Any]:
+        """The rule as written into ``_raster.json`` and evaluation reports."""
+        tests = []
+        if coverage is not None and self.min_observed_fraction > 0:
+            where = ("observed by a training beam" if isinstance(coverage, ObservationRecord)
+                     else "inside the hinges' bounds (the model has no observation record)")
+            tests.append(f"at least {self.min_observed_fraction:g} of the cell {where}")
+        if self.max_variance is not None:
+            tests.append(f"predictive variance at most {self.max_variance:g}")
+        return {**asdict(self),
+                "known": " and ".join(tests) if tests else "every cell (no test applies)",
+                "rule": f"occupied p >= {self.occupied_thresh:g}; free p <= {self.free_thresh:g} and known; "
+                        f"otherwise unknown (never free)"}
