@@ -97,7 +97,11 @@ def test_traversal_through_grid_corners_is_diagonal(du: float, dv: float) -> Non
 def test_diagonal_beam_updates_each_cell_once() -> None:
     grid = OccupancyGrid(OccupancyGridSettings(resolution=1.0), (0.0, 0.0, 10.0, 10.0))
     grid.integrate([Scan(0, 0.0, 1.0, 1.0, np.pi / 4, np.zeros(1), np.array([4.0 * np.sqrt(2) + 0.5]))])
-    assert sorted(np.round(grid.logodds[grid.logodds != 0], 6).tolist()) == [-0.4] * 4 + [0.85]
+    values = np.round(grid.logodds, 6)
+    # cos(pi/4) and sin(pi/4) may differ in their last bit (numpy 1.x and 2.x compute them apart), so
+    # the beam may graze the cells beside each corner too; every cell it meets is updated once
+    assert set(values[values != 0].tolist()) <= {-0.4, 0.85} and values[5, 5] == 0.85
+    assert [values[i, i] for i in range(1, 5)] == [-0.4] * 4 and np.count_nonzero(values == 0.85) == 1
 
 
 def test_bad_settings_raise() -> None:

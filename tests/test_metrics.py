@@ -41,7 +41,8 @@ def test_roc_curve_matches_sklearn(occupied: float) -> None:
     assert thr[0] == np.inf
     np.testing.assert_allclose(thr[1:], sk_thr[1:])
     # The trapezoid area under our curve is the tie-averaged AUC.
-    assert np.trapezoid(tpr, fpr) == pytest.approx(metrics.roc_auc(p, y), abs=1e-12)
+    trapezoid = getattr(np, "trapezoid", None) or np.trapz  # numpy < 2 names it trapz
+    assert trapezoid(tpr, fpr) == pytest.approx(metrics.roc_auc(p, y), abs=1e-12)
 
 
 def test_mnll_matches_sklearn_log_loss_with_clipping() -> None:
