@@ -117,7 +117,8 @@ def test_ros_flags_are_the_ros_settings() -> None:
     for command in ("build", "samples", "evaluate", "inspect"):
         params = {p.name: p for p in main.commands[command].params}
         for f in fields:
-            assert params[f.name].opts == ["--" + f.name.replace("_", "-")] and params[f.name].help == f.metadata["help"]
+            assert params[f.name].opts == ["--" + f.name.replace("_", "-")]
+            assert params[f.name].help.startswith(f.metadata["help"]) and f"setting: ros.{f.name}" in params[f.name].help
         assert list(params["pose_source"].type.choices) == ["auto", "tf", "odom", "pose"]
         assert params["deskew"].is_flag and params["cloud_z_min"].type.name == "float"
     result = invoke("build", "x.bag", "-o", "out", "--pose-source", "gps")
