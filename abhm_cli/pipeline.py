@@ -30,7 +30,7 @@ from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.model_npz import SCHEMA_VERSION, check_model, load_model, save_model
 from abhm_cli.ros import RosStats, is_ros_log, read_ros_scans
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
-from abhm_cli.model.build import hinge_bounds, make_model, plan_hinges
+from abhm_cli.model.build import ISOLATED, hinge_bounds, make_model, plan_hinges
 from abhm_cli.model.priors import Priors
 from abhm_cli.observation import BoundsCoverage, Coverage, ObservationRecord, observe_samples
 from abhm_cli.progress import Progress
@@ -338,6 +338,7 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
     stats = SampleStats()
     poses = PoseRecord()
     samples = load_samples(inputs, settings, stats, poses, scope, progress=progress)
+    check_coordinates(samples, inputs)
 
     holdout = parse_holdout(settings.holdout.spec)
     held = np.zeros(0, dtype=np.int64)
@@ -390,6 +391,25 @@ def _remove_build_files(out_dir: Path, written: bool) -> None:
             (out_dir / name).unlink(missing_ok=True)
 
 
+MAX_COORDINATE = 1e5  # metres from the origin; float32 training keeps 8 mm there, and nothing past it maps well
+
+
+def check_coordinates(samples: Samples, inputs: list[InputFile]) -> None:
+    """Refuse samples beyond MAX_COORDINATE from the origin: a corrupt pose or point, or a log in a
+    global frame (UTM), which would cost precision and, placed on a grid, memory."""
+    extent = samples.extent_points()
+    if extent.size == 0:
+        return
+    far = np.abs(extent).max(axis=1)
+    worst = int(np.argmax(np.where(np.isfinite(far), far, np.inf)))
+    if not np.isfinite(far[worst]) or far[worst] > MAX_COORDINATE:
+        x, y = extent[worst]
+        names = inputs[0].path if len(inputs) == 1 else ", ".join(i.path.name for i in inputs)
+        raise InputError(names, f"samples reach ({x:.4g}, {y:.4g}), more than {MAX_COORDINATE:g} m from the origin: "
+                                f"a corrupt pose or point, or a log in a global frame (UTM): give its poses relative "
+                                f"to a local origin")
+
+
 def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, samples: Samples, train: Samples,
                     held: np.ndarray, stats: SampleStats, resume: bool, progress: Progress | None,
                     started: float, poses: PoseRecord) -> BuildResult:
@@ -399,6 +419,11 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
     bounds = hinge_bounds(extent, settings.model.bounds_margin)
     torch.manual_seed(settings.train.seed)
     plan = plan_hinges(train, bounds, settings.model, settings.train.seed)
+    stray = plan.isolated()
+    if stray.shape[0]:
+        stats.warnings.append(f"{stray.shape[0]} samples lie far from all others (no other within "
+                              f"{ISOLATED:g}-{2 * ISOLATED:g} m, e.g. near ({stray[0, 0]:.4g}, {stray[0, 1]:.4g})): "
+                              f"a bad pose or point, or stray long beams; they cost {stray.shape[0]} hinges")
     model = make_model(plan, settings.model, train.occupied_fraction)
     trainer = Trainer(model, train, settings.train, checkpoint)
     if progress:

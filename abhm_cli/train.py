@@ -28,7 +28,8 @@ from abhm_cli.errors import AbhmError, InputError, TrainingInterrupted
 from abhm_cli.formats.checkpoint import load_checkpoint, save_checkpoint
 from abhm_cli.formats.model_npz import MAX_DRIFT, MAX_LOG_GAMMA
 from abhm_cli.model.abhm import ABHM, POSITION_NOISE_CAP
-from abhm_cli.model.neighbours import HingeIndex
+from abhm_cli.limits import require_memory
+from abhm_cli.model.neighbours import BYTES_PER_ENTRY, HingeIndex, index_entries
 from abhm_cli.progress import Progress
 from abhm_cli.scan import Samples
 
@@ -149,6 +150,26 @@ def learning_rate(settings: TrainSettings, step: int, iterations: int) -> float:
     return settings.learning_rate * 0.1 ** (step / max(iterations, 1))
 
 
+# Bytes a training sample holds while training: its index in an epoch's permutation (int64), plus
+# its point (explicit points) or its share of a free segment (origin, direction, length, count).
+BYTES_PER_SAMPLE = 8
+BYTES_PER_POINT = 12
+BYTES_PER_SEGMENT = 40
+
+
+def require_training_memory(model: ABHM, samples: Samples) -> None:
+    """Refuse, before allocating, training that would not fit in memory: the per-sample arrays and
+    the neighbour lists (estimated from the hinges' windows)."""
+    points = len(samples.points)
+    need = BYTES_PER_SAMPLE * len(samples) + BYTES_PER_POINT * points + BYTES_PER_SEGMENT * len(samples.free)
+    require_memory(need, f"training on {len(samples):,} samples", "use fewer free samples (samples.free_per_metre, "
+                   "samples.no_return_free_cap) or shorter logs (--start / --end)")
+    reach = model.hinge_radius * (1 + SLACK_FRACTION)
+    entries = index_entries(model.position_mean.detach(), reach)
+    require_memory(entries * BYTES_PER_ENTRY, f"the neighbour lists of {model.hinges:,} hinges ({entries:,} entries)",
+                   "use a coarser model.hinge_spacing or a smaller model.cutoff")
+
+
 class _Batch(NamedTuple):
     step: int
     xy: torch.Tensor
@@ -161,6 +182,7 @@ class Trainer:
     def __init__(self, model: ABHM, samples: Samples, settings: TrainSettings, checkpoint: Path) -> None:
         if len(samples) == 0:
             raise ValueError("no training points")
+        require_training_memory(model, samples)
         self.model = model
         self.settings = settings
         self.checkpoint = checkpoint

@@ -21,8 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from abhm_cli.config import ModelSettings
+from abhm_cli.limits import require_memory
 from abhm_cli.model.abhm import ABHM
-from abhm_cli.model.hinges import Bounds, grid_shape, occupied_cells, place_hinges, surface_hinges, swept_cells
+from abhm_cli.model.hinges import (BITMAP_CELLS, Bounds, grid_shape, occupied_cells, place_hinges, surface_hinges,
+                                   swept_cells)
 from abhm_cli.model.priors import derive_priors
 from abhm_cli.scan import Samples
 
@@ -31,6 +33,9 @@ def hinge_bounds(xy: np.ndarray, margin: float) -> Bounds:
     lo = xy.min(axis=0) - margin
     hi = xy.max(axis=0) + margin
     return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+ISOLATED = 2.0  # metres: an open-space hinge with no other in its or the 8 neighbouring cells this size is stray
 
 
 @dataclass
@@ -42,6 +47,21 @@ class HingePlan:
     open_hinges: int
     surface_hinges: int
 
+    def isolated(self, cell: float = ISOLATED) -> np.ndarray:
+        """Positions of the open-space hinges with no other hinge in their ``cell``-sized cell or the 8
+        around it: samples far from all others (a bad pose or point, or a stray long beam)."""
+        opened = self.positions[: self.open_hinges]
+        cells = np.floor(opened / cell).astype(np.int64)
+        own = cells[:, 0] * (1 << 32) + cells[:, 1]
+        keys, counts = np.unique(own, return_counts=True)
+        company = counts[np.searchsorted(keys, own)] > 1
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                if (dx or dy) and keys.size:
+                    near = own + dx * (1 << 32) + dy
+                    company |= keys[np.minimum(np.searchsorted(keys, near), keys.size - 1)] == near
+        return opened[~company]
+
 
 def bounding_box_hinges(bounds: Bounds, settings: ModelSettings) -> int:
     """How many hinges a bounding-box placement of ``settings`` puts in ``bounds``."""
@@ -49,8 +69,24 @@ def bounding_box_hinges(bounds: Bounds, settings: ModelSettings) -> int:
     return nx * ny
 
 
+# Bytes a hinge holds while a model trains: parameters and their Adam moments and gradients, the
+# derived buffers, its rows of the hinge table and of its gradient (float32), measured with margin.
+BYTES_PER_HINGE = 400
+
+
+def require_hinges(count: int, what: str, advice: str) -> None:
+    """Refuse, before allocating, a model of ``count`` hinges that would not fit in memory."""
+    require_memory(count * BYTES_PER_HINGE, f"{what} ({count:,} hinges)", advice)
+
+
 def plan_hinges(samples: Samples, bounds: Bounds, settings: ModelSettings, seed: int) -> HingePlan:
     if settings.placement != "data":
+        xmin, ymin, xmax, ymax = bounds
+        require_hinges(bounding_box_hinges(bounds, settings),
+                       f"a {settings.placement} placement over the {xmax - xmin:.4g} x {ymax - ymin:.4g} m bounding box "
+                       f"at model.hinge_spacing {settings.hinge_spacing:g} m",
+                       "use model.placement data (hinges only where the samples are), a coarser model.hinge_spacing "
+                       "or a smaller model.bounds_margin")
         positions = place_hinges(settings.placement, bounds, settings.hinge_spacing, seed)
         return HingePlan(positions, np.full(positions.shape[0], settings.hinge_spacing), positions.shape[0], 0)
     hits = samples.points.xy[samples.points.occupied == 1]
@@ -58,7 +94,14 @@ def plan_hinges(samples: Samples, bounds: Bounds, settings: ModelSettings, seed:
     free = samples.free
     origins = np.stack([free.ox, free.oy], axis=1)
     directions = np.stack([free.dx, free.dy], axis=1).astype(np.float64)
-    swept = swept_cells(origins, directions, free.length.astype(np.float64), settings.hinge_spacing)
+    lengths = free.length.astype(np.float64)
+    sweep = float(np.sum(np.floor(np.maximum(lengths, 0) / (settings.hinge_spacing / 2)) + 2))
+    nx, ny = grid_shape(bounds, settings.hinge_spacing)
+    if nx * ny > BITMAP_CELLS:  # no bitmap: the cells are collected as keys, at most one a sample point
+        require_memory(16 * sweep, f"finding the cells the beams swept at model.hinge_spacing "
+                                   f"{settings.hinge_spacing:g} m ({sweep:.3g} sample points)",
+                       "use a coarser model.hinge_spacing")
+    swept = swept_cells(origins, directions, lengths, settings.hinge_spacing)
     reached = occupied_cells(np.concatenate([hits, free_points, swept]), settings.hinge_spacing)
     parts = [reached]
     spacing = [np.full(reached.shape[0], settings.hinge_spacing)]
@@ -68,7 +111,12 @@ def plan_hinges(samples: Samples, bounds: Bounds, settings: ModelSettings, seed:
         surface = surface_hinges(hits, settings.surface_spacing, hit_scans, settings.surface_min_scans)
         parts.append(surface)
         spacing.append(np.full(surface.shape[0], settings.surface_spacing))
-    return HingePlan(np.concatenate(parts), np.concatenate(spacing), reached.shape[0], surface.shape[0])
+    plan = HingePlan(np.concatenate(parts), np.concatenate(spacing), reached.shape[0], surface.shape[0])
+    require_hinges(plan.positions.shape[0], f"a model of {plan.open_hinges:,} open-space hinges at "
+                   f"model.hinge_spacing {settings.hinge_spacing:g} m and {plan.surface_hinges:,} surface hinges at "
+                   f"model.surface_spacing {settings.surface_spacing:g} m",
+                   "use a coarser model.hinge_spacing or model.surface_spacing")
+    return plan
 
 
 def make_model(plan: HingePlan, settings: ModelSettings, occupied_fraction: float) -> ABHM:
