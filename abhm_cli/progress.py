@@ -7,7 +7,13 @@ import time
 from typing import TextIO
 
 
+ESTIMATE_AFTER = 20  # steps timed before the one-line estimate of the whole run (when no bar is drawn)
+
+
 class Progress:
+    """The training bar on a terminal; elsewhere (a log file, CI) one line once the first
+    ESTIMATE_AFTER steps are timed, estimating the whole run."""
+
     def __init__(self, total: int, label: str = "train", stream: TextIO | None = None, enabled: bool | None = None) -> None:
         self.total = total
         self.label = label
@@ -16,6 +22,7 @@ class Progress:
         self.start = time.monotonic()
         self.start_step = 0
         self._last_draw = 0.0
+        self._estimated = False
 
     def begin(self, step: int) -> None:
         self.start = time.monotonic()
@@ -23,6 +30,14 @@ class Progress:
 
     def update(self, step: int, elbo: float, points_per_step: int, force: bool = False) -> None:
         if not self.enabled:
+            done = step - self.start_step
+            if not self._estimated and done >= ESTIMATE_AFTER and self.total > step:
+                self._estimated = True
+                each = (time.monotonic() - self.start) / done
+                self.stream.write(f"{self.label}: {self.total} steps of {points_per_step} points, about "
+                                  f"{each * (self.total - self.start_step):.0f} s ({1000 * each:.1f} ms a step, "
+                                  f"timed over the first {done})\n")
+                self.stream.flush()
             return
         now = time.monotonic()
         if not force and now - self._last_draw < 0.2:

@@ -69,3 +69,18 @@ def test_an_interrupted_command_in_process_leaves_the_sigint_handler_as_it_was()
     with interrupts.installed(), interrupts.soft(lambda: fired.append(1)):
         interrupts._dispatch()  # the next command's first Ctrl-C is soft again
     assert fired == [1]
+
+
+def test_without_a_terminal_progress_estimates_the_run_once() -> None:
+    import io
+
+    from abhm_cli.progress import ESTIMATE_AFTER, Progress
+
+    stream = io.StringIO()
+    progress = Progress(1000, stream=stream, enabled=False)
+    progress.begin(0)
+    for step in range(1, 3 * ESTIMATE_AFTER):
+        progress.update(step, -0.5, 4096)
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("train: 1000 steps of 4096 points, about ")
+    assert f"timed over the first {ESTIMATE_AFTER})" in lines[0]
