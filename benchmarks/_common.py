@@ -206,7 +206,7 @@ def _warm_up(spec: dict[str, Any]) -> None:
         return
     _WARM.append(True)
     flags = {**(spec.get("flags") or {}), "train.iterations": 1, "model.hinge_spacing": 4.0,
-             "model.aggregation_lengthscales": []}
+             "model.aggregation_lengthscales": [], "model.priors.lengthscale": None}  # the default for 4 m
     with tempfile.TemporaryDirectory(prefix="abhm-warm-") as tmp:
         build_task({**spec, "flags": flags, "out": str(Path(tmp) / "model")})
 
