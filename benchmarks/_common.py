@@ -206,7 +206,8 @@ def _warm_up(spec: dict[str, Any]) -> None:
         return
     _WARM.append(True)
     flags = {**(spec.get("flags") or {}), "train.iterations": 1, "model.hinge_spacing": 4.0,
-             "model.aggregation_lengthscales": [], "model.priors.lengthscale": None}  # the default for 4 m
+             "model.aggregation_lengthscales": []}
+    flags.pop("model.priors.lengthscale", None)  # the default lengthscale of 4 m hinges
     with tempfile.TemporaryDirectory(prefix="abhm-warm-") as tmp:
         build_task({**spec, "flags": flags, "out": str(Path(tmp) / "model")})
 
