@@ -111,6 +111,10 @@ def _ros_flags(kwargs: dict[str, Any]) -> dict[str, Any]:
     return {f"ros.{key}": kwargs.pop(key) for key in ROS_KEYS}
 
 
+# -- hook: tiles (issue 11) -------------------------------------------------------------------------
+from abhm_cli.cli_tiles import _build_tiled, _inspect_tiles, _tile_flags, tile_options  # noqa: E402
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="abhm")
 def main() -> None:
@@ -144,6 +148,7 @@ def _sample_flags(max_range: float | None, seed: int | None) -> dict[str, Any]:
 @click.option("--threads", type=int, help="Torch CPU threads (0: torch's default).")
 @click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.pt.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output directory.")
+@tile_options  # hook: tiles (issue 11)
 @ros_options
 @handle_errors
 def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spacing: float | None,
@@ -167,9 +172,12 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
         "train.batch_size": batch_size,
         "train.threads": threads,
         **_ros_flags(ros),
+        **_tile_flags(ros),  # hook: tiles (issue 11)
     }
     base = pipeline.stored_settings(out_dir) if resume else None
     settings = _settings(config, flags, base)
+    if settings.tiles.enabled:  # hook: tiles (issue 11)
+        return _build_tiled(list(logs), out_dir, settings, force=force, resume=resume)
     result = pipeline.build(list(logs), out_dir, settings, force=force, resume=resume,
                             progress=Progress(settings.train.iterations))
     _report_input(result.sample_stats)
@@ -343,11 +351,16 @@ def simulate(out: Path, log_format: str | None, message: str, world: str, width:
 @input_files
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable report on stdout.")
 @click.option("--config", type=click.Path(path_type=Path), help="YAML settings file.")
+@tile_options  # hook: tiles (issue 11)
 @ros_options
 @handle_errors
 def inspect(logs: tuple[Path, ...], as_json: bool, config: Path | None, **ros: Any) -> None:
     """What is in LOGS for mapping: topics, scan geometry, frames, the poses build would use, warnings."""
     from abhm_cli import pipeline
 
-    report = pipeline.inspect(list(logs), _settings(config, _ros_flags(ros)))
-    click.echo(json.dumps(report, indent=2, default=str) if as_json else pipeline.format_inspection(report), )
+    settings = _settings(config, {**_ros_flags(ros), **_tile_flags(ros)})  # hook: tiles (issue 11)
+    report = pipeline.inspect(list(logs), settings)
+    text = None if as_json else pipeline.format_inspection(report)
+    if settings.tiles.enabled:  # hook: tiles (issue 11)
+        report, text = _inspect_tiles(list(logs), settings, report, text)
+    click.echo(json.dumps(report, indent=2, default=str) if as_json else text)

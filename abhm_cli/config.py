@@ -17,6 +17,8 @@ from typing import Any, Mapping
 
 import yaml
 
+from abhm_cli.config_tiles import KeyframeSettings, TileSettings  # hook: tiles (issue 11)
+from abhm_cli.config_tiles import validate as validate_tiles  # hook: tiles (issue 11)
 from abhm_cli.errors import InputError, UsageError
 
 PLACEMENTS = ("grid", "mc", "halton", "ghalton", "sobol")
@@ -105,6 +107,8 @@ class Settings:
     model: ModelSettings = field(default_factory=ModelSettings)
     train: TrainSettings = field(default_factory=TrainSettings)
     holdout: HoldoutSettings = field(default_factory=HoldoutSettings)
+    tiles: TileSettings = field(default_factory=TileSettings)              # hook: tiles (issue 11)
+    keyframes: KeyframeSettings = field(default_factory=KeyframeSettings)  # hook: tiles (issue 11)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -146,6 +150,7 @@ class Settings:
             bad("ros.pose_source must be auto, tf, odom or pose")
         if self.ros.cloud_z_min > self.ros.cloud_z_max:
             bad("ros.cloud_z_min must not exceed ros.cloud_z_max")
+        validate_tiles(self.tiles, self.keyframes, bad)  # hook: tiles (issue 11)
 
 
 def parse_holdout(spec: str, source: str = "--holdout") -> tuple[float, int] | None:

@@ -46,3 +46,9 @@ class UsageError(AbhmError):
 class OutputExistsError(UsageError):
     def __init__(self, path: str | Path) -> None:
         super().__init__(path, "already exists (use --force to overwrite)")
+
+
+class ClusterError(AbhmError):
+    """The Dask cluster of a tiled build cannot be reached or lost its work (exit code 1). Hook: tiles (issue 11)."""
+
+    exit_code = EXIT_FAILURE

@@ -29,12 +29,15 @@ from abhm_cli.formats.csv_scans import read_csv_scans
 from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.model_npz import load_model, save_model
 from abhm_cli.formats.ros import RosOptions, RosStats, is_ros_log, read_ros_scans
+from abhm_cli.formats.tiled_model_npz import is_tiled  # hook: tiles (issue 11)
+from abhm_cli.keyframes import keyframes  # hook: keyframes (issue 11)
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model
 from abhm_cli.model.priors import Priors
 from abhm_cli.progress import Progress
 from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks
 from abhm_cli.scan import Samples, Scan
+from abhm_cli.tiled_model import TiledModel  # hook: tiles (issue 11)
 from abhm_cli.train import Trainer, TrainResult, history_array
 
 if TYPE_CHECKING:
@@ -83,9 +86,10 @@ def ros_options(settings: Settings) -> RosOptions:
     return options
 
 
-def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats | None = None) -> Iterator[Scan]:
+def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats | None = None,
+               dropped: dict[str, int] | None = None) -> Iterator[Scan]:
     """Scans of every log, re-indexed 0.. across files: CARMEN / CSV logs in the order given, then
-    all ROS logs merged in time."""
+    all ROS logs merged in time; keyframes only with ``settings.keyframes`` (drops counted in ``dropped``)."""
     def sources() -> Iterator[Scan]:
         for item in inputs:
             if item.format == "carmen":
@@ -96,7 +100,7 @@ def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats 
         if ros:
             yield from read_ros_scans(ros, ros_options(settings), ros_stats)
 
-    for index, scan in enumerate(sources()):
+    for index, scan in enumerate(keyframes(sources(), settings.keyframes, dropped)):  # hook: keyframes (issue 11)
         scan.index = index
         yield scan
 
@@ -106,7 +110,8 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
     parts = []
     if any(i.format != "csv-points" for i in inputs):
         ros_stats = RosStats()
-        scans = iter_scans(inputs, settings, ros_stats)
+        dropped: dict[str, int] = {}  # hook: keyframes (issue 11)
+        scans = iter_scans(inputs, settings, ros_stats, dropped)
         built = build_samples(scans, settings.samples, stats)
         count_free(built, stats)
         parts.append(built)
@@ -114,6 +119,7 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
             stats.reader = ros_stats.summary()
             stats.scans_skipped = dict(ros_stats.skipped)
             stats.warnings = list(ros_stats.warnings)
+        stats.scans_skipped.update(dropped)  # hook: keyframes (issue 11)
     offset = stats.scans_read
     for item in inputs:
         if item.format == "csv-points":
@@ -281,6 +287,9 @@ class LoadedModel:
 
 
 def open_model(path: Path) -> LoadedModel:
+    if is_tiled(path):  # hook: tiles (issue 11): a TiledModel answers what predict / evaluate ask of an ABHM
+        tiled = TiledModel(path)
+        return LoadedModel(path, tiled, tiled.meta, {"held_out_scans": tiled.held_out_scans()})  # type: ignore[arg-type]
     arrays, meta = load_model(path)
     try:
         priors = Priors(**meta["priors"])

@@ -45,3 +45,35 @@ class Progress:
         if self.enabled:
             self.stream.write("\n")
             self.stream.flush()
+
+
+class CountProgress:
+    """Items done of a total with rate and ETA on one line of stderr (only on a terminal); e.g. the
+    tiles of a tiled build. Hook: tiles (issue 11)."""
+
+    def __init__(self, total: int, label: str = "tiles", stream: TextIO | None = None, enabled: bool | None = None) -> None:
+        self.total = total
+        self.label = label
+        self.stream = stream or sys.stderr
+        self.enabled = self.stream.isatty() if enabled is None else enabled
+        self.start = time.monotonic()
+        self.done = 0
+
+    def text(self, done: int, now: float | None = None) -> str:
+        elapsed = max((now if now is not None else time.monotonic()) - self.start, 1e-9)
+        eta = (self.total - done) * elapsed / done if done else float("nan")
+        eta_text = "--:--" if eta != eta else f"{int(eta // 3600):d}:{int(eta % 3600 // 60):02d}:{int(eta % 60):02d}"
+        width = 24
+        filled = int(width * done / max(self.total, 1))
+        return f"{self.label} [{'#' * filled}{'-' * (width - filled)}] {done}/{self.total} ETA {eta_text}"
+
+    def update(self, done: int) -> None:
+        self.done = done
+        if self.enabled:
+            self.stream.write("\r" + self.text(done) + " ")
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()

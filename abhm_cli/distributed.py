@@ -1,0 +1,176 @@
+"""The tile engine: one task per tile on Dask distributed (GUIDE §8 Dask).
+
+Without a scheduler address an embedded ``LocalCluster(n_workers=N, threads_per_worker=1,
+processes=True)`` runs the tiles; with ``tiles.scheduler`` (``--scheduler tcp://HOST:PORT``) the
+build joins a running cluster (``dask scheduler`` + ``dask worker ADDRESS --nworkers 1 --nthreads 1``,
+dask-kubernetes, dask-jobqueue, ...). A task is a pure function of its inputs, a ``TileTask`` (the
+tile's shard as a path on a shared disk or as its bytes, the settings, the tile's seed, its region,
+the held-out scans), and returns the tile's posterior as plain arrays. That is what makes Dask's
+rescheduling safe: when a worker dies mid-tile the scheduler runs the task again elsewhere and the
+result is bit-identical (same torch build and CPU type; one torch thread per task, deterministic
+kernels). The client keeps at most ``window`` tasks in flight, so only their shards are in transit.
+
+``fit_tile`` is the one place a tile is trained; today it is the single-model path of
+``pipeline.build`` (``make_model`` + ``Trainer``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import resource
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from abhm_cli.config import Settings
+from abhm_cli.config_tiles import TileSettings
+from abhm_cli.errors import ClusterError
+from abhm_cli.model.abhm import posterior_arrays
+from abhm_cli.model.build import hinge_bounds, make_model
+from abhm_cli.scan import Samples
+from abhm_cli.shards import read_shard, shard_samples
+from abhm_cli.tiles import Bounds, TileIndex, intersect, tile_key
+from abhm_cli.train import Trainer, history_array
+
+# Entries of a task's result that are not posterior arrays (they vary between runs).
+RUN_INFO = ("train_seconds", "peak_rss")
+
+
+def fit_tile(samples: Samples, settings: Settings, seed: int, region: Bounds) -> dict[str, np.ndarray]:
+    """Train one tile on ``samples`` (already cut to ``region``) and return its posterior arrays.
+
+    Hinges are placed over the samples' extent plus ``model.bounds_margin``, clipped to the tile's
+    region; every random draw follows ``seed``. Torch runs ``train.threads`` threads (default one:
+    one per Dask thread); the caller's thread count is restored.
+    """
+    extent = hinge_bounds(samples.extent_points(), settings.model.bounds_margin)
+    bounds = intersect(extent, region) or region
+    threads = torch.get_num_threads()
+    train_settings = dataclasses.replace(settings.train, seed=seed, threads=settings.train.threads or 1)
+    try:
+        torch.manual_seed(seed)
+        model = make_model(bounds, settings.model, samples.occupied_fraction, seed)
+        with tempfile.TemporaryDirectory(prefix="abhm-tile-") as tmp:
+            result = Trainer(model, samples, train_settings, Path(tmp) / "checkpoint.pt").train()
+    finally:
+        torch.set_num_threads(threads)
+    arrays = posterior_arrays(model)
+    arrays["elbo"] = history_array(result.history)
+    arrays["hinge_bounds"] = np.array(bounds, dtype=np.float64)
+    return arrays
+
+
+@dataclass
+class TileTask:
+    index: TileIndex
+    shard: str | bytes                  # a path the worker can read, or the shard's bytes
+    settings: dict[str, Any]            # Settings.to_dict()
+    seed: int
+    region: Bounds
+    held: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    fingerprint: str = ""               # of everything above but the shard's form: names the task
+
+    @property
+    def key(self) -> str:
+        return f"abhm-tile-{tile_key(self.index)}-{self.fingerprint[:16]}"
+
+
+def train_tile(task: TileTask) -> dict[str, np.ndarray]:
+    """The task: shard -> Samples (held-out scans removed) -> ``fit_tile``. A tile left without
+    samples by the hold-out returns only its counts."""
+    points, segments = read_shard(task.shard)
+    samples = shard_samples(points, segments, task.held)
+    counts = np.array([len(samples), samples.occupied], dtype=np.int64)
+    if len(samples) == 0:
+        return {"counts": counts}
+    started = time.monotonic()
+    arrays = fit_tile(samples, Settings.from_dict(task.settings, source="tile task"), task.seed, task.region)
+    arrays["counts"] = counts
+    arrays["train_seconds"] = np.array(time.monotonic() - started)
+    arrays["peak_rss"] = np.array(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, dtype=np.int64)
+    return arrays
+
+
+# -- clusters --------------------------------------------------------------------------------------
+@dataclass
+class Engine:
+    client: Any                      # distributed.Client
+    local: bool                      # an embedded LocalCluster: workers share this machine's disk
+    workers: int
+    address: str
+
+
+def default_workers() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+@contextmanager
+def connect(settings: TileSettings) -> Iterator[Engine]:
+    """A client of the scheduler at ``settings.scheduler``, or of an embedded LocalCluster."""
+    from distributed import Client, LocalCluster
+
+    for name in ("distributed", "tornado"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    cluster = None
+    if settings.scheduler:
+        try:
+            client = Client(settings.scheduler, timeout=settings.connect_timeout)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ClusterError(settings.scheduler, f"cannot reach the Dask scheduler within "
+                                                   f"{settings.connect_timeout:g} s ({exc})") from None
+        workers = len(client.scheduler_info().get("workers", {}))
+    else:
+        workers = settings.workers or default_workers()
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
+        client = Client(cluster)
+    try:
+        yield Engine(client, cluster is not None, workers, str(client.scheduler.address))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run_tiles(engine: Engine, tasks: list[TileTask], on_done: Callable[[TileTask, dict[str, np.ndarray]], None],
+              window: int | None = None) -> None:
+    """Run ``tasks`` with at most ``window`` (default 2 per worker) in flight; ``on_done`` is called in
+    the client for each result as it arrives, in completion order."""
+    from distributed import as_completed
+    from distributed.scheduler import KilledWorker
+
+    window = window or max(2, 2 * max(engine.workers, 1))
+    queue = iter(tasks)
+    owner: dict[str, TileTask] = {}
+    running = as_completed()
+
+    def submit_next() -> None:
+        task = next(queue, None)
+        if task is not None:
+            owner[task.key] = task
+            running.add(engine.client.submit(train_tile, task, key=task.key))
+
+    for _ in range(window):
+        submit_next()
+    for future in running:
+        task = owner.pop(future.key)
+        try:
+            result = future.result()
+        except KilledWorker as exc:
+            raise ClusterError(engine.address, f"tile {tile_key(task.index)}: every worker that took it died "
+                                               f"({exc}); a tile may need more memory than a worker has") from None
+        except (OSError, TimeoutError) as exc:
+            raise ClusterError(engine.address, f"lost the Dask scheduler during tile {tile_key(task.index)} "
+                                               f"({exc.__class__.__name__}: {exc})") from None
+        future.release()
+        on_done(task, result)
+        submit_next()

@@ -1,0 +1,275 @@
+"""Tiled builds on real Dask clusters: an embedded LocalCluster of two processes, a `dask scheduler` plus
+`dask worker` started as subprocesses on 127.0.0.1, a worker killed mid-tile, the client killed
+mid-build and resumed, an unreachable scheduler; and queries of the tiled model (blending, seams,
+memory). No mocks of Dask. Tiles are tiny and train few steps: the mechanics are under test here.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from abhm_cli.cli import main
+from abhm_cli.config import resolve_settings
+from abhm_cli.distributed import Engine, connect, train_tile
+from abhm_cli.formats.csv_scans import write_csv_scans
+from abhm_cli.formats.tiled_model_npz import is_tiled
+from abhm_cli.pipeline import open_model
+from abhm_cli.raster import RasterGrid
+from abhm_cli.simulate import SimulationSettings, simulate
+from abhm_cli.tiled_build import _task, build_tiled
+from abhm_cli.tiled_model import TiledModel
+from abhm_cli.tiles import parse_tile_key
+
+pytestmark = pytest.mark.slow
+
+FLAGS = {"tiles.size": "8", "train.iterations": 80, "train.batch_size": 256, "holdout.spec": "blocks:0.1:10",
+         "train.seed": 0, "tiles.workers": 2}
+CLI_FLAGS = ["--tile-size", "8", "--iterations", "80", "--batch-size", "256", "--holdout", "blocks:0.1:10",
+             "--seed", "0", "--workers", "2"]
+ABHM = [sys.executable, "-m", "abhm_cli"]
+BIN = Path(sys.executable).parent
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _posterior(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files if k.startswith("tiles/") or k == "held_out_scans"}
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("tiled") / "world.csv"
+    write_csv_scans(path, simulate(SimulationSettings(width=14, height=9, scans=90, seed=4)).scans)
+    return path
+
+
+@pytest.fixture(scope="module")
+def built(log: Path) -> Path:
+    """One build on an embedded LocalCluster of two worker processes."""
+    out = log.parent / "local"
+    result = build_tiled([log], out, resolve_settings(None, FLAGS), progress=False)
+    assert result.workers == 2 and result.trained == result.tiles >= 6 and result.reused == 0
+    return out
+
+
+def test_local_cluster_build_writes_one_tiled_model(built: Path, log: Path) -> None:
+    model = built / "model.npz"
+    assert is_tiled(model)
+    loaded = open_model(model)
+    assert isinstance(loaded.model, TiledModel)
+    meta = loaded.meta
+    assert meta["schema_version"] == 2 and meta["tiles"]["size"] == 8.0
+    assert len(meta["tiles"]["tiles"]) >= 6 and loaded.held_out_scans.size > 0
+    # predict (raster and points) and evaluate read it like an untiled model
+    runner = CliRunner()
+    r = runner.invoke(main, ["predict", str(model), "-o", str(built / "map"), "--resolution", "0.1"])
+    assert r.exit_code == 0, r.output
+    assert (built / "map.png").exists() and (built / "map_nav2.yaml").exists()
+    r = runner.invoke(main, ["evaluate", str(model), str(log), "-o", str(built / "report"), "--no-map-metrics"])
+    assert r.exit_code == 0, r.output
+    assert "ABHM: AUC 0.9" in r.output
+
+
+def test_tile_result_is_bit_identical_in_this_process(built: Path) -> None:
+    """A tile's result does not depend on where it ran: the worker's equals this process's."""
+    from abhm_cli.tiled_build import Manifest, _fingerprint, _model_settings
+    from abhm_cli.tiles import TileGrid
+
+    data = Manifest.load(built / "tiles" / "manifest.json").data
+    key = max(data["done"], key=lambda k: data["done"][k]["samples"])
+    settings = resolve_settings(None, FLAGS)
+    held = np.load(built / "tiles" / "held_out_scans.npy")
+    model_print = _fingerprint({"ingest": data["ingest"], "model": _model_settings(settings), "held": held.tolist()})
+    grid = TileGrid(data["grid"]["size"], data["grid"]["margin"])
+    task = _task(Engine(None, True, 1, "-"), built / "tiles", key, grid, settings, held, model_print)
+    here = train_tile(task)
+    with np.load(built / "tiles" / "results" / f"{key}.npz") as there:
+        for name in ("position_mean", "weight_mean", "weight_std", "log_gamma_mean", "bias", "elbo"):
+            assert np.array_equal(here[name], there[name]), name
+
+
+def test_blending_is_exact_inside_and_seamless_across_borders(built: Path) -> None:
+    model = TiledModel(built / "model.npz", cache_tiles=3)
+    grid = model.grid
+    xmin, ymin, xmax, ymax = model.meta["data_bounds"]
+    raster = RasterGrid((xmin, ymin, xmax, ymax), 0.05)
+    xs, ys = (torch.as_tensor(a, dtype=torch.float32) for a in raster.axis_centres())
+    p, v = model.predict_grid(xs, ys)
+    p = p.numpy().astype(np.float64)
+    assert len(model._cache) <= 3 and (v.numpy() >= 0).all()
+    # Points and the raster agree.
+    gx, gy = np.meshgrid(xs.numpy()[::7], ys.numpy()[::5])
+    pts = torch.as_tensor(np.stack([gx.ravel(), gy.ravel()], 1), dtype=torch.float32)
+    pp, _ = model.predict(pts)
+    np.testing.assert_allclose(pp.numpy(), p[::5, ::7].ravel(), atol=2e-6)
+    # Where a tile's weight is one the map is that tile's own model.
+    index = max(model.tiles, key=lambda t: next(m["samples"] for m in model.meta["tiles"]["tiles"] if m["key"] == model.tiles[t]))
+    x0, y0, x1, y1 = grid.core(index)
+    inner = torch.tensor([[x0 + 0.5 * grid.size, y0 + 0.5 * grid.size], [x0 + grid.blend + 0.01, y1 - grid.blend - 0.01]])
+    tile, table = model.tile(index)
+    own, _ = tile.predict(inner, table)
+    mixed, _ = model.predict(inner)
+    np.testing.assert_allclose(mixed.numpy(), own.numpy(), atol=1e-6)
+    # No seam: the largest jump between neighbouring 0.05 m cells across tile borders (within the blend
+    # of an edge) is no larger than inside tiles.
+    cx, cy = xs.numpy().astype(np.float64), ys.numpy().astype(np.float64)
+    mid_x, mid_y = (cx[1:] + cx[:-1]) / 2, (cy[1:] + cy[:-1]) / 2
+
+    def near_edge(c: np.ndarray, axis: int) -> np.ndarray:
+        rel = (c - grid.origin[axis]) / grid.size
+        return np.abs(rel - np.round(rel)) * grid.size <= grid.blend
+
+    jx = np.abs(np.diff(p, axis=1))                       # horizontal neighbours, (H, W-1)
+    jy = np.abs(np.diff(p, axis=0))                       # vertical neighbours, (H-1, W)
+    bx, by = near_edge(mid_x, 0)[None, :], near_edge(mid_y, 1)[:, None]
+    border = np.concatenate([jx[np.broadcast_to(bx, jx.shape)], jy[np.broadcast_to(by, jy.shape)]])
+    inside = np.concatenate([jx[np.broadcast_to(~bx & ~near_edge(cy, 1)[:, None], jx.shape)],
+                             jy[np.broadcast_to(~by & ~near_edge(cx, 0)[None, :], jy.shape)]])
+    assert border.size > 1000 and inside.size > 1000
+    assert border.max() <= inside.max()
+    model.close()
+
+
+def test_lazy_tiles_bound_memory(built: Path) -> None:
+    model = TiledModel(built / "model.npz", cache_tiles=1)
+    xmin, ymin, xmax, ymax = model.meta["data_bounds"]
+    xs = torch.linspace(xmin, xmax, 50)
+    for y in np.linspace(ymin, ymax, 12):
+        model.predict_grid(xs, torch.tensor([float(y)]))
+        assert len(model._cache) <= 1
+    assert model.loads >= len(model.tiles)
+    model.close()
+
+
+def test_inspect_shows_the_tiles(log: Path) -> None:
+    r = CliRunner().invoke(main, ["inspect", str(log), "--tile-size", "8", "--min-travel", "0.5"])
+    assert r.exit_code == 0, r.output
+    assert "tiles: " in r.output and "samples" in r.output and "keyframe" in r.output
+
+
+def test_unreachable_scheduler_is_an_error_line(log: Path, tmp_path: Path) -> None:
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    started = time.monotonic()
+    env = {**os.environ, "ABHM_TILES_CONNECT_TIMEOUT": "2"}
+    proc = subprocess.run([*ABHM, "build", str(log), "-o", str(tmp_path / "out"), "--tile-size", "7",
+                           "--scheduler", address], capture_output=True, text=True, env=env, timeout=60)
+    assert proc.returncode == 1
+    assert proc.stderr.startswith(f"Error: {address}: cannot reach the Dask scheduler within 2 s")
+    assert "Traceback" not in proc.stderr and time.monotonic() - started < 30
+    assert not (tmp_path / "out").exists()
+
+
+def test_dask_scheduler_and_worker_processes_give_the_same_model(built: Path, log: Path, tmp_path: Path) -> None:
+    """`dask scheduler` + `dask worker` in subprocesses; the tiles travel as bytes; bit-identical result."""
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)]
+    try:
+        procs.append(subprocess.Popen([str(BIN / "dask"), "worker", address, "--nworkers", "1", "--nthreads", "1",
+                                       "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                      start_new_session=True))
+        from distributed import Client
+
+        with Client(address, timeout=30) as client:
+            client.wait_for_workers(1, timeout=60)
+        settings = resolve_settings(None, {**FLAGS, "tiles.scheduler": address})
+        result = build_tiled([log], tmp_path / "remote", settings, progress=False)
+        assert result.address == address and result.workers == 1
+        local, remote = _posterior(built / "model.npz"), _posterior(tmp_path / "remote" / "model.npz")
+        assert local.keys() == remote.keys()
+        assert all(np.array_equal(local[k], remote[k]) for k in local)
+    finally:
+        for proc in reversed(procs):
+            os.killpg(proc.pid, signal.SIGTERM)
+        for proc in procs:
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=15)
+
+
+def test_worker_killed_mid_tile_is_retried_with_an_identical_result(built: Path) -> None:
+    from abhm_cli.config_tiles import TileSettings
+    from abhm_cli.tiled_build import Manifest
+    from abhm_cli.tiles import TileGrid
+
+    data = Manifest.load(built / "tiles" / "manifest.json").data
+    key = max(data["done"], key=lambda k: data["done"][k]["samples"])
+    settings = resolve_settings(None, {**FLAGS, "train.iterations": 250})
+    held = np.load(built / "tiles" / "held_out_scans.npy")
+    grid = TileGrid(data["grid"]["size"], data["grid"]["margin"])
+    task = _task(Engine(None, True, 1, "-"), built / "tiles", key, grid, settings, held, "kill-test")
+    with connect(TileSettings(workers=2)) as engine:
+        client = engine.client
+        future = client.submit(train_tile, task, key=task.key)
+        deadline = time.monotonic() + 60
+        victim = None
+        while victim is None and time.monotonic() < deadline:
+            victim = next((w for w, keys in client.processing().items() if task.key in keys), None)
+            time.sleep(0.05)
+        assert victim is not None, "the task never started"
+        time.sleep(0.3)                               # well inside the tile's training
+        pid = client.run(os.getpid, workers=[victim])[victim]
+        os.kill(pid, signal.SIGKILL)
+        result = future.result(timeout=120)
+        assert not future.cancelled()
+    reference = train_tile(task)
+    for name in ("position_mean", "weight_mean", "weight_std", "log_gamma_mean", "bias", "elbo"):
+        assert np.array_equal(result[name], reference[name]), name
+
+
+def test_client_killed_mid_build_resumes_only_unfinished_tiles(built: Path, log: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    manifest = out / "tiles" / "manifest.json"
+    proc = subprocess.Popen([*ABHM, "build", str(log), "-o", str(out), *CLI_FLAGS], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    done_at_kill = 0
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                import json
+
+                done_at_kill = len(json.loads(manifest.read_text())["done"])
+            except (OSError, ValueError, KeyError):
+                done_at_kill = 0
+            if done_at_kill:
+                break
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)          # the client and its LocalCluster's workers
+        proc.wait(timeout=30)
+    import json
+
+    state = json.loads(manifest.read_text())
+    finished = set(state["done"])
+    assert 1 <= len(finished) < len(state["tiles"]), "the kill must land mid-build"
+    assert not (out / "model.npz").exists()
+    before = {k: (out / "tiles" / "results" / f"{k}.npz").stat().st_mtime_ns for k in finished}
+    settings = resolve_settings(None, FLAGS, base=resolve_settings(None, {}).to_dict())
+    result = build_tiled([log], out, settings, resume=True, progress=False)
+    assert result.reused == len(finished) and result.trained == len(state["tiles"]) - len(finished)
+    assert all((out / "tiles" / "results" / f"{k}.npz").stat().st_mtime_ns == t for k, t in before.items())
+    local, resumed = _posterior(built / "model.npz"), _posterior(out / "model.npz")
+    assert local.keys() == resumed.keys()
+    assert all(np.array_equal(local[k], resumed[k]) for k in local)
+    assert {parse_tile_key(k) for k in state["tiles"]}
