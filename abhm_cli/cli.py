@@ -321,7 +321,7 @@ def _report_map(data: dict[str, Any]) -> None:
                                                            "mcap", "mcap-ros1"]), help="Default: from the suffix.")
 @click.option("--message", type=click.Choice(["laserscan", "pointcloud2"]), default="laserscan", show_default=True,
               help="ROS formats: the scan message type.")
-@click.option("--world", type=click.Choice(["rooms", "corridors", "clutter"]), default="rooms", show_default=True)
+@click.option("--world", type=click.Choice(["rooms", "corridors", "clutter", "warehouse"]), default="rooms", show_default=True)  # hook: tiles (issue 11): warehouse
 @click.option("--width", type=float, default=30.0, show_default=True)
 @click.option("--height", type=float, default=20.0, show_default=True)
 @click.option("--scans", type=int, default=300, show_default=True)

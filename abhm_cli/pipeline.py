@@ -320,7 +320,7 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
     from abhm_cli.formats.csv_scans import write_csv_scans
     from abhm_cli.formats.ground_truth import save_ground_truth
     from abhm_cli.formats.ros_write import write_ros_log
-    from abhm_cli.simulate import simulate
+    from abhm_cli.simulate import SimulationStream  # hook: tiles (issue 11): scans streamed out, memory bounded
 
     fmt = log_format or SUFFIX_FORMATS.get(out.suffix.lower()) or ("ros2-mcap" if not out.suffix else None)
     if fmt is None:
@@ -332,17 +332,18 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
     for path in (out, truth_file, truth_image):
         check_writable(path, force)
     settings.validate()
-    sim = simulate(settings)
+    sim = SimulationStream(settings)  # hook: tiles (issue 11)
     if out.is_dir() and force:
         shutil.rmtree(out)
     if fmt == "carmen":
-        write_carmen(out, sim.scans, kind="ROBOTLASER1")
+        write_carmen(out, iter(sim), kind="ROBOTLASER1")
     elif fmt == "csv":
-        write_csv_scans(out, sim.scans)
+        write_csv_scans(out, iter(sim))
     else:
-        write_ros_log(out, sim.scans, container=fmt, message=message)
-    save_ground_truth(truth_file, sim.truth)
-    render.save_image(render.grey_image(sim.truth.occupied.astype(np.float64)), truth_image)
+        write_ros_log(out, iter(sim), container=fmt, message=message)  # type: ignore[arg-type]
+    truth = sim.truth()
+    save_ground_truth(truth_file, truth)
+    render.save_image(render.grey_image(truth.occupied.astype(np.float64)), truth_image)
     return [out, truth_file, truth_image]
 
 

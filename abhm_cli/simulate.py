@@ -20,6 +20,7 @@ e.g. the noise settings leaves the world and the path unchanged.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,7 +29,7 @@ from abhm_cli.errors import UsageError
 from abhm_cli.formats.ground_truth import Door, GroundTruth
 from abhm_cli.scan import Scan
 
-WORLDS = ("rooms", "corridors", "clutter")
+WORLDS = ("rooms", "corridors", "clutter", "warehouse")
 SCAN_PERIOD = 0.1                # seconds between scans (10 Hz)
 ROBOT_CLEARANCE = 0.22           # metres; 0.2 promised (a 0.4 m robot), the rest absorbs the sampling of segments
 ROBOT_RADIUS = 0.3               # moving discs keep this far (plus their radius) from the robot
@@ -48,6 +49,12 @@ DISC_RADIUS = (0.3, 0.5)
 DISC_SPEED = (0.5, 1.5)          # m/s
 DISC_TRAVEL = (3.0, 8.0)         # metres of straight segment (shortened to fit the free space)
 DISC_TRIES = 200
+RACK_DEPTH = 1.2                 # warehouse: a double-sided rack row
+AISLE_WIDTH = (2.6, 3.4)         # warehouse: between rack rows
+RACK_RUN = (16.0, 28.0)          # warehouse: metres of rack between cross aisles
+CROSS_AISLE = 4.0
+DOCK_DEPTH = 8.0                 # warehouse: open loading floor along the bottom wall, with pallets
+PLACE_STEP = 6.0                 # warehouse: tour stops along each aisle
 MIN_PLACES = 4                   # tour targets: random free spots are added up to this many
 MAX_CELLS = 25_000_000
 _EPS = 1e-9
@@ -135,33 +142,65 @@ class World:
 
 def simulate(settings: SimulationSettings) -> Simulation:
     """Build the world, drive the robot through it and return its scans and the ground truth."""
-    settings.validate()
-    world_ss, path_ss, disc_ss, sensor_ss = np.random.SeedSequence(settings.seed).spawn(4)
-    world = build_world(settings, np.random.default_rng(world_ss))
-    res = world.resolution
-    clear = _clearance(world.occupied, res, cap=DISC_RADIUS[1] + 0.3)
-    path_rng = np.random.default_rng(path_ss)
-    tour = _plan_tour(world, clear, settings.scans, path_rng)
-    poses = _poses_along(tour, settings.scans, path_rng)
-    times = np.arange(settings.scans) * SCAN_PERIOD
-    discs = _place_discs(settings, poses, times, clear, res, np.random.default_rng(disc_ss))
+    stream = SimulationStream(settings)
+    scans = list(stream)
+    return Simulation(scans, stream.truth(), stream.discs)
 
-    angles = np.deg2rad(np.linspace(-settings.fov_deg / 2, settings.fov_deg / 2, settings.beams))
-    sensor = np.random.default_rng(sensor_ss)
-    dropped = sensor.random((settings.scans, settings.beams)) < settings.dropout
-    noise = sensor.normal(0.0, 1.0, (settings.scans, settings.beams)) * settings.range_noise
-    observed = np.zeros_like(world.occupied)
-    true_ranges = _cast_scans(world, poses, angles, times, discs, settings.max_range, ~dropped, observed)
-    ranges = _measure(true_ranges, noise, dropped, settings.max_range)
 
-    scans = [
-        Scan(i, float(times[i]), float(poses[i, 0]), float(poses[i, 1]), float(poses[i, 2]),
-             angles.copy(), ranges[i], max_range=settings.max_range, source="simulated")
-        for i in range(settings.scans)
-    ]
-    truth = GroundTruth(world.occupied.copy(), observed, res, (0.0, 0.0), settings.world, settings.seed,
-                        list(world.doors))
-    return Simulation(scans, truth, discs)
+class SimulationStream:
+    """``simulate`` scan by scan, for logs larger than memory: iterate it for the scans (cast
+    ``chunk`` scans at a time), then ``truth()`` gives the ground truth (its observed cells are
+    complete once every scan was cast). Memory: the world rasters, the poses (24 bytes a scan) and
+    one bit per beam (the dropouts, drawn up front to keep the random streams of ``simulate``), never
+    the scans. The scans equal ``simulate``'s for the same settings, whatever ``chunk``.
+    """
+
+    def __init__(self, settings: SimulationSettings, chunk: int = 1024) -> None:
+        settings.validate()
+        self.settings = settings
+        self.chunk = max(1, chunk)
+        world_ss, path_ss, disc_ss, sensor_ss = np.random.SeedSequence(settings.seed).spawn(4)
+        self.world = build_world(settings, np.random.default_rng(world_ss))
+        res = self.world.resolution
+        clear = _clearance(self.world.occupied, res, cap=DISC_RADIUS[1] + 0.3)
+        path_rng = np.random.default_rng(path_ss)
+        tour = _plan_tour(self.world, clear, settings.scans, path_rng)
+        self.poses = _poses_along(tour, settings.scans, path_rng)
+        self.times = np.arange(settings.scans) * SCAN_PERIOD
+        self.discs = _place_discs(settings, self.poses, self.times, clear, res, np.random.default_rng(disc_ss))
+        del clear
+        self.angles = np.deg2rad(np.linspace(-settings.fov_deg / 2, settings.fov_deg / 2, settings.beams))
+        self._sensor = np.random.default_rng(sensor_ss)
+        # simulate() drew every dropout before any noise: the same order here, the dropouts packed.
+        self._dropped = [np.packbits(self._sensor.random((min(self.chunk, settings.scans - lo), settings.beams))
+                                     < settings.dropout, axis=1)
+                         for lo in range(0, settings.scans, self.chunk)]
+        self.observed = np.zeros_like(self.world.occupied)
+        self._cast = 0
+
+    def __iter__(self) -> Iterator[Scan]:
+        if self._cast:
+            raise RuntimeError("a SimulationStream is iterated once")
+        st = self.settings
+        for k, lo in enumerate(range(0, st.scans, self.chunk)):
+            hi = min(lo + self.chunk, st.scans)
+            dropped = np.unpackbits(self._dropped[k], axis=1, count=st.beams).astype(bool)
+            self._dropped[k] = np.zeros(0, np.uint8)
+            noise = self._sensor.normal(0.0, 1.0, (hi - lo, st.beams)) * st.range_noise
+            true_ranges = _cast_scans(self.world, self.poses[lo:hi], self.angles, self.times[lo:hi], self.discs,
+                                      st.max_range, ~dropped, self.observed)
+            ranges = _measure(true_ranges, noise, dropped, st.max_range)
+            for i in range(lo, hi):
+                p = self.poses[i]
+                yield Scan(i, float(self.times[i]), float(p[0]), float(p[1]), float(p[2]), self.angles.copy(),
+                           ranges[i - lo], max_range=st.max_range, source="simulated")
+            self._cast = hi
+
+    def truth(self) -> GroundTruth:
+        if self._cast < self.settings.scans:
+            raise RuntimeError("the ground truth is complete only after every scan was cast")
+        return GroundTruth(self.world.occupied.copy(), self.observed, self.world.resolution, (0.0, 0.0),
+                           self.settings.world, self.settings.seed, list(self.world.doors))
 
 
 # ---------------------------------------------------------------------------------------- worlds
@@ -169,7 +208,8 @@ def simulate(settings: SimulationSettings) -> Simulation:
 
 def build_world(settings: SimulationSettings, rng: np.random.Generator) -> World:
     """The static world of ``settings.world`` (``simulate`` seeds ``rng`` from its world stream)."""
-    builders = {"rooms": _rooms_world, "corridors": _corridors_world, "clutter": _clutter_world}
+    builders = {"rooms": _rooms_world, "corridors": _corridors_world, "clutter": _clutter_world,
+                "warehouse": _warehouse_world}
     return builders[settings.world](settings, rng)
 
 
@@ -328,6 +368,43 @@ def _clutter_world(settings: SimulationSettings, rng: np.random.Generator) -> Wo
     step = 4.0
     places = [(float(x), float(y)) for x in np.arange(OUTER_WALL + 2.0, w - OUTER_WALL, step)
               for y in np.arange(OUTER_WALL + 2.0, h - OUTER_WALL, step)]
+    return World(grid, res, places)
+
+
+def _warehouse_world(settings: SimulationSettings, rng: np.random.Generator) -> World:
+    """A hall of rack rows along x separated by aisles, cut by cross aisles shared by every row, and
+    an open loading floor with pallets along the bottom wall (sized for 200 m x 200 m and more)."""
+    grid, res = _solid(settings), settings.resolution
+    w, h = settings.width, settings.height
+    _carve(grid, res, (OUTER_WALL, OUTER_WALL, w - OUTER_WALL, h - OUTER_WALL))
+    dock = min(DOCK_DEPTH, 0.25 * (h - 2 * OUTER_WALL))
+    runs: list[tuple[float, float]] = []            # rack spans along x, the same in every row
+    x = OUTER_WALL + CROSS_AISLE
+    while x + 2.0 <= w - OUTER_WALL - CROSS_AISLE:
+        length = min(rng.uniform(*RACK_RUN), w - OUTER_WALL - CROSS_AISLE - x)
+        runs.append((x, x + length))
+        x += length + CROSS_AISLE
+    places: list[tuple[float, float]] = []
+    y = OUTER_WALL + dock
+    aisles = []
+    while True:
+        aisle = rng.uniform(*AISLE_WIDTH)
+        if y + aisle + RACK_DEPTH + AISLE_WIDTH[0] > h - OUTER_WALL:
+            break
+        aisles.append(y + aisle / 2)
+        y += aisle
+        for x0, x1 in runs:
+            _paint(grid, res, (x0, y, x1, y + RACK_DEPTH), True, cover=True)
+        y += RACK_DEPTH
+    aisles.append((y + h - OUTER_WALL) / 2)
+    for k, yc in enumerate(aisles):
+        xs = np.arange(OUTER_WALL + 2.0, w - OUTER_WALL - 1.0, PLACE_STEP)
+        places += [(float(x), float(yc)) for x in (xs if k % 2 == 0 else xs[::-1])]
+    for _ in range(int((w - 2 * OUTER_WALL) * dock / 25)):  # pallets: one per 25 m^2 of loading floor
+        cx = rng.uniform(OUTER_WALL + 1.5, w - OUTER_WALL - 1.5)
+        cy = rng.uniform(OUTER_WALL + 1.5, OUTER_WALL + max(dock - 1.5, 1.6))
+        _stamp(grid, res, cx, cy, (rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.6), rng.uniform(0, math.pi)))
+    places += [(float(x), OUTER_WALL + dock / 2) for x in np.arange(OUTER_WALL + 2.0, w - OUTER_WALL, 2 * PLACE_STEP)]
     return World(grid, res, places)
 
 

@@ -343,3 +343,31 @@ def test_tiny_worlds_still_work() -> None:
 def test_default_run_shape() -> None:
     sim = simulate(SimulationSettings())
     assert len(sim.scans) == 300 and sim.scans[0].ranges.shape == (181,)
+
+
+def test_stream_equals_simulate_whatever_the_chunk() -> None:
+    """SimulationStream casts a few scans at a time (memory bounded in the log's length) and gives
+    simulate()'s scans and ground truth exactly."""
+    from abhm_cli.simulate import SimulationStream
+
+    settings = SimulationSettings(width=12, height=9, scans=37, seed=6, moving_objects=1)
+    whole = simulate(settings)
+    stream = SimulationStream(settings, chunk=5)
+    scans = list(stream)
+    assert len(scans) == 37
+    for a, b in zip(whole.scans, scans):
+        assert (a.index, a.t, a.x, a.y, a.theta) == (b.index, b.t, b.x, b.y, b.theta)
+        assert np.array_equal(a.ranges, b.ranges, equal_nan=True)
+    assert np.array_equal(stream.truth().observed, whole.truth.observed)
+    with pytest.raises(RuntimeError):
+        SimulationStream(settings).truth()
+
+
+def test_warehouse_world_has_rack_rows_and_aisles() -> None:
+    world = build_world(SimulationSettings(world="warehouse", width=60, height=40), np.random.default_rng(0))
+    occ = world.occupied
+    # Rack rows: rows of cells occupied over long runs, aisles between them free end to end.
+    inner = occ[10:-10, 10:-10]
+    run = inner.mean(axis=1)
+    assert (run > 0.5).sum() >= 5 * 20 and (run == 0).sum() >= 3 * 40
+    assert len(world.places) > 20

@@ -8,11 +8,12 @@ so that reading the log back through tf gives the laser poses again. See formats
 
 from __future__ import annotations
 
+import itertools  # hook: tiles (issue 11)
 import math
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator  # hook: tiles (issue 11): Iterable
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -55,7 +56,7 @@ def ros2_typestore() -> Any:
 
 def write_ros_log(
     path: Path,
-    scans: list[Scan],
+    scans: Iterable[Scan],  # hook: tiles (issue 11): streamed
     *,
     container: str,
     message: str = "laserscan",
@@ -107,13 +108,15 @@ class _Builder:
         self.types = store.types
         self.serialize: Callable[[object, str], Any] = store.serialize_ros1 if ros1 else store.serialize_cdr
 
-    def records(self, scans: list[Scan]) -> Iterator[Record]:
-        if not scans:
+    def records(self, scans: Iterable[Scan]) -> Iterator[Record]:
+        stream = iter(scans)  # hook: tiles (issue 11): any iterable of scans, streamed
+        head = next(stream, None)
+        if head is None:
             return
-        first = _nanoseconds(scans[0].t)
+        first = _nanoseconds(head.t)
         ox, oy, oyaw = self.offset
         yield TF_STATIC_TOPIC, first, self._tf(first, BASE_FRAME, LASER_FRAME, ox, oy, oyaw)
-        for scan in scans:
+        for scan in itertools.chain([head], stream):
             stamp = _nanoseconds(scan.t)
             bx, by, byaw = _base_from_laser(scan.x, scan.y, scan.theta, self.offset)
             yield TF_TOPIC, stamp, self._tf(stamp, ODOM_FRAME, BASE_FRAME, bx, by, byaw)
