@@ -113,6 +113,14 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def warm_worker() -> int:
+    """Run on every worker when the build connects: torch's optimiser pulls in torch._dynamo on first
+    use (about 2 s), which would otherwise land in the first tile's time."""
+    param = torch.nn.Parameter(torch.zeros(1))
+    torch.optim.Adam([param])
+    return os.getpid()
+
+
 @contextmanager
 def connect(settings: TileSettings) -> Iterator[Engine]:
     """A client of the scheduler at ``settings.scheduler``, or of an embedded LocalCluster."""
@@ -134,6 +142,7 @@ def connect(settings: TileSettings) -> Iterator[Engine]:
                                silence_logs=logging.ERROR)
         client = Client(cluster)
     try:
+        client.run(warm_worker)
         yield Engine(client, cluster is not None, workers, str(client.scheduler.address))
     finally:
         client.close()
@@ -168,6 +177,9 @@ def run_tiles(engine: Engine, tasks: list[TileTask], on_done: Callable[[TileTask
         except KilledWorker as exc:
             raise ClusterError(engine.address, f"tile {tile_key(task.index)}: every worker that took it died "
                                                f"({exc}); a tile may need more memory than a worker has") from None
+        except ImportError as exc:
+            raise ClusterError(engine.address, f"a worker cannot import abhm ({exc}): install the same abhm "
+                                               "(and constraints.txt) on every worker machine") from None
         except (OSError, TimeoutError) as exc:
             raise ClusterError(engine.address, f"lost the Dask scheduler during tile {tile_key(task.index)} "
                                                f"({exc.__class__.__name__}: {exc})") from None

@@ -2,7 +2,7 @@
 
 Exit codes (documented in the README):
     0  success
-    1  other failure (a bug, an I/O failure on output)
+    1  other failure (a bug, an I/O failure on output, a Dask cluster that cannot be reached)
     2  usage error (bad option, an existing output without --force)
     3  bad input (missing or unreadable file, unknown format, malformed content, no usable scans,
        a corrupt model)

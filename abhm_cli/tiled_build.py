@@ -248,13 +248,16 @@ def build_tiled(paths: list[Path], out_dir: Path, settings: Settings, *, force: 
         raise UsageError(manifest_path, "no tiled build to resume")
     if not resume and not force and out_dir.exists() and any(out_dir.iterdir()):
         raise UsageError(out_dir, "output directory is not empty (use --force to overwrite, --resume to continue)")
-    inputs = describe_inputs(paths)
+    for path in paths:
+        if not path.exists():
+            raise InputError(path, "no such file")
     margin = tile_margin(settings)
     manifest = Manifest.load(manifest_path) if resume else None
-    if manifest is not None and manifest.data["inputs"] != [i.sha256 for i in inputs]:
-        raise UsageError(out_dir, "--resume with different input files than the interrupted build")
-    # The cluster first: an unreachable scheduler fails before an hour of ingest, not after.
+    # The cluster first: an unreachable scheduler fails before the logs are hashed and read, not after.
     with connect(settings.tiles) as engine:
+        inputs = describe_inputs(paths)
+        if manifest is not None and manifest.data["inputs"] != [i.sha256 for i in inputs]:
+            raise UsageError(out_dir, "--resume with different input files than the interrupted build")
         if force and not resume and out_dir.exists():
             shutil.rmtree(tiles_dir, ignore_errors=True)
             for name in (MODEL_FILE, CONFIG_FILE, STATE_FILE):

@@ -35,3 +35,12 @@ train:
   threads: 0
 holdout:
   spec: none
+tiles:                 # tiled builds (README "Large maps")
+  size: null           # metres, or auto; null: one model over all data
+  margin: null         # metres of data around each tile; null: twice the kernel radius
+  scheduler: null      # tcp://HOST:PORT of a running Dask scheduler; null: an embedded LocalCluster
+  workers: 0           # LocalCluster worker processes; 0: one per core
+  connect_timeout: 10.0
+keyframes:             # keep a scan when the laser moved min_travel m or turned min_rotation_deg
+  min_travel: 0.0
+  min_rotation_deg: 0.0
