@@ -131,12 +131,15 @@ def intersect(a: Bounds, b: Bounds) -> Bounds | None:
 
 
 # -- memory estimate and the automatic size --------------------------------------------------------
-# Bytes a worker holds per unit while it trains a tile (measured against ru_maxrss of a worker on the
-# simulated warehouse, benchmarks/scale_tiles.py, and rounded up): a labelled point as shard record,
-# Samples column and trainer tensor; a free segment likewise; a hinge's parameters with their
-# gradients and two Adam moments; and what a worker process holds before its first tile.
-BYTES_PER_POINT = 96
-BYTES_PER_SEGMENT = 160
+# Bytes a worker holds while it trains a tile, counted from the arrays each unit lives in (not fitted):
+# a labelled point is a 33-byte shard record, its copy after the hold-out filter, 33 bytes of
+# LabelledPoints columns and 12 of trainer tensors; a free segment 48 + 48 bytes of records, 44 of
+# FreeSegments columns and 36 of trainer tensors; a hinge 48 bytes of parameters, as much again for
+# gradients, two Adam moments and the posterior copy. The base is what a warmed worker process
+# (python, torch, dask) held at its peak after small tiles: 396 MB in benchmarks/scale_tiles.py
+# --quick, rounded up.
+BYTES_PER_POINT = 112
+BYTES_PER_SEGMENT = 176
 BYTES_PER_HINGE = 256
 WORKER_BASE_BYTES = 450 << 20
 AUTO_SIZES = (5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 40.0, 60.0, 80.0, 120.0, 160.0, 240.0)

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
-import math
 import statistics
 import time
 from pathlib import Path

@@ -168,3 +168,34 @@ def test_auto_size_fits_the_budget(world_samples) -> None:
     # Two workers: a size that gives each a tile wins over a larger one.
     two = auto_tile_size(histogram, 0.35, 1.47, 64 << 30, 4)
     assert two is not None and two.tiles >= 4
+
+
+def test_tile_progress_shows_tiles_done_and_eta() -> None:
+    import io
+
+    from abhm_cli.progress import CountProgress
+
+    stream = io.StringIO()
+    bar = CountProgress(10, stream=stream, enabled=True)
+    bar.start -= 30.0                       # 30 s in, 3 of 10 tiles done: 70 s to go
+    bar.update(3)
+    bar.close()
+    text = stream.getvalue()
+    assert "3/10" in text and "ETA 0:01:10" in text
+    assert CountProgress(5, stream=io.StringIO()).text(0).endswith("ETA --:--")
+
+
+def test_inspect_auto_tile_size(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from abhm_cli.cli import main
+    from abhm_cli.formats.csv_scans import write_csv_scans
+
+    log = tmp_path / "w.csv"
+    write_csv_scans(log, simulate(SimulationSettings(width=16, height=11, scans=40, seed=2)).scans)
+    r = CliRunner().invoke(main, ["inspect", str(log), "--tile-size", "auto", "--workers", "2", "--json"])
+    assert r.exit_code == 0, r.output
+    import json
+
+    tiles = json.loads(r.output)["tiles"]
+    assert tiles["auto"].startswith("auto: ") and tiles["count"] >= 2 and tiles["size"] in (5.0, 7.5, 10.0, 15.0)
