@@ -340,7 +340,7 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
     elif fmt == "csv":
         write_csv_scans(out, iter(sim))
     else:
-        write_ros_log(out, iter(sim), container=fmt, message=message)  # type: ignore[arg-type]
+        write_ros_log(out, iter(sim), container=fmt, message=message)
     truth = sim.truth()
     save_ground_truth(truth_file, truth)
     render.save_image(render.grey_image(truth.occupied.astype(np.float64)), truth_image)

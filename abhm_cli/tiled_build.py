@@ -13,6 +13,28 @@
 4. **Assemble** ``DIR/model.npz`` tile by tile (``formats.tiled_model_npz``).
 
 This module sits beside ``pipeline`` (cli -> tiled_build -> pipeline -> model / formats).
+
+Decisions where issue 11 is silent (also in README "Large maps" and formats/model-npz.md):
+
+- The grid is anchored at (0, 0), not at the data, so tiles of different sessions would coincide;
+  a tile is trained when its region (core + margin) holds a sample.
+- Margin: twice the kernel radius by default, at least the radius; blend half-width margin / 2.
+- Each tile trains with the build's full train settings (steps, batch) as a standalone model: the
+  SVI work grows with the number of tiles (Intel at 15 m: 11 tiles, about 11x the work).
+- Hinges of a tile: its samples' extent plus ``model.bounds_margin``, clipped to its region (the
+  untiled rule, per tile).
+- Queries are the mixture of the tiles' predictive distributions under the blending weights; a
+  grid tile never trained answers the prior (E, Var of sigmoid(f), f ~ N(weight_mean, weight_var)).
+- The hold-out is drawn exactly as in an untiled build (same scans) and applied inside the tasks.
+- An embedded cluster gets shard paths, a remote one the shard bytes; two tasks per worker in flight.
+- Torch threads per task: ``train.threads``, else 1 (one per Dask thread).
+- Unreachable scheduler: exit code 1 (``ClusterError``), checked before the logs are hashed or read;
+  a malformed address is a settings error (2); Ctrl-C keeps the finished tiles (130).
+- ``--resume`` reuses the shards when inputs and ingest settings match, and each tile whose result
+  was trained with the same settings (scheduler, workers, timeouts, threads, checkpoint interval do
+  not count); a changed setting retrains only what it changes.
+- ``auto``: the largest of AUTO_SIZES whose densest tile fits memory_budget() / workers, has at most
+  AUTO_MAX_HINGES hinges and gives every worker a tile; one extra pass over the log.
 """
 
 from __future__ import annotations
