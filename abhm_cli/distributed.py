@@ -150,6 +150,15 @@ def connect(settings: TileSettings) -> Iterator[Engine]:
             cluster.close()
 
 
+def engine_of(client: Any) -> Engine:
+    """An Engine over a client the caller made (and closes), e.g. of a dask-jobqueue cluster. Its
+    workers read shard paths only when the scheduler is on this machine."""
+    address = str(client.scheduler.address)
+    local = address.startswith(("inproc://", "tcp://127.", "tcp://localhost"))
+    client.run(warm_worker)
+    return Engine(client, local, len(client.scheduler_info().get("workers", {})), address)
+
+
 def run_tiles(engine: Engine, tasks: list[TileTask], on_done: Callable[[TileTask, dict[str, np.ndarray]], None],
               window: int | None = None) -> None:
     """Run ``tasks`` with at most ``window`` (default 2 per worker) in flight; ``on_done`` is called in

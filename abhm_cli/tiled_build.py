@@ -44,6 +44,7 @@ import json
 import shutil
 import time
 from collections.abc import Iterator
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,7 +55,7 @@ import torch
 from abhm_cli import __version__
 from abhm_cli.atomic import atomic_open, atomic_path
 from abhm_cli.config import Settings, dump_yaml, parse_holdout
-from abhm_cli.distributed import RUN_INFO, Engine, TileTask, connect, default_workers, run_tiles
+from abhm_cli.distributed import RUN_INFO, Engine, TileTask, connect, default_workers, engine_of, run_tiles
 from abhm_cli.errors import AbhmError, InputError, UsageError
 from abhm_cli.formats.csv_points import read_points
 from abhm_cli.formats.ros import RosStats
@@ -262,7 +263,8 @@ class Manifest:
 
 
 def build_tiled(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool = False, resume: bool = False,
-                progress: bool | None = None) -> TiledBuildResult:
+                progress: bool | None = None, client: Any = None) -> TiledBuildResult:
+    """The tiled build; ``client``: a ``distributed.Client`` to use instead of ``settings.tiles``'s."""
     started = time.monotonic()
     tiles_dir = out_dir / TILES_DIR
     manifest_path = tiles_dir / MANIFEST
@@ -276,7 +278,7 @@ def build_tiled(paths: list[Path], out_dir: Path, settings: Settings, *, force: 
     margin = tile_margin(settings)
     manifest = Manifest.load(manifest_path) if resume else None
     # The cluster first: an unreachable scheduler fails before the logs are hashed and read, not after.
-    with connect(settings.tiles) as engine:
+    with (nullcontext(engine_of(client)) if client is not None else connect(settings.tiles)) as engine:
         inputs = describe_inputs(paths)
         if manifest is not None and manifest.data["inputs"] != [i.sha256 for i in inputs]:
             raise UsageError(out_dir, "--resume with different input files than the interrupted build")

@@ -60,12 +60,29 @@ def log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def built(log: Path) -> Path:
-    """One build on an embedded LocalCluster of two worker processes."""
+def cluster():
+    """An embedded LocalCluster of two worker processes, shared by the tests of this module."""
+    from abhm_cli.config_tiles import TileSettings
+
+    with connect(TileSettings(workers=2)) as engine:
+        yield engine
+
+
+@pytest.fixture(scope="module")
+def built(log: Path, cluster: Engine) -> Path:
+    """One build on the LocalCluster of two worker processes."""
     out = log.parent / "local"
-    result = build_tiled([log], out, resolve_settings(None, FLAGS), progress=False)
+    result = build_tiled([log], out, resolve_settings(None, FLAGS), progress=False, client=cluster.client)
     assert result.workers == 2 and result.trained == result.tiles >= 6 and result.reused == 0
     return out
+
+
+def test_build_starts_and_stops_its_own_local_cluster(log: Path, tmp_path: Path) -> None:
+    """Without a client, build_tiled starts LocalCluster(n_workers=2, processes=True) and closes it."""
+    settings = resolve_settings(None, {**FLAGS, "train.iterations": 5})
+    result = build_tiled([log], tmp_path / "own", settings, progress=False)
+    assert result.workers == 2 and result.address.startswith("tcp://127.0.0.1:")
+    assert open_model(tmp_path / "own" / "model.npz").meta["training"]["steps"] == 5
 
 
 def test_local_cluster_build_writes_one_tiled_model(built: Path, log: Path) -> None:
@@ -207,8 +224,7 @@ def test_dask_scheduler_and_worker_processes_give_the_same_model(built: Path, lo
                 proc.wait(timeout=15)
 
 
-def test_worker_killed_mid_tile_is_retried_with_an_identical_result(built: Path) -> None:
-    from abhm_cli.config_tiles import TileSettings
+def test_worker_killed_mid_tile_is_retried_with_an_identical_result(built: Path, cluster: Engine) -> None:
     from abhm_cli.tiled_build import Manifest
     from abhm_cli.tiles import TileGrid
 
@@ -218,26 +234,27 @@ def test_worker_killed_mid_tile_is_retried_with_an_identical_result(built: Path)
     held = np.load(built / "tiles" / "held_out_scans.npy")
     grid = TileGrid(data["grid"]["size"], data["grid"]["margin"])
     task = _task(Engine(None, True, 1, "-"), built / "tiles", key, grid, settings, held, "kill-test")
-    with connect(TileSettings(workers=2)) as engine:
-        client = engine.client
-        future = client.submit(train_tile, task, key=task.key)
-        deadline = time.monotonic() + 60
-        victim = None
-        while victim is None and time.monotonic() < deadline:
-            victim = next((w for w, keys in client.processing().items() if task.key in keys), None)
-            time.sleep(0.05)
-        assert victim is not None, "the task never started"
-        time.sleep(0.3)                               # well inside the tile's training
-        pid = client.run(os.getpid, workers=[victim])[victim]
-        os.kill(pid, signal.SIGKILL)
-        result = future.result(timeout=120)
-        assert not future.cancelled()
+    client = cluster.client
+    future = client.submit(train_tile, task, key=task.key)
+    deadline = time.monotonic() + 60
+    victim = None
+    while victim is None and time.monotonic() < deadline:
+        victim = next((w for w, keys in client.processing().items() if task.key in keys), None)
+        time.sleep(0.05)
+    assert victim is not None, "the task never started"
+    time.sleep(0.3)                               # well inside the tile's training
+    pid = client.run(os.getpid, workers=[victim])[victim]
+    os.kill(pid, signal.SIGKILL)
+    result = future.result(timeout=120)
+    assert victim not in client.who_has(future)[future.key]   # it ran again on another worker
+    client.wait_for_workers(2, timeout=60)        # the nanny restarted the killed one
     reference = train_tile(task)
     for name in ("position_mean", "weight_mean", "weight_std", "log_gamma_mean", "bias", "elbo"):
         assert np.array_equal(result[name], reference[name]), name
 
 
-def test_client_killed_mid_build_resumes_only_unfinished_tiles(built: Path, log: Path, tmp_path: Path) -> None:
+def test_client_killed_mid_build_resumes_only_unfinished_tiles(built: Path, log: Path, tmp_path: Path,
+                                                                cluster: Engine) -> None:
     out = tmp_path / "killed"
     manifest = out / "tiles" / "manifest.json"
     proc = subprocess.Popen([*ABHM, "build", str(log), "-o", str(out), *CLI_FLAGS], stdout=subprocess.DEVNULL,
@@ -266,7 +283,7 @@ def test_client_killed_mid_build_resumes_only_unfinished_tiles(built: Path, log:
     assert not (out / "model.npz").exists()
     before = {k: (out / "tiles" / "results" / f"{k}.npz").stat().st_mtime_ns for k in finished}
     settings = resolve_settings(None, FLAGS, base=resolve_settings(None, {}).to_dict())
-    result = build_tiled([log], out, settings, resume=True, progress=False)
+    result = build_tiled([log], out, settings, resume=True, progress=False, client=cluster.client)
     assert result.reused == len(finished) and result.trained == len(state["tiles"]) - len(finished)
     assert all((out / "tiles" / "results" / f"{k}.npz").stat().st_mtime_ns == t for k, t in before.items())
     local, resumed = _posterior(built / "model.npz"), _posterior(out / "model.npz")
