@@ -41,7 +41,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import queue
 import shutil
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import nullcontext
@@ -149,6 +151,45 @@ def _batches(scans: Iterator[Scan], size: int) -> Iterator[list[Scan]]:
         yield batch
 
 
+_END = object()
+
+
+def _prefetched(batches: Iterator[list[Scan]], depth: int = 2) -> Iterator[list[Scan]]:
+    """``batches`` read in a background thread: decoding (mostly Python) overlaps the sampler and
+    the routing (large numpy calls that release the GIL). Order kept; a reader's error re-raised."""
+    out: queue.Queue[object] = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(item: object) -> bool:
+        while not stop.is_set():
+            try:
+                out.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for batch in batches:
+                if not put(batch):
+                    return
+            put(_END)
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer
+            put(exc)
+
+    reader = threading.Thread(target=produce, name="abhm-tile-reader", daemon=True)
+    reader.start()
+    try:
+        while (item := out.get()) is not _END:
+            if isinstance(item, BaseException):
+                raise item
+            yield item  # type: ignore[misc]
+    finally:
+        stop.set()
+        reader.join(timeout=5)
+
+
 @dataclass
 class Ingest:
     counts: dict[TileIndex, TileCounts]
@@ -165,7 +206,7 @@ def _stream(inputs: list[InputFile], settings: Settings, stats: SampleStats, sin
     scan_inputs = [i for i in inputs if i.format != "csv-points"]
     if scan_inputs:
         ros_stats, dropped = RosStats(), {}
-        for batch in _batches(iter_scans(scan_inputs, settings, ros_stats, dropped), INGEST_BATCH):
+        for batch in _prefetched(_batches(iter_scans(scan_inputs, settings, ros_stats, dropped), INGEST_BATCH)):
             offset = batch[0].index
             for k, scan in enumerate(batch):
                 scan.index = k                      # build_samples counts each batch from 0
@@ -286,12 +327,20 @@ def build_tiled(paths: list[Path], out_dir: Path, settings: Settings, *, force: 
             shutil.rmtree(tiles_dir, ignore_errors=True)
             for name in (MODEL_FILE, CONFIG_FILE, STATE_FILE):
                 (out_dir / name).unlink(missing_ok=True)
+        created = not out_dir.exists()
         out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            manifest = _ingest_phase(inputs, settings, margin, engine.workers, tiles_dir, manifest)
+        except BaseException:
+            if not resume:                     # nothing half-written: bad input leaves no shards behind
+                shutil.rmtree(tiles_dir, ignore_errors=True)
+                if created and not any(out_dir.iterdir()):
+                    out_dir.rmdir()
+            raise
         with atomic_open(out_dir / CONFIG_FILE) as handle:
             handle.write(dump_yaml(settings))
         with atomic_open(out_dir / STATE_FILE) as handle:
             json.dump({"inputs": [i.to_dict() for i in inputs], "tiled": True}, handle, indent=2)
-        manifest = _ingest_phase(inputs, settings, margin, engine.workers, tiles_dir, manifest)
         data = manifest.data
         grid = TileGrid(float(data["grid"]["size"]), float(data["grid"]["margin"]), tuple(data["grid"]["origin"]))  # type: ignore[arg-type]
         held = np.load(tiles_dir / "held_out_scans.npy", allow_pickle=False)

@@ -192,6 +192,16 @@ def test_unreachable_scheduler_is_an_error_line(log: Path, tmp_path: Path) -> No
     assert not (tmp_path / "out").exists()
 
 
+def test_bad_input_leaves_nothing_behind(tmp_path: Path, golden: Path, cluster: Engine) -> None:
+    from abhm_cli.errors import InputError
+
+    out = tmp_path / "bad"
+    with pytest.raises(InputError, match="not a number"):
+        build_tiled([golden / "carmen_bad_number.log"], out, resolve_settings(None, FLAGS), progress=False,
+                    client=cluster.client)
+    assert not out.exists()
+
+
 def test_dask_scheduler_and_worker_processes_give_the_same_model(built: Path, log: Path, tmp_path: Path) -> None:
     """`dask scheduler` + `dask worker` in subprocesses; the tiles travel as bytes; bit-identical result."""
     port = _free_port()
