@@ -199,3 +199,42 @@ def test_inspect_auto_tile_size(tmp_path: Path) -> None:
 
     tiles = json.loads(r.output)["tiles"]
     assert tiles["auto"].startswith("auto: ") and tiles["count"] >= 2 and tiles["size"] in (5.0, 7.5, 10.0, 15.0)
+
+
+def _peak_bytes(run) -> int:
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        run()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_ingest_memory_does_not_grow_with_the_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Shards are written batch by batch: 4x the scans, about the same peak memory."""
+    from abhm_cli import tiled_build
+    from abhm_cli.formats.csv_scans import write_csv_scans
+    from abhm_cli.pipeline import describe_inputs
+
+    monkeypatch.setattr(tiled_build, "INGEST_BATCH", 40)
+    peaks = []
+    for scans in (120, 480):
+        log = tmp_path / f"w{scans}.csv"
+        write_csv_scans(log, simulate(SimulationSettings(width=16, height=11, scans=scans, seed=1)).scans)
+        inputs = describe_inputs([log])
+        grid = TileGrid(6.0, 1.47)
+        peaks.append(_peak_bytes(lambda: tiled_build.ingest(inputs, Settings(), grid, tmp_path / f"s{scans}")))
+    assert peaks[1] < 1.5 * peaks[0], peaks
+
+
+def test_simulation_stream_memory_does_not_grow_with_the_scans() -> None:
+    from abhm_cli.simulate import SimulationStream
+
+    def run(scans: int) -> None:
+        for _ in SimulationStream(SimulationSettings(width=16, height=11, scans=scans, beams=361, seed=1), chunk=50):
+            pass
+
+    small, large = _peak_bytes(lambda: run(150)), _peak_bytes(lambda: run(600))
+    assert large < 1.3 * small, (small, large)
