@@ -136,7 +136,7 @@ def intersect(a: Bounds, b: Bounds) -> Bounds | None:
 # LabelledPoints columns and 12 of trainer tensors; a free segment 48 + 48 bytes of records, 44 of
 # FreeSegments columns and 36 of trainer tensors; a hinge 48 bytes of parameters, as much again for
 # gradients, two Adam moments and the posterior copy. The base is what a warmed worker process
-# (python, torch, dask) held at its peak after small tiles: 396 MB in benchmarks/scale_tiles.py
+# (python, torch, dask) held at its peak after small tiles: 367-396 MB in benchmarks/scale_tiles.py
 # --quick, rounded up.
 BYTES_PER_POINT = 112
 BYTES_PER_SEGMENT = 176
