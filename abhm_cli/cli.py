@@ -158,6 +158,10 @@ def _ros_flags(kwargs: dict[str, Any]) -> dict[str, Any]:
     return {f"{name}.{setting.name}": kwargs.pop(setting.name) for name, setting in READER_SETTINGS}
 
 
+# -- hook: tiles (issue 11) -------------------------------------------------------------------------
+from abhm_cli.cli_tiles import TILE_FLAG_NAMES, _build_tiled, _inspect_tiles, _tile_flags, tile_options  # noqa: E402
+
+
 @click.group(cls=AbhmGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="abhm")
 def main() -> None:
@@ -175,6 +179,7 @@ FLAG_NAMES = {
     "model.aggregation_lengthscales": "--aggregate", "train.batch_size": "--batch-size", "train.threads": "--threads",
     "samples.free_per_metre": "--free-per-metre",
     **{f"{name}.{f.name}": "--" + f.name.replace("_", "-") for name, f in READER_SETTINGS},
+    **TILE_FLAG_NAMES,  # hook: tiles (issue 11)
 }
 
 
@@ -205,6 +210,7 @@ def _sample_flags(max_range: float | None, seed: int | None) -> dict[str, Any]:
 @click.option("--threads", type=int, help="Torch CPU threads (0: torch's default).")
 @click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.npz.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output directory.")
+@tile_options  # hook: tiles (issue 11)
 @ros_options
 @handle_errors
 def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spacing: float | None,
@@ -228,9 +234,12 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
         "train.batch_size": batch_size,
         "train.threads": threads,
         **_ros_flags(ros),
+        **_tile_flags(ros),  # hook: tiles (issue 11)
     }
     base = pipeline.stored_settings(out_dir) if resume else None
     settings = _settings(config, flags, base)
+    if settings.tiles.enabled:  # hook: tiles (issue 11)
+        return _build_tiled(list(logs), out_dir, settings, force=force, resume=resume)
     result = pipeline.build(list(logs), out_dir, settings, force=force, resume=resume,
                             progress=Progress(settings.train.iterations or 0))
     _report_input(result.sample_stats)
@@ -377,7 +386,7 @@ def _report_map(data: dict[str, Any]) -> None:
                                                            "mcap", "mcap-ros1"]), help="Default: from the suffix.")
 @click.option("--message", type=click.Choice(["laserscan", "pointcloud2"]), default="laserscan", show_default=True,
               help="ROS formats: the scan message type.")
-@click.option("--world", type=click.Choice(["rooms", "corridors", "clutter"]), default="rooms", show_default=True)
+@click.option("--world", type=click.Choice(["rooms", "corridors", "clutter", "warehouse"]), default="rooms", show_default=True)  # hook: tiles (issue 11): warehouse
 @click.option("--width", type=float, default=30.0, show_default=True)
 @click.option("--height", type=float, default=20.0, show_default=True)
 @click.option("--scans", type=int, default=300, show_default=True)
@@ -407,14 +416,19 @@ def simulate(out: Path, log_format: str | None, message: str, world: str, width:
 @input_files
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable report on stdout.")
 @click.option("--config", type=click.Path(path_type=Path), help="YAML settings file.")
+@tile_options  # hook: tiles (issue 11)
 @ros_options
 @handle_errors
 def inspect(logs: tuple[Path, ...], as_json: bool, config: Path | None, **ros: Any) -> None:
     """What is in LOGS for mapping: topics, scan geometry, frames, the poses build would use, warnings."""
     from abhm_cli import pipeline
 
-    report = pipeline.inspect(list(logs), _settings(config, _ros_flags(ros)))
-    click.echo(json.dumps(report, indent=2, default=str) if as_json else pipeline.format_inspection(report), )
+    settings = _settings(config, {**_ros_flags(ros), **_tile_flags(ros)})  # hook: tiles (issue 11)
+    report = pipeline.inspect(list(logs), settings)
+    text = None if as_json else pipeline.format_inspection(report)
+    if settings.tiles.enabled:  # hook: tiles (issue 11)
+        report, text = _inspect_tiles(list(logs), settings, report, text)
+    click.echo(json.dumps(report, indent=2, default=str) if as_json else text)
 
 
 def run() -> None:

@@ -11,6 +11,7 @@ import dataclasses
 import difflib
 import math
 import os
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -20,6 +21,7 @@ from typing import Any, Mapping
 
 import yaml
 
+from abhm_cli.config_tiles import TILE_RULES, KeyframeSettings, TileSettings, check_tiles  # hook: tiles (issue 11)
 from abhm_cli.errors import InputError, UsageError
 
 PLACEMENTS = ("data", "grid", "mc", "halton", "ghalton", "sobol")
@@ -171,6 +173,8 @@ class Settings:
     model: ModelSettings = field(default_factory=ModelSettings)
     train: TrainSettings = field(default_factory=TrainSettings)
     holdout: HoldoutSettings = field(default_factory=HoldoutSettings)
+    tiles: TileSettings = field(default_factory=TileSettings)              # hook: tiles (issue 11)
+    keyframes: KeyframeSettings = field(default_factory=KeyframeSettings)  # hook: tiles (issue 11)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -210,6 +214,7 @@ class Settings:
             given = label("ros.pose_source" if self.ros.pose_source != "auto" else "ros.pose_topic")
             raise UsageError(source, f"{label('input.poses')} gives the poses: drop {given}, which chooses among the "
                                      "log's own")
+        check_tiles(self.tiles, radius, source, label)  # hook: tiles (issue 11)
 
 
 # The prior lengthscale's default is this many hinge spacings (model/priors.py uses the same value).
@@ -228,6 +233,8 @@ class Rule:
     choices: tuple[str, ...] = ()
     optional: bool = False
     text: str = ""   # how the range reads in a message, when not "> low and <= high"
+    words: tuple[str, ...] = ()   # a text setting: these words, or a number in the range (tiles.size "auto")
+    pattern: str = ""             # a text setting: must match this regular expression (tiles.scheduler)
 
     def check(self, dotted: str, value: Any, source: str | None) -> None:
         if value is None:
@@ -235,23 +242,34 @@ class Rule:
                 raise UsageError(source, f"{dotted} must be set")
             return
         for item in value if isinstance(value, list) else [value]:
+            given = item
             if self.choices:
                 if item not in self.choices:
                     raise UsageError(source, f"{dotted} must be one of {', '.join(self.choices)}, not {item!r}")
                 continue
+            if isinstance(item, str) and (self.words or self.pattern):
+                if item in self.words or (self.pattern and re.fullmatch(self.pattern, item)):
+                    continue
+                try:
+                    item = float(item)
+                except ValueError:
+                    item = None
+                if item is None or self.pattern:
+                    raise UsageError(source, f"{dotted} must be {self.describe()}, not {given!r}")
             if isinstance(item, float) and not math.isfinite(item):
                 raise UsageError(source, f"{dotted} must be a finite number, not {item!r}")
             too_low = self.low is not None and (item <= self.low if self.open_low else item < self.low)
             too_high = self.high is not None and item > self.high
             if too_low or too_high:
-                raise UsageError(source, f"{dotted} must be {self.describe()}, not {item!r}")
+                raise UsageError(source, f"{dotted} must be {self.describe()}, not {given!r}")
 
     def describe(self) -> str:
         if self.text:
             return self.text
         low = "" if self.low is None else f"{'>' if self.open_low else '>='} {self.low:g}"
         high = "" if self.high is None else f"<= {self.high:g}"
-        return " and ".join(p for p in (low, high) if p)
+        numbers = " and ".join(p for p in (low, high) if p)
+        return " or ".join([f"a number {numbers}", *(repr(w) for w in self.words)]) if self.words else numbers
 
 
 POSITIVE = Rule(low=0, open_low=True)
@@ -283,6 +301,7 @@ RULES: dict[str, Rule] = {
     "train.seed": Rule(low=0, high=MAX_SEED, text="an integer in [0, 2**63 - 1]"),
     "train.threads": Rule(low=0, high=1024, text="an integer in [0, 1024] (0: torch's default)"),
 }
+RULES.update({dotted: Rule(**spec) for dotted, spec in TILE_RULES.items()})  # hook: tiles (issue 11)
 
 
 def _get(settings: Any, dotted: str) -> Any:

@@ -342,7 +342,10 @@ class Trainer:
         self.step = step + 1
         return {"step": float(self.step), "elbo": -loss.item(), "nll": nll.item(), "kl": kl.item()}
 
-    def train(self, progress: Progress | None = None, resume: bool = False) -> TrainResult:
+    def train(self, progress: Progress | None = None, resume: bool = False,
+              prefetch: bool | None = None) -> TrainResult:
+        """``prefetch``: prepare the next batch in a second thread (None: when there are two cores or
+        more; a tiled build's workers decide for themselves, abhm_cli/distributed.py)."""
         resumed_from = None
         if resume and self.checkpoint.exists():
             self.load_checkpoint()
@@ -355,8 +358,9 @@ class Trainer:
         previous_threads = torch.get_num_threads()
         if threads:
             torch.set_num_threads(threads)
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-batch") \
-            if (os.cpu_count() or 1) > 1 else None
+        if prefetch is None:
+            prefetch = (os.cpu_count() or 1) > 1
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-batch") if prefetch else None
         start = time.monotonic()
         if progress:
             progress.begin(self.step)
