@@ -1,16 +1,22 @@
-"""Tiled builds at scale: a simulated warehouse with >= 1e8 labelled samples, built on 1 and 2 workers.
+"""Tiled builds at scale: a simulated warehouse built with --tile-size on 1 and 2 workers.
 
     .venv/bin/python benchmarks/scale_tiles.py [--quick] [--workers-list 1,2] [--tile-size 25]
-        [--width 200 --height 200 --scans 25000 --beams 1081 --max-range 30] [--iterations 3000] [--keep DIR]
+        [--width 200 --height 200 --scans 25000 --beams 1081 --max-range 30] [--iterations N] [--keep DIR]
+
+The defaults are issue 11's size (a 200 m x 200 m warehouse, >= 1e8 labelled samples); that takes
+hours on a 2-core machine. ``--width 100 --height 60 --scans 1200`` is a size that finishes within
+about 15 minutes there (benchmarks/results/scale_tiles.md).
 
 1. ``abhm simulate --world warehouse`` (streamed: the log is written a chunk of scans at a time) as a
    ROS1 bag, in a child process (its time and peak memory).
 2. For each worker count: ``abhm build --tile-size`` on an embedded LocalCluster, in a child process
-   (the client): samples per second (labelled samples of the log / wall time of the build, and of
-   the ingest alone), peak memory of the client (VmHWM) and of every worker (``ru_maxrss`` at the end
-   of each tile's task: the worker process's peak so far), per-tile training time spread, and
-   scheduler overhead per task two ways: (wall x workers - sum of tile times) / tiles inside the
-   build (includes idle workers at the end), and 400 no-op tasks through the same kind of cluster.
+   (the client), default settings (``train.iterations`` null: each tile's step count from its own
+   samples) unless ``--iterations``: samples per second (labelled samples of the log / wall time of the
+   build, and of the ingest alone), peak memory of the client (VmHWM) and of every worker
+   (``ru_maxrss`` at the end of each tile's task: the worker process's peak so far), per-tile training
+   time spread, and scheduler overhead per task two ways: (wall x workers - sum of tile times) / tiles
+   inside the build (includes idle workers at the end), and 400 no-op tasks through the same kind of
+   cluster.
 3. Speed-up of the tile phase and of the whole build from 1 to 2 workers.
 4. An extrapolation to N machines of ``--workers-per-machine`` workers: serial ingest at the measured
    rate + the measured tile times scheduled longest-first on N x W workers + the measured overhead
@@ -18,15 +24,16 @@
    + the measured assembly. It rests on: tiles being independent (they are), per-core speed of the
    remote machines equal to this one's, the client's ingest staying serial, and the network figure.
 
-Results: benchmarks/results/scale_tiles{,_quick}.{json,md,png}. ``--quick`` (a 40 x 30 m warehouse,
-few steps) checks the script in about a minute; it is not a measurement. The full size takes hours
-on a 2-core machine (100 tiles of 3000 steps, twice); run it on a quiet machine.
+Results: benchmarks/results/scale_tiles{,_quick}.{json,md,png} (``--name`` for another stem).
+``--quick`` (a 40 x 30 m warehouse, few steps) checks the script in about a minute; it is not a
+measurement. Load averages are recorded around every phase: the machine may be shared.
 """
 
 from __future__ import annotations
 
 import argparse
 import heapq
+import os
 import json
 import statistics
 import time
@@ -54,11 +61,15 @@ def build_task(spec: dict[str, Any]) -> dict[str, Any]:
 
     settings = resolve_settings(None, spec["flags"])
     started = time.monotonic()
-    result = build_tiled([Path(spec["log"])], Path(spec["out"]), settings, force=True, progress=False)
+    result = build_tiled([Path(spec["log"])], Path(spec["out"]), settings, force=True, progress=False,
+                         keep_tiles=True)
     seconds = time.monotonic() - started
     manifest = json.loads((Path(spec["out"]) / "tiles" / "manifest.json").read_text())
     shards = sum(p.stat().st_size for p in (Path(spec["out"]) / "tiles" / "shards").glob("*.shard"))
+    steps = {t["key"]: t["steps"] for t in __import__("abhm_cli.pipeline", fromlist=["open_model"]).open_model(
+        result.model_path).meta["tiles"]["tiles"]}
     return {"seconds": seconds, "train_seconds": result.train_seconds, "ingest_seconds": manifest["ingest_seconds"],
+            "tile_steps": list(steps.values()),
             "client_peak_mb": c.peak_rss_mb(), "tile_seconds": result.tile_seconds,
             "worker_peak_mb": [r / 2**20 for r in result.peak_rss], "samples": result.samples,
             "train_samples": result.train_samples, "tiles": result.tiles, "hinges": result.hinges,
@@ -101,34 +112,41 @@ def main() -> int:
     parser.add_argument("--scans", type=int, default=None)
     parser.add_argument("--beams", type=int, default=None)
     parser.add_argument("--max-range", type=float, default=None)
-    parser.add_argument("--iterations", type=int, default=None, help="steps per tile (default 3000; quick: 30)")
+    parser.add_argument("--iterations", type=int, default=None,
+                        help="steps per tile (default: auto, from each tile's samples; quick: 30)")
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers-per-machine", type=int, default=2)
     parser.add_argument("--network-mb-s", type=float, default=117.0, help="assumed bandwidth for shipping shards")
     parser.add_argument("--keep", type=Path, help="keep the log and builds in this folder")
+    parser.add_argument("--name", help="results file stem (default scale_tiles, or scale_tiles_quick)")
     args = parser.parse_args()
     q = args.quick
     size = dict(width=args.width or (40.0 if q else 200.0), height=args.height or (30.0 if q else 200.0),
                 scans=args.scans or (200 if q else 25000), beams=args.beams or (181 if q else 1081),
                 max_range=args.max_range or (12.0 if q else 30.0), seed=args.seed)
     tile = args.tile_size or (10.0 if q else 25.0)
-    flags = {"tiles.size": str(tile), "train.iterations": args.iterations or (30 if q else 3000),
-             "train.seed": args.seed}
+    flags: dict[str, Any] = {"tiles.size": str(tile), "train.seed": args.seed}
+    if args.iterations or q:
+        flags["train.iterations"] = args.iterations or 30
     if args.batch_size or q:
         flags["train.batch_size"] = args.batch_size or 512
     workers_list = [int(w) for w in args.workers_list.split(",")]
-    name = "scale_tiles_quick" if q else "scale_tiles"
+    name = args.name or ("scale_tiles_quick" if q else "scale_tiles")
+    load: dict[str, list[float]] = {"start": list(os.getloadavg())}
 
     with c.workspace(args.keep) as work:
         log = work / "warehouse.bag"
         print(f"simulating {size} ...", flush=True)
         sim = c.run_in_child("scale_tiles", "simulate_task", {**size, "out": str(log)})
+        load["after simulate"] = list(os.getloadavg())
         runs = []
         for w in workers_list:
             print(f"building on {w} worker(s) ...", flush=True)
             runs.append(c.run_in_child("scale_tiles", "build_task", {"log": str(log), "out": str(work / f"build_{w}"),
                                                                       "flags": {**flags, "tiles.workers": w}}))
+            load[f"after {w} worker(s)"] = list(os.getloadavg())
+            print(f"  {runs[-1]['seconds']:.0f} s", flush=True)
         overhead = c.run_in_child("scale_tiles", "overhead_task", {"workers": max(workers_list), "tasks": 400})
 
     base = runs[0]
@@ -156,15 +174,17 @@ def main() -> int:
                 "cores as fast as this machine's; ingest serial on the client at the measured rate; every shard "
                 f"shipped once at {args.network_mb_s:g} MB/s (assumed); scheduler overhead per task as measured "
                 "with no-op tasks; assembly time as measured"),
-            "requirement_samples": ">= 1e8 labelled samples (full size only)",
+            "requirement_samples": ">= 1e8 labelled samples (full size only)", "load_average": load,
             "samples_ok": base["samples"] >= 1e8}
     md = [f"# Tiled builds at scale{' (quick: not a measurement)' if q else ''}", "",
           f"Warehouse {size['width']:g} x {size['height']:g} m, {size['scans']} scans x {size['beams']} beams, "
           f"range {size['max_range']:g} m: **{base['samples']:,} labelled samples**"
           f"{'' if base['samples'] >= 1e8 else ' (below the 1e8 of the full benchmark)'}; tiles of {tile:g} m, "
-          f"{base['tiles']} tiles, {base['hinges']:,} hinges, {flags['train.iterations']} steps per tile. "
+          f"{base['tiles']} tiles, {base['hinges']:,} hinges, {min(base['tile_steps'])}-{max(base['tile_steps'])} steps "
+          f"per tile ({'auto' if 'train.iterations' not in flags else '--iterations'}). "
           f"Simulation {sim['seconds']:.0f} s, peak {sim['peak_mb']:.0f} MB (streamed). Machine: "
-          f"{data['machine']['cpu']}, {data['machine']['cores']} cores.", ""]
+          f"{data['machine']['cpu']}, {data['machine']['cores']} cores, shared: load average (1 / 5 / 15 min) "
+          + "; ".join(f"{k} {v[0]:.2f} / {v[1]:.2f} / {v[2]:.2f}" for k, v in load.items()) + ".", ""]
     md += c.markdown_table(
         ["workers", "build s", "ingest s", "tiles s", "samples/s (build)", "samples/s (ingest)", "speed-up tiles",
          "speed-up build", "client peak MB", "worker peak MB (max)", "overhead s/task"],
