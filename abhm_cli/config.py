@@ -11,6 +11,7 @@ import dataclasses
 import difflib
 import math
 import os
+import re
 import textwrap
 import types
 import typing
@@ -21,6 +22,7 @@ from typing import Any, Mapping
 
 import yaml
 
+from abhm_cli.config_tiles import TILE_RULES, KeyframeSettings, TileSettings, check_tiles  # hook: tiles (issue 11)
 from abhm_cli.errors import InputError, UsageError
 
 PLACEMENTS = ("data", "grid", "mc", "halton", "ghalton", "sobol")
@@ -194,6 +196,8 @@ class Settings:
     holdout: HoldoutSettings = field(default_factory=HoldoutSettings)
     observation: ObservationSettings = field(default_factory=ObservationSettings)
     map: MapSettings = field(default_factory=MapSettings)
+    tiles: TileSettings = field(default_factory=TileSettings)              # hook: tiles (issue 11)
+    keyframes: KeyframeSettings = field(default_factory=KeyframeSettings)  # hook: tiles (issue 11)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -239,6 +243,7 @@ class Settings:
         frame = self.input.frame_id
         if not frame or frame != frame.strip() or any(c.isspace() for c in frame):
             raise UsageError(source, f"input.frame_id must be a frame name without spaces, not {frame!r}")
+        check_tiles(self.tiles, radius, source, label)  # hook: tiles (issue 11)
 
 
 # The prior lengthscale's default is this many hinge spacings (model/priors.py uses the same value).
@@ -258,6 +263,8 @@ class Rule:
     choices: tuple[str, ...] = ()
     optional: bool = False
     text: str = ""   # how the range reads in a message, when not "> low and <= high"
+    words: tuple[str, ...] = ()   # a text setting: these words, or a number in the range (tiles.size "auto")
+    pattern: str = ""             # a text setting: must match this regular expression (tiles.scheduler)
 
     def check(self, dotted: str, value: Any, source: str | None) -> None:
         if value is None:
@@ -265,23 +272,34 @@ class Rule:
                 raise UsageError(source, f"{dotted} must be set")
             return
         for item in value if isinstance(value, list) else [value]:
+            given = item
             if self.choices:
                 if item not in self.choices:
                     raise UsageError(source, f"{dotted} must be one of {', '.join(self.choices)}, not {item!r}")
                 continue
+            if isinstance(item, str) and (self.words or self.pattern):
+                if item in self.words or (self.pattern and re.fullmatch(self.pattern, item)):
+                    continue
+                try:
+                    item = float(item)
+                except ValueError:
+                    item = None
+                if item is None or self.pattern:
+                    raise UsageError(source, f"{dotted} must be {self.describe()}, not {given!r}")
             if isinstance(item, float) and not math.isfinite(item):
                 raise UsageError(source, f"{dotted} must be a finite number, not {item!r}")
             too_low = self.low is not None and (item <= self.low if self.open_low else item < self.low)
             too_high = self.high is not None and (item >= self.high if self.open_high else item > self.high)
             if too_low or too_high:
-                raise UsageError(source, f"{dotted} must be {self.describe()}, not {item!r}")
+                raise UsageError(source, f"{dotted} must be {self.describe()}, not {given!r}")
 
     def describe(self) -> str:
         if self.text:
             return self.text
         low = "" if self.low is None else f"{'>' if self.open_low else '>='} {self.low:g}"
         high = "" if self.high is None else f"{'<' if self.open_high else '<='} {self.high:g}"
-        return " and ".join(p for p in (low, high) if p)
+        numbers = " and ".join(p for p in (low, high) if p)
+        return " or ".join([f"a number {numbers}", *(repr(w) for w in self.words)]) if self.words else numbers
 
 
 POSITIVE = Rule(low=0, open_low=True)
@@ -319,6 +337,7 @@ RULES: dict[str, Rule] = {
     "map.max_variance": Rule(low=0, open_low=True, high=0.25, optional=True,
                              text="> 0 and <= 0.25 (the largest variance of a probability), or null"),
 }
+RULES.update({dotted: Rule(**spec) for dotted, spec in TILE_RULES.items()})  # hook: tiles (issue 11)
 
 
 # What every setting means: `abhm config --defaults` prints them with the defaults (a test checks
@@ -359,6 +378,14 @@ HELP: dict[str, str] = {
     "train.seed": "seed of samples, split, hinge placement and training",
     "train.threads": "torch CPU threads (0: one, with a second core preparing the next batch)",
     "holdout.spec": "none, or blocks:PCT:LEN: hold out PCT of the scans as random blocks of LEN consecutive scans",
+    "tiles.size": "build: square tiles of this many metres, each its own ABHM on a Dask cluster, or auto (from a "
+                  "memory estimate); null: one model over all the data",
+    "tiles.margin": "build: metres of data around each tile (null: twice the kernel radius; at least the radius)",
+    "tiles.scheduler": "build: tcp://HOST:PORT of a running Dask scheduler (null: an embedded LocalCluster)",
+    "tiles.workers": "build: worker processes of the embedded cluster (0: one per core)",
+    "tiles.connect_timeout": "build: seconds to reach the scheduler (and a worker) before giving up",
+    "keyframes.min_travel": "keep a scan only when the laser moved this many metres since the last kept one (or turned)",
+    "keyframes.min_rotation_deg": "... or turned this many degrees (0 and 0: every scan is kept)",
     "observation.resolution": "build: cell side (m) of the record of the cells the training beams observed, "
                               "stored in the model and read at any output resolution",
     "map.occupied_thresh": "predict / evaluate: p >= this reads occupied (a trinary YAML always says nav2's 0.65)",

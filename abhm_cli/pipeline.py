@@ -28,6 +28,8 @@ from abhm_cli.formats.csv_scans import CsvScansReader
 from abhm_cli.formats.checkpoint import OLD_FORMAT as OLD_CHECKPOINT_FORMAT
 from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.model_npz import SCHEMA_VERSION, check_model, load_model, save_model
+from abhm_cli.formats.tiled_model_npz import is_tiled  # hook: tiles (issue 11)
+from abhm_cli.keyframes import keyframes  # hook: keyframes (issue 11)
 from abhm_cli.ros import RosStats, is_ros_log, read_ros_scans
 from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import ISOLATED, hinge_bounds, make_model, plan_hinges
@@ -38,6 +40,7 @@ from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blo
 from abhm_cli.scan import Samples, Scan
 from abhm_cli.locking import LOCK_FILE, directory_lock
 from abhm_cli.read_scope import SCAN_FORMATS, ReadScope, read_scope
+from abhm_cli.tiled_model import TiledModel  # hook: tiles (issue 11)
 from abhm_cli.trajectory import PoseRecord
 from abhm_cli.train import Trainer, TrainingDiverged, TrainResult, history_array, likely_setting
 
@@ -98,8 +101,9 @@ def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats 
                scope: ReadScope | None = None) -> Iterator[Scan]:
     """Scans of every log, re-indexed 0.. across files: CARMEN / CSV logs in the order given, then
     all ROS logs merged in time; only those in the time window, with the trajectory's poses when
-    there is one. Recoverable damage (a text log cut mid-line) goes to ``warnings``; CARMEN / CSV
-    scans skipped (outside the window or the trajectory) are counted in ``skipped``."""
+    there is one, and only keyframes when ``settings.keyframes`` asks. Recoverable damage (a text log
+    cut mid-line) goes to ``warnings``; CARMEN / CSV scans skipped (outside the window or the
+    trajectory) and scans the keyframe filter dropped are counted in ``skipped``."""
     scope = scope if scope is not None else scope_of(inputs, settings)
     skipped = skipped if skipped is not None else {}
 
@@ -118,7 +122,7 @@ def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats 
         if warnings is not None:
             warnings.extend(w for w in scope.window.warnings if w not in warnings)
 
-    for index, scan in enumerate(sources()):
+    for index, scan in enumerate(keyframes(sources(), settings.keyframes, skipped)):  # hook: keyframes (issue 11)
         scan.index = index
         yield scan
 
@@ -140,6 +144,29 @@ def counted(scans: Iterator[Scan], progress: Progress | None, label: str = "read
         ticker.close()
 
 
+def read_scans(inputs: list[InputFile], settings: Settings, stats: SampleStats, poses: PoseRecord | None = None,
+               scope: ReadScope | None = None) -> Iterator[Scan]:
+    """The scans of every scan log among ``inputs`` (``iter_scans``), each one's pose recorded in
+    ``poses``; once the scans are exhausted, what the read skipped and warned about is in ``stats``
+    (``build`` samples them at once, a tiled build batch by batch)."""
+    ros_stats = RosStats()
+    text_warnings: list[str] = []
+    skipped: dict[str, int] = {}
+    scans = iter_scans(inputs, settings, ros_stats, text_warnings, skipped, scope)
+    yield from (poses.watch(scans) if poses is not None else scans)
+    stats.scans_skipped = dict(skipped)
+    if ros_stats.scan_topic:
+        stats.reader = ros_stats.summary()
+        for reason, count in ros_stats.skipped.items():
+            stats.scans_skipped[reason] = stats.scans_skipped.get(reason, 0) + count
+        stats.warnings = list(ros_stats.warnings)
+        if poses is not None:
+            poses.fixed_frame = ros_stats.fixed_frame
+            poses.frame = ros_stats.scan_frames[0] if ros_stats.scan_frames else None
+    stats.warnings = text_warnings + [w for w in stats.warnings if w not in text_warnings]
+    stats.frame_id = map_frame(inputs, settings, ros_stats.fixed_frame, stats.warnings)
+
+
 def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats,
                  poses: PoseRecord | None = None, scope: ReadScope | None = None,
                  progress: Progress | None = None) -> Samples:
@@ -148,24 +175,10 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
     scope = scope if scope is not None else scope_of(inputs, settings)
     parts = []
     if any(i.format != "csv-points" for i in inputs):
-        ros_stats = RosStats()
-        text_warnings: list[str] = []
-        skipped: dict[str, int] = {}
-        scans = counted(iter_scans(inputs, settings, ros_stats, text_warnings, skipped, scope), progress)
-        built = build_samples(poses.watch(scans) if poses is not None else scans, settings.samples, stats)
+        scans = counted(read_scans(inputs, settings, stats, poses, scope), progress)
+        built = build_samples(scans, settings.samples, stats)
         count_free(built, stats)
         parts.append(built)
-        stats.scans_skipped = dict(skipped)
-        if ros_stats.scan_topic:
-            stats.reader = ros_stats.summary()
-            for reason, count in ros_stats.skipped.items():
-                stats.scans_skipped[reason] = stats.scans_skipped.get(reason, 0) + count
-            stats.warnings = list(ros_stats.warnings)
-            if poses is not None:
-                poses.fixed_frame = ros_stats.fixed_frame
-                poses.frame = ros_stats.scan_frames[0] if ros_stats.scan_frames else None
-        stats.warnings = text_warnings + [w for w in stats.warnings if w not in text_warnings]
-        stats.frame_id = map_frame(inputs, settings, ros_stats.fixed_frame, stats.warnings)
     offset = stats.scans_read
     for item in inputs:
         if item.format == "csv-points":
@@ -251,10 +264,11 @@ def stored_settings(out_dir: Path) -> dict[str, Any] | None:
     return load_yaml(path) if path.exists() else None
 
 
-def resume_settings(out_dir: Path, given: Settings) -> Settings:
-    """The settings a ``--resume`` continues with: the stored ones, with ``RESUMABLE`` taken from
-    ``given`` (the command line, environment and --config resolved over the stored settings).
-    Anything else that differs is refused: a resumed posterior must be the one the build started."""
+def resume_settings(out_dir: Path, given: Settings, resumable: tuple[str, ...] = RESUMABLE) -> Settings:
+    """The settings a ``--resume`` continues with: the stored ones, with ``resumable`` (default
+    ``RESUMABLE``) taken from ``given`` (the command line, environment and --config resolved over the
+    stored settings). Anything else that differs is refused: a resumed posterior must be the one the
+    build started."""
     config = out_dir / CONFIG_FILE
     if not config.exists():
         raise UsageError(config, "missing: --resume continues with the stored settings and cannot without "
@@ -266,25 +280,25 @@ def resume_settings(out_dir: Path, given: Settings) -> Settings:
                                                "without it; start over with --force")
     if "settings" in state:
         recorded = Settings.from_dict(state["settings"], source=str(out_dir / STATE_FILE))
-        edited = [c for c in changed_settings(recorded, stored) if c[0] not in RESUMABLE]
+        edited = [c for c in changed_settings(recorded, stored) if c[0] not in resumable]
         if edited:
             raise UsageError(config, f"was edited after the build started ({edited[0][0]}: {edited[0][1]!r} -> "
                                      f"{edited[0][2]!r}); restore it, or start over with --force")
-    changed = [c for c in changed_settings(stored, given) if c[0] not in RESUMABLE]
+    changed = [c for c in changed_settings(stored, given) if c[0] not in resumable]
     if changed:
         name, old, new = changed[0]
         more = f" (and {len(changed) - 1} more)" if len(changed) > 1 else ""
         raise UsageError(out_dir, f"--resume keeps the build's settings, but {name} would change from {old!r} to "
-                                  f"{new!r}{more}; drop it (only {', '.join(RESUMABLE)} may change) or start over "
+                                  f"{new!r}{more}; drop it (only {', '.join(resumable)} may change) or start over "
                                   f"with --force")
-    for name in RESUMABLE:
+    for name in resumable:
         section, key = name.split(".")
         setattr(getattr(stored, section), key, getattr(getattr(given, section), key))
     stored.validate(str(config))
     return stored
 
 
-def _make_directory(path: Path) -> list[Path]:
+def make_build_directory(path: Path) -> list[Path]:
     """Create ``path`` (and its parents); the directories this call made, deepest first."""
     if path.exists() and not path.is_dir():
         raise UsageError(path, "exists and is not a directory")
@@ -302,7 +316,7 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     if resume and force:
         raise UsageError(out_dir, "--resume and --force exclude each other (continue, or start over)")
     settings.validate()  # every setting is checked before any input is read
-    created = _make_directory(out_dir)
+    created = make_build_directory(out_dir)
     try:
         with directory_lock(out_dir):
             for name in (*BUILD_FILES, OLD_CHECKPOINT_FILE):
@@ -313,7 +327,7 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
         raise
 
 
-def _own_files(out_dir: Path) -> list[Path]:
+def own_files(out_dir: Path) -> list[Path]:
     return [p for p in out_dir.iterdir() if p.name != LOCK_FILE and not is_temporary(p.name)]
 
 
@@ -326,7 +340,7 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
         settings = resume_settings(out_dir, settings)
         if not checkpoint.exists() and (out_dir / OLD_CHECKPOINT_FILE).exists():
             raise InputError(out_dir / OLD_CHECKPOINT_FILE, OLD_CHECKPOINT_FORMAT)
-    elif not force and _own_files(out_dir):
+    elif not force and own_files(out_dir):
         if (out_dir / CONFIG_FILE).exists() and not model_path.exists():
             raise UsageError(out_dir, "holds an unfinished build (no model.npz yet): continue it with --resume, "
                                       "or start over with --force")
@@ -334,7 +348,7 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
     inputs = describe_inputs(paths)
     scope = scope_of(inputs, settings)
     if resume:
-        _check_same_inputs(out_dir, inputs, scope)
+        check_same_inputs(out_dir, inputs, scope)
     stats = SampleStats()
     poses = PoseRecord()
     samples = load_samples(inputs, settings, stats, poses, scope, progress=progress)
@@ -507,7 +521,7 @@ def _read_state(out_dir: Path) -> dict[str, Any] | None:
     return state
 
 
-def _check_same_inputs(out_dir: Path, inputs: list[InputFile], scope: ReadScope) -> None:
+def check_same_inputs(out_dir: Path, inputs: list[InputFile], scope: ReadScope) -> None:
     state = _read_state(out_dir)
     if state is None:
         return
@@ -576,6 +590,9 @@ class LoadedModel:
 
 
 def open_model(path: Path) -> LoadedModel:
+    if is_tiled(path):  # hook: tiles (issue 11): a TiledModel answers what predict / evaluate ask of an ABHM
+        tiled = TiledModel(path)
+        return LoadedModel(path, tiled, tiled.meta, {"held_out_scans": tiled.held_out_scans()})  # type: ignore[arg-type]
     arrays, meta = load_model(path)
     try:
         priors = Priors(**meta["priors"])
@@ -625,7 +642,7 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
     from abhm_cli.formats.csv_scans import write_csv_scans
     from abhm_cli.formats.ground_truth import save_ground_truth
     from abhm_cli.ros import write_ros_log
-    from abhm_cli.simulate import simulate
+    from abhm_cli.simulate import SimulationStream  # hook: tiles (issue 11): scans streamed out, memory bounded
 
     fmt = log_format or SUFFIX_FORMATS.get(out.suffix.lower()) or ("ros2-mcap" if not out.suffix else None)
     if fmt is None:
@@ -634,25 +651,26 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
         raise UsageError(out, f"--message {message} needs a ROS format, not {fmt}")
     truth_file = truth_path_for(out)
     truth_image = truth_file.with_suffix(".png")
-    settings.validate()
+    settings.validate(streamed=True)  # hook: tiles (issue 11): the scans are streamed to the log
     directory = fmt in ("ros2-sqlite3", "ros2-mcap")
     if out.exists() and out.is_dir() != directory:
         what = "a directory; a {} log is a file" if out.is_dir() else "a file; a {} log is a directory"
         raise UsageError(out, f"exists and is {what.format(fmt)} (--force replaces only abhm's own outputs)")
     for path in (out, truth_file, truth_image):
         check_writable(path, force)
-    sim = simulate(settings)
+    sim = SimulationStream(settings)  # hook: tiles (issue 11)
     # One set: the log and its ground truth appear together or not at all. Over an existing
     # rosbag2 directory only the bag's own files are replaced (abhm_cli.ros.write).
     with OutputSet():
         if fmt == "carmen":
-            write_carmen(out, sim.scans, kind="ROBOTLASER1")
+            write_carmen(out, iter(sim), kind="ROBOTLASER1")
         elif fmt == "csv":
-            write_csv_scans(out, sim.scans)
+            write_csv_scans(out, iter(sim))
         else:
-            write_ros_log(out, sim.scans, container=fmt, message=message)
-        save_ground_truth(truth_file, sim.truth)
-        render.save_image(render.grey_image(sim.truth.occupied.astype(np.float64)), truth_image)
+            write_ros_log(out, iter(sim), container=fmt, message=message)
+        truth = sim.truth()
+        save_ground_truth(truth_file, truth)
+        render.save_image(render.grey_image(truth.occupied.astype(np.float64)), truth_image)
     return [out, truth_file, truth_image]
 
 

@@ -53,7 +53,8 @@ class ArrayHeader:
 class NpzReader:
     """An open ``.npz``; use as a context manager."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, max_entries: int = MAX_ENTRIES) -> None:
+        """``max_entries``: more is refused before any entry is read (a tiled model holds a few per tile)."""
         self.path = Path(path)
         try:
             self._zip = zipfile.ZipFile(self.path)
@@ -62,7 +63,7 @@ class NpzReader:
         except (ValueError, EOFError, NotImplementedError, RuntimeError, OverflowError, struct.error) as exc:
             raise NpzError(f"unreadable zip archive ({exc})") from None
         names = self._zip.namelist()
-        if len(names) > MAX_ENTRIES:
+        if len(names) > max_entries:
             self._zip.close()
             raise NpzError(f"{len(names)} entries in the archive, more than any abhm file holds")
         if len(set(names)) != len(names):
