@@ -356,7 +356,7 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
     base = pipeline.stored_settings(out_dir) if resume else None
     settings = _settings(config, flags, base)
     if settings.tiles.enabled:  # hook: tiles (issue 11)
-        return _build_tiled(list(logs), out_dir, settings, force=force, resume=resume)
+        return _build_tiled(list(logs), out_dir, settings, force=force, resume=resume, as_json=as_json)
     result = pipeline.build(list(logs), out_dir, settings, force=force, resume=resume,
                             progress=_progress("train", settings.train.iterations or 0))
     _report_input(result.sample_stats)

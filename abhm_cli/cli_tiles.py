@@ -45,7 +45,10 @@ def _info(message: str) -> None:
     click.echo(message, err=True)
 
 
-def _build_tiled(logs: list[Path], out_dir: Path, settings: Any, *, force: bool, resume: bool) -> None:
+def _build_tiled(logs: list[Path], out_dir: Path, settings: Any, *, force: bool, resume: bool,
+                 as_json: bool = False) -> None:
+    import json
+
     from abhm_cli.tiled_build import build_tiled
 
     result = build_tiled(logs, out_dir, settings, force=force, resume=resume)
@@ -65,7 +68,13 @@ def _build_tiled(logs: list[Path], out_dir: Path, settings: Any, *, force: bool,
           f"workers ({result.address}) in {result.train_seconds:.1f} s{timing}")
     _info(f"held out {result.held_out_scans} scans; trained on {result.train_samples} samples (tile margins "
           f"included) with {result.hinges} hinges; build {result.seconds:.1f} s")
-    click.echo(str(result.model_path))
+    observation = result.observation
+    _info(f"observed {observation['cells']:,} cells of {observation['resolution']:g} m "
+          f"({observation['area_m2']:.1f} m^2) in frame {result.frame_id}")
+    if as_json:
+        click.echo(json.dumps(result.summary(), indent=2, default=str))
+    else:
+        click.echo(str(result.model_path))
 
 
 def _inspect_tiles(logs: list[Path], settings: Any, report: dict[str, Any], text: str | None) -> tuple[dict[str, Any], str | None]:

@@ -38,6 +38,7 @@ from abhm_cli.config_tiles import TileSettings
 from abhm_cli.errors import AbhmError, ClusterError
 from abhm_cli.model.abhm import posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model, plan_hinges
+from abhm_cli.observation import observe_samples
 from abhm_cli.scan import Samples
 from abhm_cli.shards import read_shard, shard_samples
 from abhm_cli.tiles import Bounds, TileIndex, intersect, tile_key
@@ -117,17 +118,20 @@ class TileTask:
 
 
 def train_tile(task: TileTask) -> dict[str, np.ndarray]:
-    """The task: shard -> Samples (held-out scans removed) -> ``fit_tile``. A tile left without
-    samples by the hold-out returns only its counts."""
+    """The task: shard -> Samples (held-out scans removed) -> ``fit_tile``, plus the observation
+    record of the tile's samples (``observed_runs``: the cells its beams, clipped to its region,
+    observed; the client joins the tiles' records into the map's). A tile left without samples by
+    the hold-out returns only its counts."""
     points, segments = read_shard(task.shard)
     samples = shard_samples(points, segments, task.held)
     counts = np.array([len(samples), samples.occupied], dtype=np.int64)
     if len(samples) == 0:
         return {"counts": counts}
     started = time.monotonic()
+    settings = Settings.from_dict(task.settings, source="tile task")
     try:
-        arrays = fit_tile(samples, Settings.from_dict(task.settings, source="tile task"), task.seed, task.region,
-                          task.occupied_fraction)
+        arrays = fit_tile(samples, settings, task.seed, task.region, task.occupied_fraction)
+        arrays["observed_runs"] = observe_samples(samples, settings.observation.resolution).runs
     except AbhmError as exc:
         raise TileFailed(tile_key(task.index), exc.message, exc.exit_code) from None
     arrays["counts"] = counts

@@ -198,6 +198,27 @@ class ObservationRecord:
         return ObservationRecord(float(resolution), runs)
 
     @staticmethod
+    def union(resolution: float, parts: Iterable[np.ndarray]) -> "ObservationRecord":
+        """The record of every cell observed in any of ``parts`` (each the ``runs`` of a record at
+        ``resolution``, possibly overlapping, e.g. the tiles of a tiled build): memory follows the
+        runs, never the cells."""
+        runs = np.concatenate([np.asarray(p, dtype=np.int32).reshape(-1, 3) for p in parts] or
+                              [np.zeros((0, 3), dtype=np.int32)])
+        if runs.shape[0] == 0:
+            return ObservationRecord(float(resolution), runs)
+        starts, stops = _keys(runs[:, 0], runs[:, 1]), _keys(runs[:, 0], runs[:, 2])
+        order = np.lexsort((starts,))
+        starts, stops, rows = starts[order], stops[order], runs[order, 0]
+        reach = np.maximum.accumulate(stops)       # keys grow with the row, so this never crosses rows
+        new = np.ones(starts.size, dtype=bool)
+        new[1:] = starts[1:] > reach[:-1]          # a run that touches or overlaps the last one joins it
+        first = np.flatnonzero(new)
+        last = np.append(first[1:], starts.size) - 1
+        _, begin = _split_keys(starts[first])
+        _, end = _split_keys(reach[last])
+        return ObservationRecord(float(resolution), np.stack([rows[first], begin, end], axis=1).astype(np.int32))
+
+    @staticmethod
     def from_cells(resolution: float, cells: Iterable[tuple[int, int]]) -> "ObservationRecord":
         """From (row, column) pairs, in any order (tests and small tools)."""
         pairs = np.array(list(cells), dtype=np.int64).reshape(-1, 2)

@@ -592,7 +592,8 @@ class LoadedModel:
 def open_model(path: Path) -> LoadedModel:
     if is_tiled(path):  # hook: tiles (issue 11): a TiledModel answers what predict / evaluate ask of an ABHM
         tiled = TiledModel(path)
-        return LoadedModel(path, tiled, tiled.meta, {"held_out_scans": tiled.held_out_scans()})  # type: ignore[arg-type]
+        arrays = {"held_out_scans": tiled.held_out_scans(), "observed_runs": tiled.file.observation().runs}
+        return LoadedModel(path, tiled, tiled.meta, arrays)  # type: ignore[arg-type]
     arrays, meta = load_model(path)
     try:
         priors = Priors(**meta["priors"])

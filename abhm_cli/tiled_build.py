@@ -65,6 +65,7 @@ from abhm_cli.limits import format_bytes, memory_budget, require_memory
 from abhm_cli.locking import directory_lock
 from abhm_cli.model.abhm import gauss_hermite_sigmoid
 from abhm_cli.model.priors import derive_priors
+from abhm_cli.observation import ObservationRecord
 from abhm_cli.pipeline import (BUILD_FILES, CONFIG_FILE, MODEL_FILE, POSES_FILE, STATE_FILE, InputFile,
                                check_same_inputs, describe_inputs, make_build_directory, own_files, read_scans,
                                resume_settings, scope_of, sha256_of)
@@ -85,8 +86,11 @@ INGEST_BATCH = 2048
 MANIFEST_VERSION = 2
 # What --resume of a tiled build may change: how the build runs, never what it computes. They are
 # also left out of the fingerprint a finished tile is recorded with.
+# What --resume may change: how the tiles run, and what only the assembly reads (the frame of CARMEN /
+# CSV logs and the map settings). The observation resolution is not among them: the tiles record it.
 TILED_RESUMABLE = ("train.threads", "train.checkpoint_every", "tiles.scheduler", "tiles.workers",
-                   "tiles.connect_timeout")
+                   "tiles.connect_timeout", "input.frame_id", "map.occupied_thresh", "map.free_thresh",
+                   "map.min_observed_fraction", "map.max_variance")
 
 
 class TilesInterrupted(AbhmError):
@@ -117,6 +121,23 @@ class TiledBuildResult:
     tile_seconds: list[float] = field(default_factory=list)
     peak_rss: list[int] = field(default_factory=list)
     poses_written: int = 0
+    frame_id: str = ""
+    observation: dict[str, Any] = field(default_factory=dict)   # the record's summary, as in the model
+
+    def summary(self) -> dict[str, Any]:
+        """What ``build --tile-size ... --json`` prints (the untiled ``BuildResult.summary`` keys
+        where they mean the same, plus the tiles')."""
+        return {"model": str(self.model_path), "out_dir": str(self.out_dir), "frame_id": self.frame_id,
+                "samples": self.samples, "train_samples": self.train_samples,
+                "held_out_scans": self.held_out_scans, "hinges": self.hinges,
+                "training_seconds": round(self.train_seconds, 3), "seconds": round(self.seconds, 3),
+                "ingest_seconds": round(self.ingest_seconds, 3), "observation": self.observation,
+                "poses_written": self.poses_written, "input": self.sample_stats.to_dict(),
+                "warnings": list(self.sample_stats.warnings),
+                "tiles": {"count": self.tiles, "size": self.grid.size, "margin": self.grid.margin,
+                          "trained": self.trained, "reused": self.reused, "workers": self.workers,
+                          "address": self.address, "auto": self.auto,
+                          "tile_seconds": [round(t, 3) for t in self.tile_seconds]}}
 
 
 # -- settings -------------------------------------------------------------------------------------
@@ -435,7 +456,8 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
                             summary["hinges"], time.monotonic() - started, train_seconds, float(data["ingest_seconds"]),
                             stats, workers, address, data.get("auto", ""),
                             [float(data["done"][k].get("train_seconds", 0.0)) for k in keys],
-                            [int(data["done"][k].get("peak_rss", 0)) for k in keys], summary["poses"])
+                            [int(data["done"][k].get("peak_rss", 0)) for k in keys], summary["poses"],
+                            summary["frame_id"], summary["observation"])
 
 
 def _grid(data: dict[str, Any]) -> TileGrid:
@@ -527,6 +549,7 @@ def _assemble(out_dir: Path, results_dir: Path, keys: list[str], data: dict[str,
     hinges = train_samples = occupied = 0
     bounds: list[Bounds] = []
     bias: tuple[float, float] | None = None
+    observed: list[np.ndarray] = []   # each tile's record (runs); joined into the map's below
     with OutputSet():  # the model and the poses used appear together
         with write_tiled_model(out_dir / MODEL_FILE) as writer:
             for key in keys:
@@ -543,6 +566,10 @@ def _assemble(out_dir: Path, results_dir: Path, keys: list[str], data: dict[str,
                          "shard": data["tiles"][key], "seed": tile_seed(settings.train.seed, index),
                          "seconds": done.get("train_seconds"),
                          "final_elbo_per_point": float(arrays["elbo"][-1, 1]) if len(arrays["elbo"]) else None}
+                if "observed_runs" not in arrays:
+                    raise InputError(results_dir / f"{key}.npz", "a tile result without its observation record "
+                                                                 "(an older abhm's): start over with --force")
+                observed.append(arrays.pop("observed_runs"))
                 writer.add_tile(key, arrays, tile_view(common, entry))
                 bias = bias or (float(arrays["bias"][0]), float(arrays["bias"][1]))
                 bounds.append((hb[0], hb[1], hb[2], hb[3]))
@@ -554,11 +581,16 @@ def _assemble(out_dir: Path, results_dir: Path, keys: list[str], data: dict[str,
             if bias is None:
                 raise UsageError("holdout.spec", f"{settings.holdout.spec!r} holds out every sample of every tile")
             writer.add("held_out_scans", held)
+            record = ObservationRecord.union(settings.observation.resolution, observed)
+            del observed
+            writer.add("observed_runs", record.runs)
             # A grid tile never trained answers what a trained tile answers where no kernel reaches.
             empty_p, empty_v = (float(v[0]) for v in gauss_hermite_sigmoid(
                 torch.tensor([bias[0]], dtype=torch.float64), torch.tensor([bias[1] ** 2], dtype=torch.float64)))
             meta = {
                 **common,
+                "frame_id": stats.frame_id or settings.input.frame_id,
+                "observation": record.summary(),
                 "bounds": [min(b[0] for b in bounds), min(b[1] for b in bounds), max(b[2] for b in bounds),
                            max(b[3] for b in bounds)],
                 "model": {**common["model"], "hinges": hinges},
@@ -581,7 +613,8 @@ def _assemble(out_dir: Path, results_dir: Path, keys: list[str], data: dict[str,
             writer.finish(meta)
         with atomic_open(out_dir / POSES_FILE) as handle:
             handle.write((out_dir / TILES_DIR / TILE_POSES).read_text(encoding="utf-8"))
-    return {"hinges": hinges, "train_samples": train_samples, "poses": int(data.get("poses", 0))}
+    return {"hinges": hinges, "train_samples": train_samples, "poses": int(data.get("poses", 0)),
+            "frame_id": meta["frame_id"], "observation": meta["observation"]}
 
 
 # -- inspect ------------------------------------------------------------------------------------------

@@ -122,3 +122,20 @@ def test_bounds_coverage_of_a_model_without_a_record() -> None:
     assert coverage.contains(np.array([[0.5, 0.5], [1.5, 0.5]])).tolist() == [True, False]
     fractions = coverage.fractions(RasterGrid((-0.25, 0.0, 1.25, 0.5), 0.5))
     np.testing.assert_allclose(fractions, [[0.5, 1.0, 0.5]])
+
+
+def test_union_of_overlapping_records_is_the_record_of_their_cells() -> None:
+    rng = np.random.default_rng(3)
+    parts = []
+    every: set[tuple[int, int]] = set()
+    for _ in range(5):  # overlapping, touching and disjoint runs over a few rows, as tiles give
+        cells = {(int(r), int(c)) for r, c in zip(rng.integers(-4, 5, 300), rng.integers(-20, 20, 300))}
+        every |= cells
+        parts.append(ObservationRecord.from_cells(0.1, cells).runs)
+    union = ObservationRecord.union(0.1, parts)
+    union.validate()
+    assert np.array_equal(union.runs, ObservationRecord.from_cells(0.1, every).runs)
+    # runs that touch end to start join into one; an empty list is an empty record
+    joined = ObservationRecord.union(0.1, [np.array([[2, 0, 5]], np.int32), np.array([[2, 5, 9], [3, 0, 1]], np.int32)])
+    assert joined.runs.tolist() == [[2, 0, 9], [3, 0, 1]]
+    assert ObservationRecord.union(0.1, []).runs.shape == (0, 3)

@@ -120,6 +120,46 @@ def test_local_cluster_build_writes_one_tiled_model(built: Path, log: Path) -> N
     assert "ABHM: AUC 0.9" in r.output and "wall precision" in r.output
 
 
+def test_tiled_model_records_what_its_beams_observed(built: Path, log: Path, tmp_path: Path) -> None:
+    """The map's observation record is the union of its tiles' (each from its clipped beams): the
+    untiled record of the same training scans to within a few cells, and what publishing reads."""
+    from abhm_cli.observation import ObservationRecord
+    from abhm_cli.pipeline import build
+    from abhm_cli.predict import published_points
+    from abhm_cli.publish import MapRule
+
+    loaded = open_model(built / "model.npz")
+    assert loaded.frame_id == "map" and loaded.meta["observation"]["runs"] > 0
+    record = loaded.observation
+    assert record is not None and record.cells == loaded.meta["observation"]["cells"]
+    flat = {k: v for k, v in FLAGS.items() if not k.startswith("tiles.")}
+    build([log], tmp_path / "flat", resolve_settings(None, {**flat, "train.iterations": 1}))
+    untiled = open_model(tmp_path / "flat" / "model.npz")
+    assert np.array_equal(untiled.held_out_scans, loaded.held_out_scans)
+    assert untiled.observation is not None
+    union = ObservationRecord.union(record.resolution, [record.runs, untiled.observation.runs]).cells
+    common = record.cells + untiled.observation.cells - union
+    assert common / union > 0.995, (record.cells, untiled.observation.cells, union)
+    # Published: an unobserved point inside the tiles' bounds is unknown, an observed one known.
+    xmin, ymin, xmax, ymax = loaded.meta["bounds"]
+    grid = np.stack(np.meshgrid(np.linspace(xmin + 0.05, xmax - 0.05, 60), np.linspace(ymin + 0.05, ymax - 0.05, 40)),
+                    axis=-1).reshape(-1, 2)
+    seen = record.contains(grid)
+    assert seen.any() and (~seen).any()
+    xy = np.stack([grid[seen][0], grid[~seen][0]])
+    rule = MapRule.from_settings(loaded.map_settings().map)
+    published = published_points(loaded.model, xy, rule, loaded.coverage)  # type: ignore[arg-type]
+    assert published.known.tolist() == [True, False] and np.isnan(published.occupancy[1])
+    # build --json reports the record and the frame as an untiled build does
+    r = CliRunner().invoke(main, ["build", str(log), "-o", str(tmp_path / "json"), *CLI_FLAGS, "--json"])
+    assert r.exit_code == 0, r.output
+    import json
+
+    report = json.loads(r.stdout)
+    assert report["frame_id"] == "map" and report["observation"]["cells"] == record.cells
+    assert report["tiles"]["count"] == len(loaded.meta["tiles"]["tiles"])
+
+
 def _tile_task(built: Path, key: str, settings, fingerprint: str | None = None):
     from abhm_cli.tiled_build import Manifest, _fingerprint, _grid, _model_settings
 
@@ -364,6 +404,12 @@ def test_tiled_models_are_read_as_strictly_as_untiled_ones(built: Path, tmp_path
             else a, "corrupt tiled model: model.hinges is")
     refused("newer", lambda n, a: {**a, "schema_version": 4} if n == "meta" else a,
             "model schema 4 is newer than this abhm reads (3)")
+    refused("record", lambda n, a: a[:-1] if n == "observed_runs" else a,
+            "corrupt tiled model: array 'observed_runs' has shape")
+    refused("cells", lambda n, a: {**a, "observation": {**a["observation"], "cells": a["observation"]["cells"] + 1}}
+            if n == "meta" else a, "corrupt tiled model: observed_runs hold")
+    refused("runs", lambda n, a: {**a, "observation": {**a["observation"], "runs": 10**15}} if n == "meta" else a,
+            "the observation record of this model")
     with pytest.raises(InputError, match="is a tiled model"):
         load_model(model)
 

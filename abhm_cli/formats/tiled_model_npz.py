@@ -26,9 +26,11 @@ import numpy as np
 
 from abhm_cli.atomic import atomic_path
 from abhm_cli.errors import InputError
-from abhm_cli.formats.model_npz import (MAX_META_DEPTH, SCHEMA_VERSION, check_arrays, check_meta, read_arrays)
+from abhm_cli.formats.model_npz import (LOAD_FACTOR, MAX_META_DEPTH, SCHEMA_VERSION, check_arrays, check_meta, read_arrays)
 from abhm_cli.formats.npz_reader import NpzError, NpzReader
+from abhm_cli.limits import require_memory
 from abhm_cli.model.abhm import HINGE_ARRAYS, POSTERIOR_ARRAYS
+from abhm_cli.observation import ObservationRecord
 
 TILED_SCHEMA_VERSION = 3     # 3: the tiled layout; its tiles hold schema 2 arrays
 LAYOUT = "tiled"
@@ -205,6 +207,26 @@ class TiledModelFile:
             raise InputError.from_os_error(self.path, exc) from None
         except (NpzError, ValueError) as exc:
             raise InputError(self.path, f"corrupt tiled model: tile {key}: {exc}") from None
+
+    def observation(self) -> ObservationRecord:
+        """The map's observation record (the union of its tiles'), bounded by the runs the metadata
+        declares and checked as an untiled model's."""
+        declared = self.meta["observation"]
+        require_memory(12 * int(declared["runs"]) * LOAD_FACTOR, f"the observation record of this model "
+                       f"({declared['runs']:,} runs)", "use a machine with more memory", path=self.path,
+                       error=InputError)
+        try:
+            runs = self._npz.read("observed_runs", dtype="int32", shape=(declared["runs"], 3))
+            record = ObservationRecord(float(declared["resolution"]), runs)
+            record.validate()
+        except OSError as exc:
+            raise InputError.from_os_error(self.path, exc) from None
+        except (NpzError, ValueError) as exc:
+            raise InputError(self.path, f"corrupt tiled model: {exc}") from None
+        if record.cells != declared["cells"]:
+            raise InputError(self.path, f"corrupt tiled model: observed_runs hold {record.cells} cells, the metadata "
+                                        f"says {declared['cells']}")
+        return record
 
     def held_out_scans(self) -> np.ndarray:
         scans = int(self.meta["holdout"]["scans"]) if "holdout" in self.meta else 0
