@@ -257,6 +257,10 @@ def _print_version(ctx: click.Context, _param: click.Parameter, value: bool) -> 
     ctx.exit()
 
 
+# -- hook: tiles (issue 11) -------------------------------------------------------------------------
+from abhm_cli.cli_tiles import TILE_FLAG_NAMES, _build_tiled, _inspect_tiles, _tile_flags, tile_options  # noqa: E402
+
+
 @click.group(cls=AbhmGroup, context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
 @click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=_print_version,
               help="Print the versions of abhm, Python, torch, rosbags, numpy and the other libraries, and exit.")
@@ -279,6 +283,7 @@ FLAG_NAMES = {
     "samples.free_per_metre": "--free-per-metre",
     **{f"{name}.{f.name}": "--" + f.name.replace("_", "-") for name, f in READER_SETTINGS},
     "map.occupied_thresh": "--occupied-thresh", "map.free_thresh": "--free-thresh",
+    **TILE_FLAG_NAMES,  # hook: tiles (issue 11)
 }
 
 
@@ -323,6 +328,7 @@ def _progress(label: str, total: int = 0) -> Any:
 @click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.npz with the stored settings.")
 @click.option("--force", is_flag=True, help=FORCE_HELP)
 @click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
+@tile_options  # hook: tiles (issue 11)
 @ros_options
 @handle_errors
 def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spacing: float | None,
@@ -345,9 +351,12 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
         "train.batch_size": batch_size,
         "train.threads": threads,
         **_ros_flags(ros),
+        **_tile_flags(ros),  # hook: tiles (issue 11)
     }
     base = pipeline.stored_settings(out_dir) if resume else None
     settings = _settings(config, flags, base)
+    if settings.tiles.enabled:  # hook: tiles (issue 11)
+        return _build_tiled(list(logs), out_dir, settings, force=force, resume=resume, as_json=as_json)
     result = pipeline.build(list(logs), out_dir, settings, force=force, resume=resume,
                             progress=_progress("train", settings.train.iterations or 0))
     _report_input(result.sample_stats)
@@ -559,8 +568,9 @@ def _report_map(data: dict[str, Any]) -> None:
               help="Log format. Default: from the suffix.")
 @click.option("--message", type=click.Choice(["laserscan", "pointcloud2"]), default="laserscan",
               help="ROS formats: the scan message type.")
-@click.option("--world", type=click.Choice(["rooms", "corridors", "clutter"]), default="rooms",
-              help="Kind of world: rooms joined by doors, corridors, or a hall of clutter.")
+@click.option("--world", type=click.Choice(["rooms", "corridors", "clutter", "warehouse"]), default="rooms",
+              help="Kind of world: rooms joined by doors, corridors, a hall of clutter, or a warehouse of racks "
+                   "(large maps, tiled builds).")
 @click.option("--width", type=float, default=30.0, help="World width (m).")
 @click.option("--height", type=float, default=20.0, help="World height (m).")
 @click.option("--scans", type=int, default=300, help="Scans along the robot's path.")
@@ -592,14 +602,19 @@ def simulate(out: Path, log_format: str | None, message: str, world: str, width:
 @click.option("--strict", is_flag=True,
               help="Exit 3 (bad input) when build would fail on these logs, after the report.")
 @click.option("--config", type=click.Path(path_type=Path), help=CONFIG_HELP)
+@tile_options  # hook: tiles (issue 11)
 @ros_options
 @handle_errors
 def inspect(logs: tuple[Path, ...], as_json: bool, strict: bool, config: Path | None, **ros: Any) -> None:
     """What is in LOGS for mapping: topics, scan geometry, frames, the poses build would use, warnings."""
     from abhm_cli import pipeline
 
-    report = pipeline.inspect(list(logs), _settings(config, _ros_flags(ros)))
-    click.echo(json.dumps(report, indent=2, default=str) if as_json else pipeline.format_inspection(report))
+    settings = _settings(config, {**_ros_flags(ros), **_tile_flags(ros)})  # hook: tiles (issue 11)
+    report = pipeline.inspect(list(logs), settings)
+    text = None if as_json else pipeline.format_inspection(report)
+    if settings.tiles.enabled:  # hook: tiles (issue 11)
+        report, text = _inspect_tiles(list(logs), settings, report, text)
+    click.echo(json.dumps(report, indent=2, default=str) if as_json else text)
     if strict and not report["build_ok"]:
         raise InputError(", ".join(str(p) for p in logs), f"build would fail: {report['build_problem']}")
 

@@ -2,7 +2,7 @@
 
 Exit codes (documented in the README):
     0  success
-    1  other failure (a bug, an I/O failure on output)
+    1  other failure (a bug, an I/O failure on output, a Dask cluster that cannot be reached)
     2  usage error (bad option, an existing output without --force)
     3  bad input (missing or unreadable file, unknown format, malformed content, no usable scans,
        a corrupt model)
@@ -94,3 +94,9 @@ class TrainingInterrupted(AbhmError):
             super().__init__(None, f"{text}. Continue with --resume.")
         else:
             super().__init__(None, f"Interrupted at step {step}; checkpoint {checkpoint}. Continue with --resume.")
+
+
+class ClusterError(AbhmError):
+    """The Dask cluster of a tiled build cannot be reached or lost its work (exit code 1). Hook: tiles (issue 11)."""
+
+    exit_code = EXIT_FAILURE

@@ -79,7 +79,7 @@ class _Beams:
 _END = object()
 
 
-def _prefetched_batches(scans: Iterable[Scan], size: int, depth: int = 4) -> Iterator[list[Scan]]:
+def prefetched_batches(scans: Iterable[Scan], size: int, depth: int = 4) -> Iterator[list[Scan]]:
     """``batched`` with the reader running in a background thread.
 
     Decoding is mostly Python (it holds the GIL) while the sampler's large numpy operations release
@@ -193,7 +193,7 @@ def build_samples(scans: Iterable[Scan], settings: SampleSettings, stats: Sample
     columns: list[tuple[np.ndarray, ...]] = []
     per_scan: list[tuple[np.ndarray, ...]] = []
     seen = 0
-    for batch in _prefetched_batches(scans, BATCH_SCANS):
+    for batch in prefetched_batches(scans, BATCH_SCANS):
         if batch[0].index != seen or batch[-1].index != seen + len(batch) - 1:
             raise ValueError("scan indices must count 0, 1, 2, ... in order")
         seen += len(batch)

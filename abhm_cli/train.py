@@ -367,17 +367,21 @@ class Trainer:
         return {"step": float(self.step), "elbo": -loss.item(), "nll": nll.item(), "kl": kl.item()}
 
     @contextlib.contextmanager
-    def running(self) -> Iterator[None]:
+    def running(self, prefetch: bool | None = None) -> Iterator[None]:
         """How steps run: with ``train.threads`` 0 (auto) on a machine with two or more cores, one torch
         thread runs the step while a second core prepares the next batch (its points and neighbour
         pairs). A step's ops are too small for torch's own threads to pay (measured on Intel: 12.6 ms a
-        step this way, 17.3 with one torch thread alone, 14.2 with two); results are the same either way."""
+        step this way, 17.3 with one torch thread alone, 14.2 with two); results are the same either way.
+        ``prefetch``: whether to use that second thread (None: when there are two cores or more; a tiled
+        build's workers, one core each, do not: abhm_cli/distributed.py)."""
         cores = os.cpu_count() or 1
         threads = self.settings.threads or (1 if cores > 1 else 0)
         previous = torch.get_num_threads()
         if threads:
             torch.set_num_threads(threads)
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-batch") if cores > 1 else None
+        if prefetch is None:
+            prefetch = cores > 1
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-batch") if prefetch else None
         try:
             yield
         finally:
@@ -386,7 +390,9 @@ class Trainer:
             self._pool, self._ahead = None, None
             torch.set_num_threads(previous)
 
-    def train(self, progress: Progress | None = None, resume: bool = False) -> TrainResult:
+    def train(self, progress: Progress | None = None, resume: bool = False,
+              prefetch: bool | None = None) -> TrainResult:
+        """``prefetch``: see ``running``."""
         resumed_from = None
         if resume and self.checkpoint.exists():
             self.load_checkpoint()
@@ -398,7 +404,7 @@ class Trainer:
         # consistent; a second one stops at once (abhm_cli.interrupts).
         interrupted = threading.Event()
         try:
-            with self.running(), interrupts.soft(interrupted.set):
+            with self.running(prefetch), interrupts.soft(interrupted.set):
                 while self.step < self.iterations and not interrupted.is_set():
                     record = self.run_step()
                     check_divergence(self, record)

@@ -123,3 +123,22 @@ map:
   # predict / evaluate: a cell whose predictive variance exceeds this is unknown (null: no variance
   #   test) (> 0 and <= 0.25 (the largest variance of a probability), or null)
   max_variance: 0.05
+tiles:
+  # build: square tiles of this many metres, each its own ABHM on a Dask cluster, or auto (from a memory
+  #   estimate); null: one model over all the data (a number > 0 or 'auto')
+  size: null
+  # build: metres of data around each tile (null: twice the kernel radius; at least the radius) (> 0)
+  margin: null
+  # build: tcp://HOST:PORT of a running Dask scheduler (null: an embedded LocalCluster) (a scheduler
+  #   address like tcp://HOST:PORT)
+  scheduler: null
+  # build: worker processes of the embedded cluster (0: one per core) (an integer in [0, 4096] (0: one
+  #   per core))
+  workers: 0
+  # build: seconds to reach the scheduler (and a worker) before giving up (> 0)
+  connect_timeout: 10.0
+keyframes:
+  # keep a scan only when the laser moved this many metres since the last kept one (or turned) (>= 0)
+  min_travel: 0.0
+  # ... or turned this many degrees (0 and 0: every scan is kept) (>= 0 and <= 180)
+  min_rotation_deg: 0.0

@@ -77,34 +77,45 @@ def _read(npz: NpzReader, path: Path) -> tuple[dict[str, np.ndarray], dict[str, 
     if not npz.has("meta"):
         raise InputError(path, "not an abhm model: no 'meta' entry")
     meta = npz.read_json("meta", max_chars=MAX_META_CHARS, max_depth=MAX_META_DEPTH)
+    if isinstance(meta, dict) and meta.get("layout") == "tiled":  # hook: tiles (issue 11)
+        raise InputError(path, "is a tiled model (formats/model-npz.md, Tiled models): open it with "
+                               "pipeline.open_model")
     check_meta(meta)
     if meta["schema_version"] > SCHEMA_VERSION:
         raise InputError(path, f"model schema {meta['schema_version']} is newer than this abhm reads ({SCHEMA_VERSION})")
+    return read_arrays(npz, meta, path), meta
+
+
+def read_arrays(npz: NpzReader, meta: dict[str, Any], path: Path, prefix: str = "") -> dict[str, np.ndarray]:
+    """The arrays ``expected_arrays(meta)`` names (entry ``prefix + name``), each header checked
+    against the spec before any data is decompressed, the total against the memory budget, then the
+    values (``check_arrays``). A tiled model reads each tile so, under its prefix."""
     expected = expected_arrays(meta)
-    missing = [name for name in expected if not npz.has(name) and name not in OPTIONAL_ARRAYS]
+    missing = [name for name in expected if not npz.has(prefix + name) and name not in OPTIONAL_ARRAYS]
     if missing:
-        raise ValueError(f"missing arrays {', '.join(missing)}")
-    present = [name for name in expected if npz.has(name)]
-    headers = {name: npz.header(name) for name in present}
+        raise ValueError(f"missing arrays {', '.join(prefix + m for m in missing)}")
+    present = [name for name in expected if npz.has(prefix + name)]
+    headers = {name: npz.header(prefix + name) for name in present}
     for name in present:  # shapes and dtypes first, before any data is decompressed
         dtype, shape = expected[name]
         header = headers[name]
         if header.dtype != np.dtype(dtype):
-            raise ValueError(f"array {name!r} is {header.dtype}, the spec says {np.dtype(dtype)}")
+            raise ValueError(f"array {prefix + name!r} is {header.dtype}, the spec says {np.dtype(dtype)}")
         if len(shape) != len(header.shape) or any(e is not None and e != s for e, s in zip(shape, header.shape)):
-            raise ValueError(f"array {name!r} has shape {header.shape}, but the model has "
+            raise ValueError(f"array {prefix + name!r} has shape {header.shape}, but the model has "
                              f"{meta['model']['hinges']} hinges x {meta['model']['kernels_per_hinge']} kernels "
                              f"(expected {_shape_text(shape)})")
     if "elbo" in headers and headers["elbo"].shape[0] > _max_elbo_rows(meta):
-        raise ValueError(f"array 'elbo' has {headers['elbo'].shape[0]} rows for {meta['training'].get('steps')} steps")
+        raise ValueError(f"array {prefix + 'elbo'!r} has {headers['elbo'].shape[0]} rows for "
+                         f"{meta['training'].get('steps')} steps")
     total = sum(h.nbytes for h in headers.values())
     require_memory(total * LOAD_FACTOR, f"loading this model ({meta['model']['hinges']} hinges)",
                    "use a machine with more memory", path=path, error=InputError)
-    arrays = {name: npz.read(name) for name in present}
+    arrays = {name: npz.read(prefix + name) for name in present}
     arrays.setdefault("held_out_scans", np.zeros(0, dtype=np.int64))
     arrays.setdefault("elbo", np.zeros((0, 4), dtype=np.float64))
-    check_model(arrays, meta)
-    return arrays, meta
+    check_arrays(arrays, meta)
+    return arrays
 
 
 OPTIONAL_ARRAYS = ("held_out_scans", "elbo")  # observed_runs is required where meta has observation
@@ -259,6 +270,12 @@ def check_meta(meta: Any) -> None:
 def check_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     """Raise ValueError naming what makes ``arrays`` + ``meta`` a model abhm must not use."""
     check_meta(meta)
+    check_arrays(arrays, meta)
+
+
+def check_arrays(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    """``check_model`` for metadata already checked (a tiled model checks its meta once, its tiles
+    one by one)."""
     for name, (dtype, shape) in expected_arrays(meta).items():
         if name not in arrays:
             if name in OPTIONAL_ARRAYS:
