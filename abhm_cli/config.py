@@ -330,47 +330,6 @@ HELP: dict[str, str] = {
     "input.flaser_fov_deg": "CARMEN FLASER field of view (degrees)",
     "input.frame_id": "the frame the poses of CARMEN and CSV logs are in (they name none; ROS logs record their "
                       "fixed frame); stored in the model and the rasters, a warning when it is not map",
-    "samples.max_range": POSITIVE,
-    "samples.free_per_metre": NOT_NEGATIVE,
-    "samples.hit_margin": NOT_NEGATIVE,
-    "samples.no_return_free_cap": NOT_NEGATIVE,
-    "samples.min_free_per_beam": NOT_NEGATIVE,
-    "model.hinge_spacing": POSITIVE,
-    "model.placement": Rule(choices=PLACEMENTS),
-    "model.surface_spacing": NOT_NEGATIVE,
-    "model.surface_min_scans": Rule(low=1),
-    "model.aggregation_lengthscales": POSITIVE,
-    "model.cutoff": Rule(low=0, open_low=True, high=10),  # exp(-50): nothing is left beyond 10 lengthscales
-    "model.bounds_margin": NOT_NEGATIVE,
-    "model.priors.weight_var": POSITIVE,
-    "model.priors.lengthscale": Rule(low=0, open_low=True, optional=True),
-    "model.priors.gamma_shape": POSITIVE,
-    "model.priors.position_var": Rule(low=0, open_low=True, optional=True),
-    "train.iterations": Rule(low=0, optional=True),
-    "train.batch_size": Rule(low=1),
-    "train.learning_rate": POSITIVE,
-    "train.checkpoint_every": Rule(low=1),
-    "train.warmup_fraction": Rule(low=0, high=1),
-    "train.seed": Rule(low=0, high=MAX_SEED, text="an integer in [0, 2**63 - 1]"),
-    "train.threads": Rule(low=0, high=1024, text="an integer in [0, 1024] (0: torch's default)"),
-    "observation.resolution": Rule(low=0, open_low=True, high=10),
-    "map.occupied_thresh": Rule(low=0, high=1, open_low=True, open_high=True),
-    "map.free_thresh": Rule(low=0, high=1, open_low=True, open_high=True),
-    "map.min_observed_fraction": Rule(low=0, high=1),
-    "map.max_variance": Rule(low=0, open_low=True, high=0.25, optional=True,
-                             text="> 0 and <= 0.25 (the largest variance of a probability), or null"),
-}
-
-
-# What every setting means: `abhm config --defaults` prints them with the defaults (a test checks
-# that every setting has one). Ranges come from RULES.
-HELP: dict[str, str] = {
-    "input.flaser_angles": "CARMEN FLASER beam angles (the lines carry none): ramos-ott puts beam i of n at "
-                           "theta - fov/2 + i fov/n (the Intel convention), inclusive spreads them over "
-                           "[-fov/2, +fov/2], auto takes ramos-ott for even beam counts and inclusive for odd",
-    "input.flaser_fov_deg": "CARMEN FLASER field of view (degrees)",
-    "input.frame_id": "the frame the poses of CARMEN and CSV logs are in (they name none; ROS logs record their "
-                      "fixed frame); stored in the model and the rasters, a warning when it is not map",
     "ros.scan_topic": "ROS: the LaserScan / PointCloud2 topic (required when a log holds several)",
     "ros.pose_source": "ROS: where poses come from (auto: tf when a moving tf chain holds the scan frame, else the one odometry / pose topic)",
     "ros.pose_topic": "ROS: the odometry or pose topic, when several exist",

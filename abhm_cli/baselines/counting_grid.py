@@ -26,11 +26,12 @@ sample points, so memory is the two count arrays (8 bytes a cell) plus a fixed w
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
+from abhm_cli.batching import batched
 from abhm_cli.errors import UsageError
 from abhm_cli.limits import require_memory
 from abhm_cli.raster import RasterGrid
@@ -82,7 +83,7 @@ class CountingGrid:
         return 8 * raster.cells + BYTES_PER_SAMPLE * CHUNK_SAMPLES
 
     def integrate(self, scans: Iterable[Scan]) -> "CountingGrid":
-        for batch in _batches(scans, BATCH_SCANS):
+        for batch in batched(scans, BATCH_SCANS):
             self._integrate(batch)
         return self
 
@@ -167,14 +168,3 @@ class CountingGrid:
         first[1:] = (cells[1:] != cells[:-1]) | (k[1:] == 0)
         cells = cells[first & (cells >= 0) & (cells != endpoint[beam])]
         np.add.at(self.visits, cells, 1)
-
-
-def _batches(scans: Iterable[Scan], size: int) -> Iterator[list[Scan]]:
-    batch: list[Scan] = []
-    for scan in scans:
-        batch.append(scan)
-        if len(batch) == size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
