@@ -2,11 +2,11 @@
 
 ``simulate(settings)`` is seeded and fully deterministic. It
 
-1. builds a world raster (the ground truth): outer walls plus ``rooms`` (a grid of rooms joined
-   by doors along a random spanning tree, plus a few extra doors), ``corridors`` (horizontal
-   corridors with side rooms, joined by one vertical corridor) or ``clutter`` (an open hall with
-   random boxes and discs);
-2. plans a tour: greedy nearest-unvisited place (room centres, corridor stops) by BFS on a coarse
+1. builds a world raster (the ground truth; abhm_cli/simulated_world.py): outer walls plus ``rooms``
+   (a grid of rooms joined by doors along a random spanning tree, plus a few extra doors),
+   ``corridors`` (horizontal corridors with side rooms, joined by one vertical corridor) or
+   ``clutter`` (an open hall with random boxes and discs);
+2. plans a tour (abhm_cli/simulated_tour.py): greedy nearest-unvisited place (room centres, corridor stops) by BFS on a coarse
    grid of cells whose points all keep ``ROBOT_CLEARANCE`` from obstacles, shortcut by line of sight,
    then sampled at ``scans`` poses evenly spaced along it, with smoothed headings;
 3. moves ``moving_objects`` discs back and forth on straight free segments near the tour;
@@ -25,34 +25,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from abhm_cli.errors import UsageError
-from abhm_cli.formats.ground_truth import Door, GroundTruth
+from abhm_cli.formats.ground_truth import GroundTruth
 from abhm_cli.limits import require_memory
-from abhm_cli.scan import Scan, wrap_angle
+from abhm_cli.scan import Scan
+from abhm_cli.simulated_tour import plan_tour, poses_along
+from abhm_cli.simulated_world import World, build_world, clearance, lookup
 
 WORLDS = ("rooms", "corridors", "clutter")
 SCAN_PERIOD = 0.1                # seconds between scans (10 Hz)
-ROBOT_CLEARANCE = 0.22           # metres; 0.2 promised (a 0.4 m robot), the rest absorbs the sampling of segments
 ROBOT_RADIUS = 0.3               # moving discs keep this far (plus their radius) from the robot
-MAX_STEP = 0.4                   # metres of tour per scan: the tour stops growing at scans * MAX_STEP
-PLAN_CELL = 0.1                  # metres, nominal cell of the planning grid
-HEADING_SMOOTHING = 1.5          # metres of path either side averaged into the heading
-OUTER_WALL = 0.3
-WALL_THICKNESS = (0.15, 0.3)
-DOOR_WIDTH = (0.7, 1.0)          # metres, before the opening is snapped to whole cells (never below 0.7)
-DOOR_MARGIN = 0.35               # doors keep this far from room corners
-ROOM_SIZE = 5.0                  # nominal room size (rooms world)
-SIDE_ROOM_WIDTH = 4.5            # nominal side-room width along a corridor
-BAND_HEIGHT = 9.0                # corridors world: one horizontal corridor per band this tall
-EXTRA_DOORS = 0.2                # rooms world: chance of a door on a wall outside the spanning tree
-OBSTACLE_GAP = 1.4               # clutter world: free space kept between obstacles
 DISC_RADIUS = (0.3, 0.5)
 DISC_SPEED = (0.5, 1.5)          # m/s
 DISC_TRAVEL = (3.0, 8.0)         # metres of straight segment (shortened to fit the free space)
 DISC_TRIES = 200
-MIN_PLACES = 4                   # tour targets: random free spots are added up to this many
 MAX_CELLS = 25_000_000
 MAX_MOVING_OBJECTS = 1000
-_EPS = 1e-9
 _RAY_CHUNK = 8192
 _BLOCK = 32                      # ray-marching samples evaluated per round
 
@@ -135,26 +122,16 @@ class Simulation:
     moving: list[MovingDisc] = field(default_factory=list)
 
 
-@dataclass
-class World:
-    """A generated world before any sensing: the static raster and the places a tour visits."""
-
-    occupied: np.ndarray          # (H, W) bool, origin (0, 0), row 0 = lowest y
-    resolution: float
-    places: list[tuple[float, float]]   # points the tour should visit
-    doors: list[Door] = field(default_factory=list)
-
-
 def simulate(settings: SimulationSettings) -> Simulation:
     """Build the world, drive the robot through it and return its scans and the ground truth."""
     settings.validate()
     world_ss, path_ss, disc_ss, sensor_ss = np.random.SeedSequence(settings.seed).spawn(4)
     world = build_world(settings, np.random.default_rng(world_ss))
     res = world.resolution
-    clear = _clearance(world.occupied, res, cap=DISC_RADIUS[1] + 0.3)
+    clear = clearance(world.occupied, res, cap=DISC_RADIUS[1] + 0.3)
     path_rng = np.random.default_rng(path_ss)
-    tour = _plan_tour(world, clear, settings.scans, path_rng)
-    poses = _poses_along(tour, settings.scans, path_rng)
+    tour = plan_tour(world, clear, settings.scans, path_rng)
+    poses = poses_along(tour, settings.scans, path_rng)
     times = np.arange(settings.scans) * SCAN_PERIOD
     discs = _place_discs(settings, poses, times, clear, res, np.random.default_rng(disc_ss))
 
@@ -174,391 +151,6 @@ def simulate(settings: SimulationSettings) -> Simulation:
     truth = GroundTruth(world.occupied.copy(), observed, res, (0.0, 0.0), settings.world, settings.seed,
                         list(world.doors))
     return Simulation(scans, truth, discs)
-
-
-# ---------------------------------------------------------------------------------------- worlds
-
-
-def build_world(settings: SimulationSettings, rng: np.random.Generator) -> World:
-    """The static world of ``settings.world`` (``simulate`` seeds ``rng`` from its world stream)."""
-    builders = {"rooms": _rooms_world, "corridors": _corridors_world, "clutter": _clutter_world}
-    return builders[settings.world](settings, rng)
-
-
-def _solid(settings: SimulationSettings) -> np.ndarray:
-    shape = (max(1, round(settings.height / settings.resolution)), max(1, round(settings.width / settings.resolution)))
-    return np.ones(shape, dtype=bool)
-
-
-def _span(lo: float, hi: float, res: float, n: int, cover: bool) -> slice:
-    """Cells touched by [lo, hi] (``cover``) or lying entirely inside it."""
-    if cover:
-        a, b = math.floor(lo / res + _EPS), math.ceil(hi / res - _EPS)
-    else:
-        a, b = math.ceil(lo / res - _EPS), math.floor(hi / res + _EPS)
-    return slice(min(max(a, 0), n), min(max(b, 0), n))
-
-
-def _paint(grid: np.ndarray, res: float, rect: tuple[float, float, float, float], value: bool, cover: bool) -> None:
-    x0, y0, x1, y1 = rect
-    grid[_span(y0, y1, res, grid.shape[0], cover), _span(x0, x1, res, grid.shape[1], cover)] = value
-
-
-def _carve(grid: np.ndarray, res: float, rect: tuple[float, float, float, float]) -> None:
-    # Only cells entirely inside become free: the wall between two carved areas keeps >= 1 cell.
-    _paint(grid, res, rect, False, cover=False)
-
-
-def _split(lo: float, hi: float, target: float, rng: np.random.Generator) -> list[tuple[float, float]]:
-    """Split [lo, hi] into about (hi - lo) / target rooms separated by walls of random thickness."""
-    n = max(1, round((hi - lo) / target))
-    cell = (hi - lo) / n
-    centres = lo + cell * np.arange(1, n) + rng.uniform(-0.15, 0.15, n - 1) * cell
-    halves = rng.uniform(*WALL_THICKNESS, n - 1) / 2
-    starts = np.concatenate([[lo], centres + halves])
-    ends = np.concatenate([centres - halves, [hi]])
-    return list(zip(starts.tolist(), ends.tolist()))
-
-
-def _door(grid: np.ndarray, res: float, wall: tuple[float, float], along: tuple[float, float],
-          wall_is_vertical: bool, rng: np.random.Generator) -> Door:
-    """Carve a doorway through ``wall`` (its extent across) somewhere within ``along``; returns it.
-
-    The opening's edges lie on cell edges, so the free gap is exactly the recorded width (a whole
-    number of cells, at least DOOR_WIDTH[0])."""
-    width = rng.uniform(*DOOR_WIDTH)
-    lo, hi = along[0] + DOOR_MARGIN + width / 2, along[1] - DOOR_MARGIN - width / 2
-    centre = rng.uniform(lo, hi) if hi > lo else (along[0] + along[1]) / 2
-    cells = max(math.ceil(DOOR_WIDTH[0] / res - _EPS), round(width / res))
-    start = round((centre - width / 2) / res) * res
-    a, b = start, start + cells * res
-    across = (wall[0] - 0.5, wall[1] + 0.5)    # reaches into the free space on both sides
-    middle = (wall[0] + wall[1]) / 2
-    if wall_is_vertical:
-        _carve(grid, res, (across[0], a, across[1], b))
-        return Door((middle, (a + b) / 2), (1.0, 0.0), b - a, wall[1] - wall[0])
-    _carve(grid, res, (a, across[0], b, across[1]))
-    return Door(((a + b) / 2, middle), (0.0, 1.0), b - a, wall[1] - wall[0])
-
-
-def _door_edges(nx: int, ny: int, rng: np.random.Generator) -> list[tuple[tuple[int, int], tuple[int, int]]]:
-    """A random spanning tree of the nx x ny room grid (all rooms connected) plus extra edges."""
-    edges = [((i, j), (i + 1, j)) for i in range(nx - 1) for j in range(ny)]
-    edges += [((i, j), (i, j + 1)) for i in range(nx) for j in range(ny - 1)]
-    parent: dict[tuple[int, int], tuple[int, int]] = {}
-
-    def root(a: tuple[int, int]) -> tuple[int, int]:
-        while parent.get(a, a) != a:
-            a = parent[a]
-        return a
-
-    chosen = []
-    for k in rng.permutation(len(edges)):
-        a, b = edges[k]
-        ra, rb = root(a), root(b)
-        if ra != rb:
-            parent[ra] = rb
-            chosen.append(edges[k])
-        elif rng.random() < EXTRA_DOORS:
-            chosen.append(edges[k])
-    return chosen
-
-
-def _rooms_world(settings: SimulationSettings, rng: np.random.Generator) -> World:
-    grid, res = _solid(settings), settings.resolution
-    xs = _split(OUTER_WALL, settings.width - OUTER_WALL, ROOM_SIZE, rng)
-    ys = _split(OUTER_WALL, settings.height - OUTER_WALL, ROOM_SIZE, rng)
-    for x0, x1 in xs:
-        for y0, y1 in ys:
-            _carve(grid, res, (x0, y0, x1, y1))
-    doors = []
-    for (i, j), (k, l) in _door_edges(len(xs), len(ys), rng):
-        if k > i:   # wall between columns i and k, door along room row j
-            doors.append(_door(grid, res, (xs[i][1], xs[k][0]), ys[j], True, rng))
-        else:
-            doors.append(_door(grid, res, (ys[j][1], ys[l][0]), xs[i], False, rng))
-    places = [((x0 + x1) / 2, (y0 + y1) / 2) for x0, x1 in xs for y0, y1 in ys]
-    return World(grid, res, places, doors)
-
-
-def _corridors_world(settings: SimulationSettings, rng: np.random.Generator) -> World:
-    grid, res = _solid(settings), settings.resolution
-    w, h = settings.width, settings.height
-    half = rng.uniform(1.8, 2.4) / 2           # corridor half-width
-    t = rng.uniform(*WALL_THICKNESS)
-    vx = float(np.clip(rng.uniform(0.3, 0.7) * w, OUTER_WALL + half, w - OUTER_WALL - half))
-    _carve(grid, res, (vx - half, OUTER_WALL, vx + half, h - OUTER_WALL))
-    places = [(vx, y) for y in np.arange(OUTER_WALL + 2.0, h - OUTER_WALL, 4.0)]
-    n_bands = max(1, round((h - 2 * OUTER_WALL) / BAND_HEIGHT))
-    edges = np.linspace(OUTER_WALL, h - OUTER_WALL, n_bands + 1)
-    segments = [(OUTER_WALL, vx - half - t), (vx + half + t, w - OUTER_WALL)]
-    doors = []
-    for k in range(n_bands):
-        lo = edges[k] + (t / 2 if k > 0 else 0.0)
-        hi = edges[k + 1] - (t / 2 if k < n_bands - 1 else 0.0)
-        yc = (lo + hi) / 2 + rng.uniform(-0.5, 0.5)
-        _carve(grid, res, (OUTER_WALL, yc - half, w - OUTER_WALL, yc + half))
-        places += [(x, yc) for x in np.arange(OUTER_WALL + 2.0, w - OUTER_WALL, 4.0)]
-        sides = [((lo, yc - half - t), (yc - half - t, yc - half)), ((yc + half + t, hi), (yc + half, yc + half + t))]
-        for (y0, y1), wall in sides:
-            if y1 - y0 < 2.0:
-                continue
-            for x_lo, x_hi in segments:
-                if x_hi - x_lo < 2.5:
-                    continue
-                for x0, x1 in _split(x_lo, x_hi, SIDE_ROOM_WIDTH, rng):
-                    _carve(grid, res, (x0, y0, x1, y1))
-                    doors.append(_door(grid, res, wall, (x0, x1), False, rng))
-                    places.append(((x0 + x1) / 2, (y0 + y1) / 2))
-    return World(grid, res, [(float(x), float(y)) for x, y in places], doors)
-
-
-def _clutter_world(settings: SimulationSettings, rng: np.random.Generator) -> World:
-    grid, res = _solid(settings), settings.resolution
-    w, h = settings.width, settings.height
-    _carve(grid, res, (OUTER_WALL, OUTER_WALL, w - OUTER_WALL, h - OUTER_WALL))
-    area = (w - 2 * OUTER_WALL) * (h - 2 * OUTER_WALL)
-    wanted = int(area / 10)
-    placed = np.zeros((wanted, 3))                     # (x, y, bounding radius)
-    count = 0
-    for _ in range(20 * wanted):
-        if count >= wanted:
-            break
-        box = rng.random() < 0.6
-        size = (rng.uniform(0.15, 0.6), rng.uniform(0.15, 0.6), rng.uniform(0, math.pi)) if box else (rng.uniform(0.15, 0.5),)
-        bound = math.hypot(size[0], size[1]) if box else size[0]
-        margin = OUTER_WALL + OBSTACLE_GAP + bound
-        if w - 2 * margin <= 0 or h - 2 * margin <= 0:
-            continue
-        cx, cy = rng.uniform(margin, w - margin), rng.uniform(margin, h - margin)
-        near = placed[:count]
-        if (np.hypot(near[:, 0] - cx, near[:, 1] - cy) < near[:, 2] + bound + OBSTACLE_GAP).any():
-            continue
-        _stamp(grid, res, cx, cy, size)
-        placed[count] = (cx, cy, bound)
-        count += 1
-    step = 4.0
-    places = [(float(x), float(y)) for x in np.arange(OUTER_WALL + 2.0, w - OUTER_WALL, step)
-              for y in np.arange(OUTER_WALL + 2.0, h - OUTER_WALL, step)]
-    return World(grid, res, places)
-
-
-def _stamp(grid: np.ndarray, res: float, cx: float, cy: float, size: tuple[float, ...]) -> None:
-    """Mark a disc (radius,) or a rotated box (half x, half y, angle) centred at (cx, cy)."""
-    bound = math.hypot(size[0], size[1]) if len(size) == 3 else size[0]
-    rows = _span(cy - bound, cy + bound, res, grid.shape[0], cover=True)
-    cols = _span(cx - bound, cx + bound, res, grid.shape[1], cover=True)
-    yy, xx = np.mgrid[rows, cols]
-    dx, dy = (xx + 0.5) * res - cx, (yy + 0.5) * res - cy
-    if len(size) == 3:
-        c, s = math.cos(size[2]), math.sin(size[2])
-        inside = (np.abs(c * dx + s * dy) <= size[0]) & (np.abs(-s * dx + c * dy) <= size[1])
-    else:
-        inside = dx * dx + dy * dy <= size[0] ** 2
-    grid[rows, cols] |= inside
-    grid[int(cy / res), int(cx / res)] = True      # never thinner than one cell
-
-
-# ------------------------------------------------------------------------------------ clearance
-
-
-def _clearance(occ: np.ndarray, res: float, cap: float) -> np.ndarray:
-    """Per cell, a lower bound (metres) on the distance from ANY point of it to any occupied cell.
-
-    Exact Euclidean distance between cell centres (separable transform, exact up to ``cap``;
-    farther values are under-estimated), minus res * sqrt(2) for the two half-cell diagonals.
-    """
-    h, w = occ.shape
-    kcap = int(math.ceil(cap / res)) + 2
-    rows = np.arange(h)[:, None]
-    big = h + kcap + 1
-    above = np.maximum.accumulate(np.where(occ, rows, -big), axis=0)
-    below = np.minimum.accumulate(np.where(occ, rows, 2 * big)[::-1], axis=0)[::-1]
-    g = np.minimum(np.minimum(rows - above, below - rows), kcap).astype(np.float32)
-    g2 = g * g
-    d2 = g2.copy()
-    for k in range(1, min(kcap, w - 1) + 1):
-        np.minimum(d2[:, k:], g2[:, :-k] + k * k, out=d2[:, k:])
-        np.minimum(d2[:, :-k], g2[:, k:] + k * k, out=d2[:, :-k])
-    return np.sqrt(d2, dtype=np.float64) * res - res * math.sqrt(2)
-
-
-def _lookup(grid: np.ndarray, res: float, pts: np.ndarray, outside: bool) -> np.ndarray:
-    """Values of ``grid`` at the cells containing ``pts`` (N, 2); ``outside`` beyond the raster."""
-    fc, fr = np.floor(pts[:, 0] / res), np.floor(pts[:, 1] / res)
-    inside = (fc >= 0) & (fc < grid.shape[1]) & (fr >= 0) & (fr < grid.shape[0])
-    vals = grid[np.where(inside, fr, 0).astype(np.int64), np.where(inside, fc, 0).astype(np.int64)]
-    return np.where(inside, vals, outside)
-
-
-# ----------------------------------------------------------------------------------------- tour
-
-
-def _plan_tour(world: World, clear: np.ndarray, n_scans: int, rng: np.random.Generator) -> np.ndarray:
-    """A collision-free polyline (P, 2) visiting the world's places, nearest unvisited first."""
-    res = world.resolution
-    safe = clear >= ROBOT_CLEARANCE
-    f = max(1, round(PLAN_CELL / res))
-    hc, wc = safe.shape[0] // f, safe.shape[1] // f
-    # A node is free only if every fine cell in it is safe: then so is every segment between
-    # 8-neighbouring free nodes (it lies in the closure of the two nodes).
-    nodes = safe[: hc * f, : wc * f].reshape(hc, f, wc, f).all(axis=(1, 3))
-    if not nodes.any():
-        raise UsageError("simulate", f"no free space {ROBOT_CLEARANCE} m from obstacles: make the world larger")
-    cell = f * res
-    targets = _snap_places(world.places, nodes, cell)
-    free = np.argwhere(nodes)
-    while len(targets) < min(MIN_PLACES, len(free)):      # e.g. a world of one room
-        r, c = free[rng.integers(len(free))]
-        if (int(r), int(c)) not in targets:
-            targets.append((int(r), int(c)))
-    current = targets[rng.integers(len(targets))]
-    remaining = np.zeros_like(nodes)
-    for r, c in targets:
-        remaining[r, c] = True
-    remaining[current] = False
-    legs, length, budget = [_centres([current], cell)], 0.0, n_scans * MAX_STEP
-    while remaining.any() and length < budget:
-        dist, goal = _bfs(nodes, current, remaining)
-        if goal is None:
-            break
-        leg = _backtrack(dist, goal)
-        for r, c in leg:
-            remaining[r, c] = False
-        # Shortcut each leg on its own: across legs it would skip the excursions into rooms.
-        legs.append(_shortcut(_centres(leg, cell), safe, res)[1:])
-        length += float(np.hypot(*np.diff(np.vstack([legs[-2][-1:], legs[-1]]), axis=0).T).sum())
-        current = goal
-    return _truncate(np.vstack(legs), budget)
-
-
-def _truncate(line: np.ndarray, length: float) -> np.ndarray:
-    """The first ``length`` metres of a polyline (the last leg may overshoot the budget)."""
-    seg = np.hypot(*np.diff(line, axis=0).T)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    if cum[-1] <= length:
-        return line
-    k = int(np.searchsorted(cum, length))              # cum[k-1] < length <= cum[k]
-    f = (length - cum[k - 1]) / seg[k - 1]
-    return np.vstack([line[:k], line[k - 1] + f * (line[k] - line[k - 1])])
-
-
-def _centres(nodes: list[tuple[int, int]], cell: float) -> np.ndarray:
-    """(row, col) planning nodes -> (x, y) of their centres."""
-    return (np.array(nodes, dtype=np.float64)[:, ::-1] + 0.5) * cell
-
-
-def _snap_places(places: list[tuple[float, float]], nodes: np.ndarray, cell: float,
-                 reach: float = 2.0) -> list[tuple[int, int]]:
-    """Each place moved to the nearest free node within ``reach`` metres; unique, in order."""
-    k = int(math.ceil(reach / cell))
-    out: list[tuple[int, int]] = []
-    for x, y in places:
-        r0, c0 = int(y // cell), int(x // cell)
-        rs = slice(max(r0 - k, 0), max(min(r0 + k + 1, nodes.shape[0]), 0))
-        cs = slice(max(c0 - k, 0), max(min(c0 + k + 1, nodes.shape[1]), 0))
-        free = np.argwhere(nodes[rs, cs]) + np.array([rs.start, cs.start])
-        if not free.size:
-            continue
-        d = np.hypot((free[:, 1] + 0.5) * cell - x, (free[:, 0] + 0.5) * cell - y)
-        best = int(np.argmin(d))
-        node = (int(free[best, 0]), int(free[best, 1]))
-        if d[best] <= reach and node not in out:
-            out.append(node)
-    return out
-
-
-def _bfs(free: np.ndarray, start: tuple[int, int], targets: np.ndarray) -> tuple[np.ndarray, tuple[int, int] | None]:
-    """8-connected breadth-first search from ``start``; stops at the first ring reaching a target.
-
-    Works on flat indices of a grid padded with a blocked border, so each ring costs its own size.
-    Returns the (H, W) ring numbers (-1 where not reached) and the target found (None if none).
-    """
-    h, w = free.shape
-    pw = w + 2
-    open_ = np.pad(free, 1, constant_values=False).ravel()
-    wanted = np.pad(targets, 1, constant_values=False).ravel()
-    offsets = np.array([-pw - 1, -pw, -pw + 1, -1, 1, pw - 1, pw, pw + 1])
-    dist = np.full(open_.size, -1, dtype=np.int32)
-    frontier = np.array([(start[0] + 1) * pw + start[1] + 1])
-    dist[frontier] = 0
-    goal: tuple[int, int] | None = None
-    d = 0
-    while frontier.size:
-        hits = frontier[wanted[frontier]]
-        if hits.size:
-            r, c = divmod(int(hits.min()), pw)       # the first in row-major order
-            goal = (r - 1, c - 1)
-            break
-        ring = (frontier[:, None] + offsets).ravel()
-        ring = np.unique(ring[open_[ring] & (dist[ring] < 0)])
-        d += 1
-        dist[ring] = d
-        frontier = ring
-    return dist.reshape(h + 2, pw)[1:-1, 1:-1], goal
-
-
-_NEIGHBOURS = [(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)]
-
-
-def _backtrack(dist: np.ndarray, goal: tuple[int, int]) -> list[tuple[int, int]]:
-    """Nodes from the BFS start to ``goal``, preferring to keep the direction of the last step."""
-    h, w = dist.shape
-    r, c = goal
-    path, last = [goal], (0, 0)
-    for d in range(int(dist[goal]) - 1, -1, -1):
-        for dr, dc in [last] + _NEIGHBOURS:
-            rr, cc = r + dr, c + dc
-            if (dr, dc) != (0, 0) and 0 <= rr < h and 0 <= cc < w and dist[rr, cc] == d:
-                break
-        r, c, last = rr, cc, (dr, dc)
-        path.append((r, c))
-    return path[::-1]
-
-
-def _visible(a: np.ndarray, b: np.ndarray, safe: np.ndarray, res: float) -> bool:
-    """Whether every sample (spaced <= res / 2) of segment a-b lies in a safe cell."""
-    n = int(math.ceil(math.hypot(*(b - a)) / (0.5 * res))) + 1
-    pts = a + np.linspace(0.0, 1.0, max(n, 2))[:, None] * (b - a)
-    return bool(_lookup(safe, res, pts, outside=False).all())
-
-
-def _shortcut(pts: np.ndarray, safe: np.ndarray, res: float) -> np.ndarray:
-    """Greedy line-of-sight shortcutting (galloping search for the farthest visible node)."""
-    out, i, n = [pts[0]], 0, len(pts)
-    while i < n - 1:
-        good, step = i + 1, 1
-        while good < n - 1:
-            cand = min(good + step, n - 1)
-            if _visible(pts[i], pts[cand], safe, res):
-                good, step = cand, step * 2
-            elif step == 1:
-                break
-            else:
-                step //= 2
-        out.append(pts[good])
-        i = good
-    return np.array(out)
-
-
-def _poses_along(tour: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) poses evenly spaced along the polyline, headings along it, smoothed."""
-    keep = np.concatenate([[True], np.hypot(*np.diff(tour, axis=0).T) > 1e-9])
-    tour = tour[keep]
-    if len(tour) < 2:       # nowhere to go: turn on the spot so that the room is seen
-        theta = rng.uniform(-math.pi, math.pi) + np.linspace(0, 2 * math.pi, n, endpoint=False)
-        return np.column_stack([np.full(n, tour[0, 0]), np.full(n, tour[0, 1]), wrap_angle(theta)])
-    seg = np.diff(tour, axis=0)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
-    s = np.linspace(0.0, cum[-1], n)
-    x, y = np.interp(s, cum, tour[:, 0]), np.interp(s, cum, tour[:, 1])
-    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
-    theta = np.unwrap(np.arctan2(seg[k, 1], seg[k, 0]))
-    spacing = cum[-1] / max(n - 1, 1)
-    half = min(n, max(2, int(math.ceil(HEADING_SMOOTHING / spacing))))
-    kernel = np.ones(2 * half + 1) / (2 * half + 1)
-    theta = np.convolve(np.pad(theta, half, mode="edge"), kernel, mode="valid")
-    return np.column_stack([x, y, wrap_angle(theta)])
 
 
 # ------------------------------------------------------------------------------ moving objects
@@ -592,7 +184,7 @@ def _try_disc(poses: np.ndarray, times: np.ndarray, clear: np.ndarray, res: floa
     psi, travel = rng.uniform(0, math.pi), rng.uniform(*DISC_TRAVEL)
     u = np.array([math.cos(psi), math.sin(psi)])
     s = np.arange(-travel / 2, travel / 2 + 1e-9, 0.5 * res)
-    ok = _lookup(clear, res, centre + s[:, None] * u, outside=-1.0) >= radius + 0.05
+    ok = lookup(clear, res, centre + s[:, None] * u, outside=-1.0) >= radius + 0.05
     mid = int(np.argmin(np.abs(s)))
     if not ok[mid]:
         return None

@@ -9,7 +9,8 @@ from abhm_cli.errors import UsageError
 from abhm_cli.formats.ground_truth import GroundTruth
 from abhm_cli.map_metrics import doors_passable
 from abhm_cli.raster import RasterGrid
-from abhm_cli.simulate import WORLDS, Simulation, SimulationSettings, build_world, simulate
+from abhm_cli.simulate import WORLDS, Simulation, SimulationSettings, simulate
+from abhm_cli.simulated_world import build_world
 
 SMALL = dict(width=14.0, height=10.0, scans=80, beams=91)
 
