@@ -22,7 +22,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from abhm_cli import interrupts, pipeline
+from abhm_cli import interrupts, model_file, pipeline
 from abhm_cli.config import Settings, flatten, resolve_settings
 from abhm_cli.errors import UsageError
 from abhm_cli.limits import require_memory
@@ -92,13 +92,13 @@ class Raster:
 class Model:
     """A trained map (``model.npz``) with the settings that publish it."""
 
-    def __init__(self, loaded: pipeline.LoadedModel, settings: Settings) -> None:
+    def __init__(self, loaded: model_file.LoadedModel, settings: Settings) -> None:
         self._loaded = loaded
         self.settings = settings
         self.rule = MapRule.from_settings(settings.map)
 
     def __repr__(self) -> str:
-        return (f"Model({str(self.path)!r}, hinges={self.meta['model']['hinges']}, frame_id={self.frame_id!r}, "
+        return (f"Model({str(self.path)!r}, hinges={self._loaded.meta.model.hinges}, frame_id={self.frame_id!r}, "
                 f"observation={'record' if self.observation is not None else 'none (schema 1)'})")
 
     @property
@@ -108,7 +108,7 @@ class Model:
     @property
     def meta(self) -> dict[str, Any]:
         """The model file's metadata (formats/model-npz.md): settings, training statistics, ..."""
-        return self._loaded.meta
+        return self._loaded.meta.to_dict()
 
     @property
     def frame_id(self) -> str | None:
@@ -123,12 +123,12 @@ class Model:
     @property
     def data_bounds(self) -> Bounds:
         """The extent of the training samples: what ``predict`` rasters by default."""
-        return tuple(self.meta.get("data_bounds", self.meta["bounds"]))  # type: ignore[return-value]
+        return self._loaded.meta.raster_bounds
 
     @property
     def warnings(self) -> list[str]:
         """What ``abhm predict`` would warn about (the frame, a missing observation record)."""
-        return pipeline.map_warnings(self._loaded, self.rule)
+        return model_file.map_warnings(self._loaded, self.rule)
 
     def with_settings(self, settings: SettingsLike) -> "Model":
         """The same model published with other settings (e.g. ``{"map": {"free_thresh": 0.2}}``)."""
@@ -197,8 +197,8 @@ def _grid(bounds: Sequence[float], resolution: float) -> RasterGrid:
 def load_model(path: str | Path, settings: SettingsLike = None) -> Model:
     """Open ``model.npz``; ``settings`` (over those stored in the model) choose how its map is
     published: the ``map`` section (thresholds, unknown tests)."""
-    loaded = pipeline.open_model(Path(path))
-    return Model(loaded, _settings(settings, loaded.meta["settings"]))
+    loaded = model_file.open_model(Path(path))
+    return Model(loaded, _settings(settings, loaded.meta.settings))
 
 
 def build(logs: str | Path | Sequence[str | Path], out_dir: str | Path, settings: SettingsLike = None, *,

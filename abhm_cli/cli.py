@@ -108,17 +108,9 @@ def _report_input(stats: Any) -> None:
 
 def _json_out(data: Any) -> None:
     """A machine-readable summary on stdout (every message goes to stderr)."""
-    click.echo(json.dumps(data, indent=2, default=_json_default))
+    from abhm_cli.reports import json_default
 
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, Path):
-        return str(value)
-    if hasattr(value, "item"):       # numpy scalars
-        return value.item()
-    if hasattr(value, "tolist"):     # numpy arrays
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+    click.echo(json.dumps(data, indent=2, default=json_default))
 
 
 STDIO = "-"
@@ -411,7 +403,7 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
 
     Cells no training beam observed are published unknown, never free (see the README).
     """
-    from abhm_cli import pipeline
+    from abhm_cli import model_file
     from abhm_cli import predict as prediction
     from abhm_cli.atomic import check_writable
     from abhm_cli.formats.csv_points import read_query_points, write_predictions
@@ -431,10 +423,10 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
         check_writable(out, force)
     if points_file is not None and not _is_stdio(points_file) and not points_file.exists():
         raise InputError(points_file, "no such file")  # before the model is loaded
-    loaded = pipeline.open_model(model_path)
+    loaded = model_file.open_model(model_path)
     settings = loaded.map_settings(config, flags, labels=FLAG_NAMES)
     rule = MapRule.from_settings(settings.map)
-    for warning in pipeline.map_warnings(loaded, rule):
+    for warning in model_file.map_warnings(loaded, rule):
         _warn(warning)
     if points_file is not None:
         source = sys.stdin if _is_stdio(points_file) else points_file
@@ -450,8 +442,7 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
         elif not _is_stdio(out):
             click.echo(str(out))
         return
-    box = given_bounds or tuple(loaded.meta.get("data_bounds", loaded.meta["bounds"]))
-    grid = prediction.RasterGrid(box, resolution)  # type: ignore[arg-type]
+    grid = prediction.RasterGrid(given_bounds or loaded.meta.raster_bounds, resolution)
     ticker = _progress("predict").ticker("predict", "rows")
     try:
         outputs = prediction.predict_raster(loaded.model, out, grid, nav2_mode=nav2_mode, force=force,
@@ -498,7 +489,7 @@ def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_tru
              force: bool, as_json: bool, **ros: Any) -> None:
     """AUC / MNLL / calibration of MODEL on held-out scans, a test log, or a ground truth."""
     from abhm_cli import evaluate as evaluation
-    from abhm_cli import pipeline
+    from abhm_cli import model_file, reports
     from abhm_cli.publish import MapRule
 
     options = evaluation.EvaluateOptions(seed=seed, baselines=[b.strip() for b in baselines.split(",") if b.strip()],
@@ -508,46 +499,20 @@ def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_tru
     options.validate()  # before any input is read
     flags = _map_flags(occupied_thresh, free_thresh)
     _settings(config, flags)
-    loaded = pipeline.open_model(model_path)
+    loaded = model_file.open_model(model_path)
     options.map_rule = MapRule.from_settings(loaded.map_settings(config, flags, labels=FLAG_NAMES).map)
     if options.map_resolution is not None:
-        for warning in pipeline.map_warnings(loaded, options.map_rule):
+        for warning in model_file.map_warnings(loaded, options.map_rule):
             _warn(warning)
     report = evaluation.evaluate(loaded, list(logs), out_dir, ground_truth=ground_truth, options=options, force=force,
                                  progress=_progress("evaluate"))
-    for r in report.data["results"]:
-        secs = "" if r["build_seconds"] is None else f"  build {r['build_seconds']:.1f} s"
-        _info(f"{r['method']}: AUC {r['auc']:.4f}  MNLL {r['mnll']:.4f}  ECE {r['ece']:.4f}{secs}")
-    _report_map(report.data)
+    for line in reports.summary_lines(report.data):
+        _info(line)
     if as_json:
         _json_out({**report.data, "files": [str(p) for p in report.files]})
     else:
         for path in report.files:
             click.echo(str(path))
-
-
-def _report_map(data: dict[str, Any]) -> None:
-    section = data.get("map")
-    if section is None:
-        return
-    if "skipped" in section:
-        _info(f"map metrics skipped: {section['skipped']}")
-        return
-    if "skipped" in section["reference"]:
-        _info(f"no wall precision / recall: {section['reference']['skipped']}")
-    for r in data["results"]:
-        m = r.get("map")
-        if m is None:
-            continue
-        parts = [f"{m['occupied_cells']} occupied cells"]
-        if "wall_precision" in m:
-            parts.append(f"wall precision {m['wall_precision']:.3f}  recall {m['wall_recall']:.3f}  "
-                         f"area {m['area_ratio']:.2f}x")
-        if "iou" in m:
-            parts.append(f"IoU {m['iou']:.4f}")
-        if "doors" in m:
-            parts.append(f"doors passable {m['doors_passable']} of {m['doors']}")
-        _info(f"{r['method']} map at {section['resolution']:g} m: " + "  ".join(parts))
 
 
 @main.command()

@@ -15,13 +15,18 @@ from typing import Any
 import numpy as np
 
 from abhm_cli import map_metrics
-from abhm_cli.baselines.counting_grid import CountingGrid
+from abhm_cli.baselines.counting_grid import CountingGrid, CountingGridSettings
 from abhm_cli.formats.ground_truth import GroundTruth
+from abhm_cli.inputs import POINTS, InputFile, iter_scans
 from abhm_cli.limits import format_bytes, memory_budget
+from abhm_cli.map_metrics import definitions as map_definitions
+from abhm_cli.model_file import LoadedModel
+from abhm_cli.predict import published_tiles
 from abhm_cli.publish import MapRule
 from abhm_cli.raster import RasterGrid
 
-__all__ = ["MapScorer", "map_raster", "raster_from_points", "fits_in_memory", "BYTES_PER_CELL"]
+__all__ = ["MapScorer", "map_geometry", "model_raster", "baseline_raster", "map_raster", "raster_from_points",
+           "fits_in_memory", "BYTES_PER_CELL"]
 
 # beside the counting grid: reference, truth and observed masks (3) + one float32 raster (4), its
 # published copy and the observed fractions (4 + 4) + the
@@ -116,3 +121,71 @@ class MapScorer:
             out.update(doors=len(passable), doors_passable=int(sum(passable)), doors_passable_observed=int(sum(seen)),
                        door_widths=[round(d.width, 3) for d in self.truth.doors])
         return out
+
+
+def model_raster(loaded: LoadedModel, grid: RasterGrid, rule: MapRule) -> np.ndarray:
+    """The model's map on ``grid`` as predict publishes it (NaN unknown)."""
+    out = np.empty(grid.shape, dtype=np.float32)
+    for rows, p, _ in published_tiles(loaded.model, grid, rule, loaded.coverage):
+        out[rows] = p
+    return out
+
+
+def baseline_raster(loaded: LoadedModel, predictor: Callable[[np.ndarray], np.ndarray], rule: MapRule,
+                    grid: RasterGrid) -> np.ndarray:
+    """A baseline's map on ``grid``, published through the model's observation record (the baselines
+    train on the same scans; they have no variance test)."""
+    p = raster_from_points(predictor, grid)
+    return rule.publish(p, None, loaded.coverage.fractions(grid))
+
+
+def _reference_grid(loaded: LoadedModel, training: list[InputFile], held_out: np.ndarray,
+                    raster: RasterGrid) -> tuple[CountingGrid | None, str]:
+    """The counting grid of the model's training scans (its held-out scans removed), or why there is none."""
+    missing = [i.path for i in training if not i.path.exists()]
+    if missing:
+        return None, f"training log {missing[0]} not found"
+    if all(i.format == POINTS for i in training):
+        return None, "the model's training inputs are labelled points, not scans"
+    samples = loaded.settings.samples
+    grid = CountingGrid(raster, CountingGridSettings(samples.max_range, samples.no_return_free_cap))
+    held = set(held_out.tolist())
+    grid.integrate(s for s in iter_scans(training, loaded.settings) if s.index not in held)
+    if grid.scans_used == 0:
+        return None, "no usable training scans"
+    return grid, ""
+
+
+def map_geometry(loaded: LoadedModel, training: list[InputFile], held: np.ndarray, truth: GroundTruth | None,
+                 resolution: float, rasterisers: dict[str, Callable[[RasterGrid], np.ndarray]],
+                 results: list[dict[str, Any]], rule: MapRule) -> dict[str, Any]:
+    """The ``map`` section of the report: every method's map on one raster at ``resolution``, scored
+    against the counting grid of the ``training`` scans (``held`` removed) and the ``truth``; each
+    method's figures go to its ``results`` entry as ``map``."""
+    raster = map_raster(loaded.meta.raster_bounds, resolution, truth)
+    section: dict[str, Any] = {
+        "resolution": raster.resolution, "bounds": list(raster.bounds), "shape": list(raster.shape),
+        "raster": "the model's data bounds" + (", cells aligned to the ground truth's" if truth else ""),
+        "definitions": map_definitions(rule.occupied_thresh, rule.free_thresh),
+        "publish": rule.describe(loaded.coverage),
+    }
+    too_big = fits_in_memory(raster)
+    if too_big:
+        section["skipped"] = too_big
+        return section
+    grid, why = _reference_grid(loaded, training, held, raster)
+    if grid is None:
+        section["reference"] = {"skipped": why}
+    else:
+        section["reference"] = {**grid.summary(), "scans": "the model's training scans, its held-out scans removed"}
+    if grid is None and truth is None:
+        return section
+    scorer = MapScorer(raster, grid, truth, rule)
+    if truth is not None:
+        section["truth"] = scorer.truth_summary()
+        if grid is not None:
+            section["reference"].update({k: v for k, v in scorer.score(grid.probability()).items()
+                                         if k in ("iou", "doors_passable", "doors")})
+    for row in results:
+        row["map"] = scorer.score(rasterisers[row["method"]](raster))
+    return section

@@ -6,7 +6,6 @@ anything a user must fix. Nothing here prints; progress goes through ``Progress`
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from collections.abc import Iterator
@@ -22,183 +21,25 @@ from abhm_cli.atomic import (OutputSet, atomic_open, check_writable, is_temporar
                              remove_directories, remove_stale_temporaries)
 from abhm_cli.config import Settings, changed_settings, dump_yaml, load_yaml, parse_holdout
 from abhm_cli.errors import InputError, OutputError, TrainingInterrupted, UsageError
-from abhm_cli.formats.carmen import CarmenReader
 from abhm_cli.formats.csv_points import read_points, write_points
-from abhm_cli.formats.csv_scans import CsvScansReader
 from abhm_cli.formats.checkpoint import OLD_FORMAT as OLD_CHECKPOINT_FORMAT
-from abhm_cli.formats.detect import detect_format
-from abhm_cli.formats.model_npz import SCHEMA_VERSION, check_model, load_model, save_model
-from abhm_cli.ros import RosStats, is_ros_log, read_ros_scans
-from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
+from abhm_cli.formats.model_meta import Holdout, ModelMeta, ModelShape, ObservationSummary, StoredInput, TrainingRecord
+from abhm_cli.formats.model_npz import check_model, save_model
+from abhm_cli.model.abhm import posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model, plan_hinges
-from abhm_cli.model.priors import Priors
-from abhm_cli.observation import BoundsCoverage, Coverage, ObservationRecord, observe_samples
+from abhm_cli.observation import observe_samples
 from abhm_cli.progress import Progress
-from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks
+from abhm_cli.publish import frame_warning
+from abhm_cli.samples import SampleStats, holdout_blocks
 from abhm_cli.scan import Samples, Scan
+from abhm_cli.inputs import (POINTS, ROS, InputFile, ReadScope, describe_inputs, iter_scans, load_samples, scope_of,
+                             sha256_of)
 from abhm_cli.locking import LOCK_FILE, directory_lock
-from abhm_cli.read_scope import SCAN_FORMATS, ReadScope, read_scope
 from abhm_cli.trajectory import PoseRecord
 from abhm_cli.train import Trainer, TrainingDiverged, TrainResult, history_array, likely_setting
 
 if TYPE_CHECKING:
-    from abhm_cli.publish import MapRule
     from abhm_cli.simulate import SimulationSettings
-
-
-# -- inputs ------------------------------------------------------------------------------------
-@dataclass
-class InputFile:
-    path: Path
-    format: str
-    sha256: str
-
-    def to_dict(self) -> dict[str, str]:
-        return {"name": self.path.name, "path": str(self.path), "format": self.format, "sha256": self.sha256}
-
-
-def sha256_of(path: Path) -> str:
-    digest = hashlib.sha256()
-    if path.is_dir():
-        for child in sorted(p for p in path.rglob("*") if p.is_file()):
-            digest.update(child.relative_to(path).as_posix().encode())
-            with open(child, "rb") as handle:
-                for block in iter(lambda: handle.read(1 << 20), b""):
-                    digest.update(block)
-        return digest.hexdigest()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def describe_inputs(paths: list[Path]) -> list[InputFile]:
-    """Format and hash of every input; the first place an input is opened, so an unreadable one is
-    refused here (exit 3) before anything else is done."""
-    files = []
-    for path in paths:
-        if not path.exists():
-            raise InputError(path, "no such file")
-        try:
-            fmt = "ros" if is_ros_log(path) else detect_format(path)
-            digest = sha256_of(path)
-        except OSError as exc:
-            raise InputError.from_os_error(exc.filename or path, exc) from None
-        files.append(InputFile(path, fmt, digest))
-    return files
-
-
-def scope_of(inputs: list[InputFile], settings: Settings) -> ReadScope:
-    """The time window and trajectory of a read of ``inputs`` (abhm_cli/read_scope.py)."""
-    return read_scope(settings.input, [(i.format, i.path) for i in inputs])
-
-
-def iter_scans(inputs: list[InputFile], settings: Settings, ros_stats: RosStats | None = None,
-               warnings: list[str] | None = None, skipped: dict[str, int] | None = None,
-               scope: ReadScope | None = None) -> Iterator[Scan]:
-    """Scans of every log, re-indexed 0.. across files: CARMEN / CSV logs in the order given, then
-    all ROS logs merged in time; only those in the time window, with the trajectory's poses when
-    there is one. Recoverable damage (a text log cut mid-line) goes to ``warnings``; CARMEN / CSV
-    scans skipped (outside the window or the trajectory) are counted in ``skipped``."""
-    scope = scope if scope is not None else scope_of(inputs, settings)
-    skipped = skipped if skipped is not None else {}
-
-    def sources() -> Iterator[Scan]:
-        for item in inputs:
-            if item.format in SCAN_FORMATS:
-                reader = CarmenReader(item.path, settings.input) if item.format == "carmen" \
-                    else CsvScansReader(item.path)
-                yield from scope.text_scans(reader, skipped)
-                if warnings is not None:
-                    warnings.extend(reader.warnings)
-        ros = [i.path for i in inputs if i.format == "ros"]
-        if ros:
-            yield from read_ros_scans(ros, settings.ros, ros_stats, window=scope.window, poses=scope.poses,
-                                      poses_frame=scope.poses_frame)
-        if warnings is not None:
-            warnings.extend(w for w in scope.window.warnings if w not in warnings)
-
-    for index, scan in enumerate(sources()):
-        scan.index = index
-        yield scan
-
-
-def counted(scans: Iterator[Scan], progress: Progress | None, label: str = "read") -> Iterator[Scan]:
-    """``scans`` with a counter of the scans read on the progress line (terminal only)."""
-    if progress is None or not progress.enabled:
-        yield from scans
-        return
-    ticker = progress.ticker(label, "scans")
-    count = 0
-    try:
-        for count, scan in enumerate(scans, 1):
-            if count % 64 == 0:
-                ticker.update(count)
-            yield scan
-        ticker.update(count, force=True)
-    finally:
-        ticker.close()
-
-
-def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats,
-                 poses: PoseRecord | None = None, scope: ReadScope | None = None,
-                 progress: Progress | None = None) -> Samples:
-    """Labelled samples from every input: scans are sampled, labelled-point files taken as they are.
-    ``poses`` records the pose of every scan used."""
-    scope = scope if scope is not None else scope_of(inputs, settings)
-    parts = []
-    if any(i.format != "csv-points" for i in inputs):
-        ros_stats = RosStats()
-        text_warnings: list[str] = []
-        skipped: dict[str, int] = {}
-        scans = counted(iter_scans(inputs, settings, ros_stats, text_warnings, skipped, scope), progress)
-        built = build_samples(poses.watch(scans) if poses is not None else scans, settings.samples, stats)
-        count_free(built, stats)
-        parts.append(built)
-        stats.scans_skipped = dict(skipped)
-        if ros_stats.scan_topic:
-            stats.reader = ros_stats.summary()
-            for reason, count in ros_stats.skipped.items():
-                stats.scans_skipped[reason] = stats.scans_skipped.get(reason, 0) + count
-            stats.warnings = list(ros_stats.warnings)
-            if poses is not None:
-                poses.fixed_frame = ros_stats.fixed_frame
-                poses.frame = ros_stats.scan_frames[0] if ros_stats.scan_frames else None
-        stats.warnings = text_warnings + [w for w in stats.warnings if w not in text_warnings]
-        stats.frame_id = map_frame(inputs, settings, ros_stats.fixed_frame, stats.warnings)
-    offset = stats.scans_read
-    for item in inputs:
-        if item.format == "csv-points":
-            points = read_points(item.path)
-            points.scan = points.scan + offset
-            offset = int(points.scan.max()) + 1 if len(points) else offset
-            stats.occupied_points += int(points.occupied.sum())
-            stats.free_points += int(len(points) - points.occupied.sum())
-            stats.sources[item.path.name] = len(points)
-            parts.append(Samples(points))
-    samples = Samples.concatenate(parts)
-    if len(samples) == 0:
-        names = ", ".join(i.path.name for i in inputs)
-        raise InputError(inputs[0].path if len(inputs) == 1 else names, f"no usable scans ({stats.summary()})")
-    return samples
-
-
-def map_frame(inputs: list[InputFile], settings: Settings, ros_frame: str, warnings: list[str]) -> str:
-    """The frame of the map: the fixed frame of the ROS logs, else ``input.frame_id`` (CARMEN and CSV
-    logs name none). Warns (into ``warnings``) when the inputs' frames differ or it is not ``map``."""
-    text_logs = any(i.format != "ros" for i in inputs)
-    frame = ros_frame or settings.input.frame_id
-    if ros_frame and text_logs and ros_frame != settings.input.frame_id:
-        warnings.append(f"the ROS logs are in frame {ros_frame!r}, the CARMEN / CSV logs in {settings.input.frame_id!r} "
-                        f"(input.frame_id): the map is recorded in {ros_frame!r}; are their poses in one frame?")
-    if frame != "map":
-        warnings.append(frame_warning(frame))
-    return frame
-
-
-def frame_warning(frame: str) -> str:
-    return (f"the map is in frame {frame!r}, not 'map': nav2's map_server publishes a map in its frame_id "
-            f"parameter (default map), so set frame_id: {frame} there or localise the robot in this frame")
 
 
 # -- build -------------------------------------------------------------------------------------
@@ -407,45 +248,29 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
 
     elbo = history_array(result.history)
     data_bounds = hinge_bounds(extent, 0.0)
-    meta = {
-        "abhm_version": __version__,
-        "settings": settings.to_dict(),
-        "priors": model.priors.to_dict(),
-        "radius": model.radius,
-        "priors_spacing": model.priors_spacing,
-        "bounds": list(bounds),
-        "data_bounds": list(data_bounds),
-        "inputs": [i.to_dict() for i in inputs],
-        "seed": settings.train.seed,
-        "holdout": {"spec": settings.holdout.spec, "scans": int(held.shape[0])},
-        "model": {
-            "hinges": model.hinges,
-            "kernels_per_hinge": model.kernels_per_hinge,
-            "aggregated": model.aggregated,
-            "learn_positions": model.learn_positions,
-            "learn_lengthscales": model.learn_lengthscales,
-        },
-        "training": {
-            "steps": result.steps,
-            "seconds": round(result.seconds, 3),
-            "resumed_from": result.resumed_from,
-            "samples": len(samples),
-            "train_samples": len(train),
-            "occupied": train.occupied,
-            "free": len(train) - train.occupied,
-            "final_elbo_per_point": float(elbo[-1, 1]) if len(elbo) else None,
-            "sample_stats": stats.to_dict(),
-        },
-    }
     record = observe_samples(train, settings.observation.resolution)
-    meta["observation"] = record.summary()
-    meta["frame_id"] = stats.frame_id or settings.input.frame_id
+    summary = record.summary()
+    meta = ModelMeta(
+        abhm_version=__version__, settings=settings.to_dict(), priors=model.priors, radius=model.radius,
+        priors_spacing=model.priors_spacing, bounds=bounds, data_bounds=data_bounds,
+        inputs=[StoredInput(**i.to_dict()) for i in inputs], seed=settings.train.seed,
+        holdout=Holdout(settings.holdout.spec, int(held.shape[0])),
+        model=ModelShape(hinges=model.hinges, kernels_per_hinge=model.kernels_per_hinge, aggregated=model.aggregated,
+                         learn_positions=model.learn_positions, learn_lengthscales=model.learn_lengthscales),
+        training=TrainingRecord(steps=result.steps, seconds=round(result.seconds, 3), resumed_from=result.resumed_from,
+                                samples=len(samples), train_samples=len(train), occupied=train.occupied,
+                                free=len(train) - train.occupied,
+                                final_elbo_per_point=float(elbo[-1, 1]) if len(elbo) else None,
+                                sample_stats=stats.to_dict()),
+        observation=ObservationSummary.from_dict(summary),
+        frame_id=stats.frame_id or settings.input.frame_id,
+    )
     arrays = posterior_arrays(model)
     arrays["held_out_scans"] = held
     arrays["elbo"] = elbo
     arrays["observed_runs"] = record.runs
     try:
-        check_model(arrays, {"schema_version": SCHEMA_VERSION, **meta})  # never write a model predict refuses
+        check_model(arrays, meta)  # never write a model predict refuses
     except ValueError as exc:
         raise TrainingDiverged(None, f"training ended with a model abhm cannot use ({exc}); "
                                      f"{likely_setting(settings.train)}. No model was written.") from None
@@ -462,8 +287,7 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
         save_model(model_path, arrays, meta)
     files = [model_path, out_dir / CONFIG_FILE, out_dir / ELBO_FILE, out_dir / POSES_FILE, checkpoint]
     return BuildResult(out_dir, model_path, len(samples), len(train), int(held.shape[0]), model.hinges,
-                       result, time.monotonic() - started, stats, files, poses_written, meta["frame_id"],
-                       meta["observation"])
+                       result, time.monotonic() - started, stats, files, poses_written, meta.frame_id or "", summary)
 
 
 def _read_state(out_dir: Path) -> dict[str, Any] | None:
@@ -505,81 +329,6 @@ def write_samples(paths: list[Path], out: Path | TextIO, settings: Settings, *, 
     samples = load_samples(describe_inputs(paths), settings, stats, progress=progress)
     write_points(out, samples.materialise(settings.train.seed))
     return stats
-
-
-# -- loading a model ---------------------------------------------------------------------------
-@dataclass
-class LoadedModel:
-    path: Path
-    model: ABHM
-    meta: dict[str, Any]
-    arrays: dict[str, np.ndarray]
-
-    @property
-    def held_out_scans(self) -> np.ndarray:
-        return self.arrays.get("held_out_scans", np.zeros(0, dtype=np.int64))
-
-    @property
-    def settings(self) -> Settings:
-        return Settings.from_dict(self.meta["settings"], source=str(self.path))
-
-    @property
-    def observation(self) -> ObservationRecord | None:
-        """The record of the cells the training beams observed (None: a schema 1 model has none)."""
-        if "observation" not in self.meta:
-            return None
-        return ObservationRecord(float(self.meta["observation"]["resolution"]), self.arrays["observed_runs"])
-
-    @property
-    def coverage(self) -> Coverage:
-        """What the map counts as observed: the record, or for a schema 1 model the hinges' bounds."""
-        record = self.observation
-        return record if record is not None else BoundsCoverage(tuple(self.meta["bounds"]))  # type: ignore[arg-type]
-
-    @property
-    def frame_id(self) -> str | None:
-        """The frame of the map (None: a schema 1 model does not say)."""
-        return self.meta.get("frame_id")
-
-    def map_settings(self, config: Path | None = None, flags: dict[str, Any] | None = None,
-                     labels: dict[str, str] | None = None) -> Settings:
-        """The settings that publish this model's map: the build's (stored in the model) < ``config``
-        < ABHM_* environment < ``flags``, validated."""
-        from abhm_cli.config import resolve_settings
-
-        return resolve_settings(config, flags, base=self.meta["settings"], labels=labels)
-
-
-def open_model(path: Path) -> LoadedModel:
-    arrays, meta = load_model(path)
-    try:
-        priors = Priors(**meta["priors"])
-        info = meta["model"]
-        model = model_from_arrays(arrays, priors, float(meta["radius"]), aggregated=bool(info["aggregated"]),
-                                  learn_positions=bool(info["learn_positions"]),
-                                  learn_lengthscales=bool(info["learn_lengthscales"]),
-                                  priors_spacing=float(meta.get("priors_spacing", meta["settings"]["model"]["hinge_spacing"])))
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise InputError(path, f"corrupt model: {exc}") from None
-    return LoadedModel(path, model, meta, arrays)
-
-
-def map_warnings(loaded: LoadedModel, rule: "MapRule") -> list[str]:
-    """What a user publishing this model's map must be told: its frame, and a missing record."""
-    from abhm_cli.publish import NO_RECORD_WARNING
-
-    out = []
-    if loaded.frame_id is None:
-        out.append(f"{loaded.path}: the model does not record its frame (model schema 1); the map is in the frame "
-                   f"of its training poses")
-    elif loaded.frame_id != "map":
-        out.append(frame_warning(loaded.frame_id))
-    if loaded.observation is None:
-        what = ("only cells outside the hinges' bounds" + (f" or with a predictive variance above {rule.max_variance:g}"
-                if rule.max_variance is not None else " (map.max_variance is off: unexplored space inside may "
-                                                      "read free)") + " are unknown")
-        out.append(NO_RECORD_WARNING.format(path=loaded.path, what=what))
-    return out
 
 
 # -- simulate ----------------------------------------------------------------------------------
@@ -642,10 +391,10 @@ def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
     scope = scope_of(inputs, settings)
     report: dict[str, Any] = {"files": []}
     for item in inputs:
-        if item.format == "ros":
+        if item.format == ROS:
             continue
         entry: dict[str, Any] = {"path": str(item.path), "format": item.format}
-        if item.format == "csv-points":
+        if item.format == POINTS:
             points = read_points(item.path)
             entry.update(points=len(points), occupied=int(points.occupied.sum()), groups=int(np.unique(points.t).size))
         else:
@@ -654,7 +403,7 @@ def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
             if skipped:
                 entry["skipped"] = skipped  # outside the window, or the trajectory
         report["files"].append(entry)
-    ros = [i.path for i in inputs if i.format == "ros"]
+    ros = [i.path for i in inputs if i.format == ROS]
     if ros:
         report["ros"] = inspect_logs(ros, settings.ros, window=scope.window, poses=scope.poses,
                                      poses_frame=scope.poses_frame)

@@ -36,10 +36,16 @@ import numpy as np
 from abhm_cli.config import MapSettings
 from abhm_cli.observation import Coverage, ObservationRecord
 
-__all__ = ["MapRule", "NO_RECORD_WARNING"]
+__all__ = ["MapRule", "NO_RECORD_WARNING", "frame_warning"]
 
 NO_RECORD_WARNING = ("{path}: the model has no observation record (written by abhm before 0.2, model schema 1): "
                      "{what}; rebuild it to mark the cells no beam observed as unknown")
+
+
+def frame_warning(frame: str) -> str:
+    """What a user publishing a map in ``frame`` (not ``map``) must be told."""
+    return (f"the map is in frame {frame!r}, not 'map': nav2's map_server publishes a map in its frame_id "
+            f"parameter (default map), so set frame_id: {frame} there or localise the robot in this frame")
 
 
 @dataclass(frozen=True)

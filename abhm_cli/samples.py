@@ -187,7 +187,7 @@ def _points_along(beams: _Beams, select: np.ndarray, lengths: np.ndarray, counts
 def build_samples(scans: Iterable[Scan], settings: SampleSettings, stats: SampleStats | None = None) -> Samples:
     """The labelled samples of the scans, as valid beams (hits and free segments derive from them).
 
-    Scan indices must count 0, 1, 2, ... in the order given (``pipeline.iter_scans`` does this).
+    Scan indices must count 0, 1, 2, ... in the order given (``inputs.iter_scans`` does this).
     ``stats.free_points`` is left to the caller (``count_free``): it needs the joined beams.
     """
     columns: list[tuple[np.ndarray, ...]] = []

@@ -142,7 +142,12 @@ def build_task(spec: dict[str, Any]) -> dict[str, Any]:
     """
     from abhm_cli.config import resolve_settings
     from abhm_cli.evaluate import EvaluateOptions, evaluate
-    from abhm_cli.pipeline import build, open_model
+    from abhm_cli.pipeline import build
+
+    try:
+        from abhm_cli.model_file import open_model
+    except ImportError:  # a revision before abhm_cli/model_file.py (run_in_child(code=...))
+        from abhm_cli.pipeline import open_model
 
     rss_start = rss_mb()
     settings = resolve_settings(None, spec.get("flags") or {}, environ={})
@@ -241,16 +246,16 @@ def _worker(out_path: str) -> int:
 
 
 def _json_default(value: Any) -> Any:
+    """numpy values and paths as JSON. Not abhm_cli.reports.json_default: a child may import another
+    revision's abhm_cli (``run_in_child(code=...)``), which need not have it."""
     import numpy as np
 
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    if isinstance(value, np.ndarray):
-        return value.tolist()
     if isinstance(value, Path):
         return str(value)
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
     raise TypeError(type(value))
 
 
@@ -275,7 +280,7 @@ def intel_training_scans(flags: dict[str, Any] | None = None) -> tuple[list[Any]
     import numpy as np
 
     from abhm_cli.config import parse_holdout, resolve_settings
-    from abhm_cli.pipeline import describe_inputs, iter_scans, load_samples
+    from abhm_cli.inputs import describe_inputs, iter_scans, load_samples
     from abhm_cli.samples import SampleStats, holdout_blocks
 
     settings = resolve_settings(None, intel_flags(**(flags or {})), environ={})
@@ -348,8 +353,10 @@ def fmt(value: Any, digits: int = 4) -> str:
 
 def write_results(name: str, data: dict[str, Any], markdown: list[str]) -> None:
     """benchmarks/results/NAME.json and NAME.md; the Markdown is printed too."""
+    from abhm_cli.reports import json_default
+
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{name}.json").write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    (RESULTS / f"{name}.json").write_text(json.dumps(data, indent=2, default=json_default) + "\n")
     text = "\n".join(markdown).rstrip() + "\n"
     (RESULTS / f"{name}.md").write_text(text)
     print(text, end="")

@@ -40,7 +40,8 @@ def simulate(path: Path, world: str, seed: int, moving: int, scans: int) -> None
 def run_world(log: Path, out: Path, baselines: list[str], quick: bool) -> dict[str, Any]:
     from abhm_cli.config import resolve_settings
     from abhm_cli.evaluate import EvaluateOptions, evaluate
-    from abhm_cli.pipeline import build, open_model
+    from abhm_cli.model_file import open_model
+    from abhm_cli.pipeline import build
 
     flags: dict[str, Any] = {"holdout.spec": "blocks:0.1:40", "train.seed": 0}
     if quick:

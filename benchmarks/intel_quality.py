@@ -92,7 +92,8 @@ def main() -> int:
         return 0
     from abhm_cli.config import resolve_settings
     from abhm_cli.evaluate import EvaluateOptions, evaluate
-    from abhm_cli.pipeline import build, open_model
+    from abhm_cli.model_file import open_model
+    from abhm_cli.pipeline import build
 
     flags = intel_flags(**{"train.iterations": args.iterations, "model.hinge_spacing": args.hinge_spacing},
                         **parse_sets(args.set))

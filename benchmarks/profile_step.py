@@ -29,9 +29,13 @@ def profile_task(spec: dict[str, Any]) -> dict[str, Any]:
 
     from abhm_cli.config import resolve_settings
     from abhm_cli.model import build as model_build
-    from abhm_cli.pipeline import describe_inputs, load_samples
     from abhm_cli.samples import SampleStats, holdout_blocks
     from abhm_cli.train import Trainer
+
+    try:
+        from abhm_cli.inputs import describe_inputs, load_samples
+    except ImportError:  # a revision before abhm_cli/inputs.py (run_in_child(code=...))
+        from abhm_cli.pipeline import describe_inputs, load_samples
 
     settings = resolve_settings(None, c.intel_flags(), environ={})
     samples = load_samples(describe_inputs([c.INTEL]), settings, SampleStats())

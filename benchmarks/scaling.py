@@ -111,7 +111,7 @@ def _simulated_log(path: Path, scans: int, seed: int) -> Path:
 
 def _count_samples(path: Path) -> int:
     from abhm_cli.config import resolve_settings
-    from abhm_cli.pipeline import describe_inputs, load_samples
+    from abhm_cli.inputs import describe_inputs, load_samples
     from abhm_cli.samples import SampleStats
 
     return len(load_samples(describe_inputs([path]), resolve_settings(None, {}, environ={}), SampleStats()))
@@ -219,14 +219,14 @@ def predict_task(spec: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
     import torch
 
-    from abhm_cli.pipeline import open_model
+    from abhm_cli.model_file import open_model
     from abhm_cli.predict import RasterGrid, predict_points, predict_raster, raster_tiles
 
     if spec.get("threads"):
         torch.set_num_threads(int(spec["threads"]))
     rss_start = c.rss_mb()
     loaded = open_model(Path(spec["model"]))
-    xmin, ymin, xmax, ymax = loaded.meta.get("data_bounds", loaded.meta["bounds"])
+    xmin, ymin, xmax, ymax = loaded.meta.raster_bounds
     n = int(spec["cells"])
     side = max(xmax - xmin, ymax - ymin)
     cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2

@@ -89,7 +89,7 @@ def simulated(batch: int, size: float, seed: int = 0) -> Case:
 
 
 def from_model(path: Path, batch: int) -> Case:
-    from abhm_cli.pipeline import open_model
+    from abhm_cli.model_file import open_model
 
     model = open_model(path).model
     with torch.no_grad():

@@ -32,7 +32,7 @@ import numpy as np
 
 from _common import QUICK_TRAIN, fmt, machine, markdown_table, workspace, write_results
 
-from abhm_cli import map_evaluation, pipeline
+from abhm_cli import inputs, map_evaluation, model_file, pipeline
 from abhm_cli.config import resolve_settings
 from abhm_cli.formats.ground_truth import load_ground_truth
 from abhm_cli.observation import observe_samples
@@ -66,18 +66,18 @@ def run_world(spec: str, work: Path, quick: bool) -> dict[str, Any]:
     started = time.monotonic()
     result = pipeline.build([log], out, settings, force=True)
     build_seconds = time.monotonic() - started
-    loaded = pipeline.open_model(result.model_path)
+    loaded = model_file.open_model(result.model_path)
 
     started = time.monotonic()
-    inputs = pipeline.describe_inputs([log])
-    samples = pipeline.load_samples(inputs, settings, SampleStats())
+    files = inputs.describe_inputs([log])
+    samples = inputs.load_samples(files, settings, SampleStats())
     read_seconds = time.monotonic() - started
     started = time.monotonic()
     record = observe_samples(samples, settings.observation.resolution)
     record_seconds = time.monotonic() - started
 
     truth = load_ground_truth(pipeline.truth_path_for(log))
-    raster = map_evaluation.map_raster(loaded.meta["data_bounds"], RESOLUTION, truth)
+    raster = map_evaluation.map_raster(loaded.meta.raster_bounds, RESOLUTION, truth)
     p = np.empty(raster.shape, dtype=np.float32)
     var = np.empty(raster.shape, dtype=np.float32)
     for rows, tile_p, tile_v in raster_tiles(loaded.model, raster):
@@ -94,7 +94,7 @@ def run_world(spec: str, work: Path, quick: bool) -> dict[str, Any]:
     return {
         "world": world, "seed": int(seed), "steps": int(steps) if not quick else QUICK_TRAIN["train.iterations"],
         "raster": list(raster.shape), "build_seconds": round(build_seconds, 1),
-        "record": {**loaded.meta["observation"], "seconds": round(record_seconds, 3), "read_seconds": round(read_seconds, 3),
+        "record": {**loaded.meta.to_dict()["observation"], "seconds": round(record_seconds, 3), "read_seconds": round(read_seconds, 3),
                    "bytes": record.nbytes()},
         "variance_median_unobserved": float(np.median(var[inside & ~observed])),
         "variance_median_observed": float(np.median(var[observed])),

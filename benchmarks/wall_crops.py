@@ -28,7 +28,8 @@ from abhm_cli import render  # noqa: E402
 from abhm_cli.baselines.counting_grid import CountingGrid, CountingGridSettings  # noqa: E402
 from abhm_cli.formats.ground_truth import load_ground_truth  # noqa: E402
 from abhm_cli.formats.nav2 import trinary_classes  # noqa: E402
-from abhm_cli.pipeline import InputFile, LoadedModel, describe_inputs, iter_scans, open_model  # noqa: E402
+from abhm_cli.inputs import InputFile, describe_inputs, iter_scans  # noqa: E402
+from abhm_cli.model_file import LoadedModel, open_model  # noqa: E402
 from abhm_cli.predict import raster_tiles  # noqa: E402
 from abhm_cli.raster import RasterGrid  # noqa: E402
 
@@ -75,7 +76,7 @@ def grid_crops(loaded: LoadedModel, logs: list[Path] | None, rasters: list[Raste
     if logs:
         grid.integrate(iter_scans(describe_inputs(logs), loaded.settings))
     else:
-        inputs = [InputFile(Path(i["path"]), i["format"], i["sha256"]) for i in loaded.meta["inputs"]]
+        inputs = [InputFile(Path(i.path), i.format, i.sha256) for i in loaded.meta.inputs]
         held = set(loaded.held_out_scans.tolist())
         grid.integrate(s for s in iter_scans(inputs, loaded.settings) if s.index not in held)
     p = grid.probability()                       # p >= 0.65 only with a hit: the grid's occupied cells
@@ -159,7 +160,7 @@ def main() -> int:
         parser.error(f"{len(args.label)} --label for {len(args.models)} models")
     labels = args.label or [m.parent.name or m.stem for m in args.models]
     models = [open_model(m) for m in args.models]
-    lattice = RasterGrid(tuple(models[0].meta["data_bounds"]), args.resolution)
+    lattice = RasterGrid(models[0].meta.raster_bounds, args.resolution)
     rasters = [crop_raster(box, lattice) for _, box in boxes]
     grids = grid_crops(models[0], args.log, rasters)
     rows = []

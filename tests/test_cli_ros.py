@@ -185,7 +185,7 @@ def test_a_log_without_poses_builds_with_a_trajectory(scan_only, tmp_path) -> No
     assert result.exit_code == 2 and "input.start would change from None to '+1'" in result.output
     # another log is read without the build's trajectory (it belongs to the build's log), with its own
     from abhm_cli.evaluate import EvaluateOptions, reading_settings
-    from abhm_cli.pipeline import open_model
+    from abhm_cli.model_file import open_model
 
     loaded = open_model(out / "model.npz")
     assert reading_settings(loaded, EvaluateOptions()).input.poses == str(scan_only["tum"])

@@ -8,8 +8,10 @@ import pytest
 
 from abhm_cli.config import resolve_settings
 from abhm_cli.errors import UsageError
-from abhm_cli.evaluate import EvaluateOptions, evaluate, markdown_report
-from abhm_cli.pipeline import build, open_model, simulate_log
+from abhm_cli.evaluate import EvaluateOptions, evaluate
+from abhm_cli.reports import markdown_report
+from abhm_cli.model_file import open_model
+from abhm_cli.pipeline import build, simulate_log
 from abhm_cli.simulate import SimulationSettings
 
 
@@ -69,9 +71,9 @@ def test_multiple_logs_are_read_in_order(logs, tmp_path) -> None:
     result = build([logs[0], logs[1]], tmp_path / "m", settings)
     assert result.sample_stats.scans_read == 70
     meta = open_model(result.model_path).meta
-    assert [i["name"] for i in meta["inputs"]] == ["train.csv", "other.log"]
-    assert [i["format"] for i in meta["inputs"]] == ["csv-scans", "carmen"]
-    assert np.isfinite(meta["training"]["final_elbo_per_point"])
+    assert [i.name for i in meta.inputs] == ["train.csv", "other.log"]
+    assert [i.format for i in meta.inputs] == ["csv-scans", "carmen"]
+    assert meta.training.final_elbo_per_point is not None and np.isfinite(meta.training.final_elbo_per_point)
 
 
 # ------------------------------------------------------------------------------ map geometry
@@ -80,14 +82,14 @@ def test_multiple_logs_are_read_in_order(logs, tmp_path) -> None:
 def test_held_out_report_has_wall_figures_against_the_training_scans(logs, tmp_path) -> None:
     from abhm_cli.baselines.counting_grid import CountingGrid
     from abhm_cli.map_metrics import wall_scores
-    from abhm_cli.pipeline import describe_inputs, iter_scans
+    from abhm_cli.inputs import describe_inputs, iter_scans
     from abhm_cli.predict import raster_tiles
     from abhm_cli.raster import RasterGrid
 
     model = open_model(make(logs, tmp_path / "m", "blocks:0.2:10"))
     report = evaluate(model, [logs[0]], tmp_path / "r", options=EvaluateOptions(baselines=["ogm"])).data
     section = report["map"]
-    assert section["resolution"] == 0.05 and section["bounds"] == model.meta["data_bounds"]
+    assert section["resolution"] == 0.05 and section["bounds"] == list(model.meta.raster_bounds)
     assert section["reference"]["scans_used"] == 40 and section["reference"]["occupied_cells"] > 100
     for row in report["results"]:
         figures = row["map"]
@@ -96,7 +98,7 @@ def test_held_out_report_has_wall_figures_against_the_training_scans(logs, tmp_p
         assert 0 <= figures["wall_precision"] <= 1 and 0 <= figures["wall_recall"] <= 1
         assert figures["area_ratio"] == figures["occupied_cells"] / section["reference"]["occupied_cells"]
     # the same figures from the parts: the model's raster and the counting grid of its training scans
-    raster = RasterGrid(tuple(model.meta["data_bounds"]), 0.05)
+    raster = RasterGrid(model.meta.raster_bounds, 0.05)
     from abhm_cli.predict import published_tiles
     from abhm_cli.publish import MapRule
 

@@ -124,7 +124,7 @@ def test_two_concurrent_builds_the_second_is_refused_naming_the_first(fault_worl
     _, meta = load_model(out / "model.npz")
     import yaml
 
-    assert yaml.safe_load((out / "config.yaml").read_text()) == meta["settings"]
+    assert yaml.safe_load((out / "config.yaml").read_text()) == meta.settings
 
 
 def test_a_file_size_limit_names_the_file_and_leaves_nothing(fault_model: Path, tmp_path: Path) -> None:

@@ -84,7 +84,7 @@ def assert_refused(model: Path, tmp_path: Path, fragment: str = "") -> str:
 
 def test_the_suite_model_loads(fault_model: Path) -> None:
     arrays, meta = load_model(fault_model)
-    assert meta["model"]["hinges"] == arrays["position_mean"].shape[0] > 0
+    assert meta.model.hinges == arrays["position_mean"].shape[0] > 0
 
 
 # -- metadata -----------------------------------------------------------------------------------
@@ -406,7 +406,7 @@ def test_permission_denied_inputs_are_exit_3(fault_model: Path, fault_world: Pat
 def test_a_model_written_before_this_release_still_loads_and_predicts(golden: Path, tmp_path: Path) -> None:
     model = golden / "model_v0.1_tiny.npz"  # written by abhm 0.1.0 at commit ead0196
     arrays, meta = load_model(model)
-    assert meta["schema_version"] == 1 and arrays["position_mean"].shape == (meta["model"]["hinges"], 2)
+    assert meta.schema_version == 1 and arrays["position_mean"].shape == (meta.model.hinges, 2)
     result = invoke("predict", model, "-o", tmp_path / "map", "--resolution", "0.25", "--bounds", "-2,-2,8,7")
     assert result.exit_code == 0, result.output
     assert len(listing(tmp_path)) == 9
@@ -415,7 +415,7 @@ def test_a_model_written_before_this_release_still_loads_and_predicts(golden: Pa
     raster = json.loads((tmp_path / "map_raster.json").read_text())
     assert raster["frame_id"] is None and "hinges' bounds" in raster["map"]["known"]
     occupancy = np.load(tmp_path / "map_occupancy.npy")
-    xmin, ymin, xmax, ymax = meta["bounds"]
+    xmin, ymin, xmax, ymax = meta.bounds
     xs = -2 + (np.arange(occupancy.shape[1]) + 0.5) * 0.25
     ys = -2 + (np.arange(occupancy.shape[0]) + 0.5) * 0.25
     outside = ((xs[None, :] < xmin - 0.25) | (xs[None, :] > xmax + 0.25)

@@ -111,7 +111,7 @@ def test_predict_streams_the_same_rasters_as_a_whole_array(fault_model: Path, tm
     from PIL import Image
 
     from abhm_cli import predict
-    from abhm_cli.pipeline import open_model
+    from abhm_cli.model_file import open_model
 
     loaded = open_model(fault_model)
     grid = predict.RasterGrid((0.0, 0.0, 5.0, 4.0), 0.05)

@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from abhm_cli.config import Settings
-from abhm_cli.pipeline import describe_inputs, load_samples
+from abhm_cli.inputs import describe_inputs, load_samples
 from abhm_cli.samples import SampleStats
 
 INTEL_CONTAINERS = ["intel_gfs.bag", "intel_gfs_db3", "intel_gfs_mcap", "intel_gfs_mcap/intel_gfs_mcap.mcap"]

@@ -23,7 +23,7 @@ from abhm_cli import map_evaluation, map_metrics
 from abhm_cli.cli import main
 from abhm_cli.formats.ground_truth import load_ground_truth
 from abhm_cli.formats.nav2 import read_nav2_map
-from abhm_cli.pipeline import open_model
+from abhm_cli.model_file import open_model
 from abhm_cli.predict import published_tiles, raster_tiles
 from abhm_cli.publish import MapRule
 
@@ -42,7 +42,7 @@ def world(tmp_path_factory) -> dict:
     invoke("build", log, "-o", folder / "m", "--iterations", "120")
     model = folder / "m" / "model.npz"
     truth = load_ground_truth(folder / "w_truth.npz")
-    raster = map_evaluation.map_raster(open_model(model).meta["data_bounds"], 0.05, truth)
+    raster = map_evaluation.map_raster(open_model(model).meta.raster_bounds, 0.05, truth)
     invoke("predict", model, "-o", folder / "map", "--bounds", ",".join(map(repr, raster.bounds)))
     return {"folder": folder, "log": log, "model": model, "truth": truth, "raster": raster}
 

@@ -15,25 +15,17 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from abhm_cli.atomic import atomic_path
 from abhm_cli.errors import InputError
+from abhm_cli.formats.model_meta import SCHEMA_VERSION, ModelMeta, check_meta
 from abhm_cli.formats.npz_reader import NpzError, NpzReader
 from abhm_cli.limits import require_memory
 from abhm_cli.model.abhm import POSTERIOR_ARRAYS
 from abhm_cli.observation import ObservationRecord
 
-SCHEMA_VERSION = 2
-# Schema 2: per-hinge ``hinge_radius`` and ``hinge_spacing`` (meta ``priors_spacing``), the observation
-# record (``observed_runs``, meta ``observation``) and ``frame_id``; schema 1 files still load, with one
-# radius and spacing for every hinge and no record (abhm_cli/publish.py says what predict does then).
-RECORD_SCHEMA = 2
-REQUIRED_META = ("schema_version", "abhm_version", "settings", "priors", "radius", "bounds", "inputs", "seed",
-                 "model", "training")
-PRIOR_KEYS = ("weight_mean", "weight_var", "gamma_shape", "gamma_rate", "position_var", "lengthscale")
 MAX_META_CHARS = 1 << 20
 MAX_META_DEPTH = 32
 MAX_ELBO_ROWS = 10_000_000
@@ -46,17 +38,16 @@ MAX_DRIFT = 20.0
 LOAD_FACTOR = 4
 
 
-def save_model(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+def save_model(path: Path, arrays: dict[str, np.ndarray], meta: ModelMeta) -> None:
     entries = {name: np.asarray(value) for name, value in arrays.items()}
-    meta = {"schema_version": SCHEMA_VERSION, **meta}
     check_model(entries, meta)
-    entries["meta"] = np.array(json.dumps(meta, sort_keys=True))
+    entries["meta"] = np.array(json.dumps(meta.to_dict(), sort_keys=True))
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
             np.savez_compressed(handle, **entries)
 
 
-def load_model(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def load_model(path: Path) -> tuple[dict[str, np.ndarray], ModelMeta]:
     path = Path(path)
     if not path.exists():
         raise InputError(path, "no such file")
@@ -73,13 +64,14 @@ def load_model(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         raise InputError(path, f"corrupt model: {exc}") from None
 
 
-def _read(npz: NpzReader, path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def _read(npz: NpzReader, path: Path) -> tuple[dict[str, np.ndarray], ModelMeta]:
     if not npz.has("meta"):
         raise InputError(path, "not an abhm model: no 'meta' entry")
-    meta = npz.read_json("meta", max_chars=MAX_META_CHARS, max_depth=MAX_META_DEPTH)
-    check_meta(meta)
-    if meta["schema_version"] > SCHEMA_VERSION:
-        raise InputError(path, f"model schema {meta['schema_version']} is newer than this abhm reads ({SCHEMA_VERSION})")
+    raw = npz.read_json("meta", max_chars=MAX_META_CHARS, max_depth=MAX_META_DEPTH)
+    check_meta(raw)
+    if raw["schema_version"] > SCHEMA_VERSION:
+        raise InputError(path, f"model schema {raw['schema_version']} is newer than this abhm reads ({SCHEMA_VERSION})")
+    meta = ModelMeta.from_dict(raw)
     expected = expected_arrays(meta)
     missing = [name for name in expected if not npz.has(name) and name not in OPTIONAL_ARRAYS]
     if missing:
@@ -93,12 +85,12 @@ def _read(npz: NpzReader, path: Path) -> tuple[dict[str, np.ndarray], dict[str, 
             raise ValueError(f"array {name!r} is {header.dtype}, the spec says {np.dtype(dtype)}")
         if len(shape) != len(header.shape) or any(e is not None and e != s for e, s in zip(shape, header.shape)):
             raise ValueError(f"array {name!r} has shape {header.shape}, but the model has "
-                             f"{meta['model']['hinges']} hinges x {meta['model']['kernels_per_hinge']} kernels "
+                             f"{meta.model.hinges} hinges x {meta.model.kernels_per_hinge} kernels "
                              f"(expected {_shape_text(shape)})")
     if "elbo" in headers and headers["elbo"].shape[0] > _max_elbo_rows(meta):
-        raise ValueError(f"array 'elbo' has {headers['elbo'].shape[0]} rows for {meta['training'].get('steps')} steps")
+        raise ValueError(f"array 'elbo' has {headers['elbo'].shape[0]} rows for {meta.training.steps} steps")
     total = sum(h.nbytes for h in headers.values())
-    require_memory(total * LOAD_FACTOR, f"loading this model ({meta['model']['hinges']} hinges)",
+    require_memory(total * LOAD_FACTOR, f"loading this model ({meta.model.hinges} hinges)",
                    "use a machine with more memory", path=path, error=InputError)
     arrays = {name: npz.read(name) for name in present}
     arrays.setdefault("held_out_scans", np.zeros(0, dtype=np.int64))
@@ -110,11 +102,11 @@ def _read(npz: NpzReader, path: Path) -> tuple[dict[str, np.ndarray], dict[str, 
 OPTIONAL_ARRAYS = ("held_out_scans", "elbo")  # observed_runs is required where meta has observation
 
 
-def _largest_position_std(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> float:
+def _largest_position_std(arrays: dict[str, np.ndarray], meta: ModelMeta) -> float:
     """The largest prior position std of any hinge: the priors scale with each hinge's spacing."""
-    std = math.sqrt(meta["priors"]["position_var"])
+    std = math.sqrt(meta.priors.position_var)
     if "hinge_spacing" in arrays and arrays["hinge_spacing"].size:
-        std *= float(arrays["hinge_spacing"].max()) / float(meta["priors_spacing"])
+        std *= float(arrays["hinge_spacing"].max()) / meta.spacing_of_priors
     return std
 
 
@@ -122,14 +114,14 @@ def _shape_text(shape: tuple[int | None, ...]) -> str:
     return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
 
 
-def _max_elbo_rows(meta: dict[str, Any]) -> int:
-    steps = meta["training"].get("steps")
-    return int(steps) + 1 if _is_int(steps) and steps >= 0 else MAX_ELBO_ROWS
+def _max_elbo_rows(meta: ModelMeta) -> int:
+    steps = meta.training.steps
+    return steps + 1 if steps is not None else MAX_ELBO_ROWS
 
 
-def expected_arrays(meta: dict[str, Any]) -> dict[str, tuple[str, tuple[int | None, ...]]]:
+def expected_arrays(meta: ModelMeta) -> dict[str, tuple[str, tuple[int | None, ...]]]:
     """dtype and shape of every array the spec names, from the model's own dimensions."""
-    m, r = meta["model"]["hinges"], meta["model"]["kernels_per_hinge"]
+    m, r = meta.model.hinges, meta.model.kernels_per_hinge
     out: dict[str, tuple[str, tuple[int | None, ...]]] = {
         "position_mean": ("float32", (m, 2)),
         "position_std": ("float32", (m, 2)),
@@ -139,126 +131,21 @@ def expected_arrays(meta: dict[str, Any]) -> dict[str, tuple[str, tuple[int | No
         "weight_mean": ("float32", (m, r)),
         "weight_std": ("float32", (m, r)),
         "bias": ("float32", (2,)),
-        "held_out_scans": ("int64", (meta["holdout"]["scans"],) if "holdout" in meta else (None,)),
+        "held_out_scans": ("int64", (meta.holdout.scans,) if meta.holdout is not None else (None,)),
         "elbo": ("float64", (None, 4)),
     }
-    if meta["schema_version"] >= 2:
+    if meta.schema_version >= 2:
         out["hinge_radius"] = ("float32", (m,))
         out["hinge_spacing"] = ("float32", (m,))
-    if isinstance(meta.get("observation"), dict):
-        out["observed_runs"] = ("int32", (meta["observation"]["runs"], 3))
+    if meta.observation is not None:
+        out["observed_runs"] = ("int32", (meta.observation.runs, 3))
     assert set(POSTERIOR_ARRAYS) <= set(out)
     return out
 
 
-# -- validation --------------------------------------------------------------------------------
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _finite(value: Any) -> bool:
-    return _is_number(value) and math.isfinite(value)
-
-
-def _box(value: Any, name: str, strict: bool) -> None:
-    if not (isinstance(value, list) and len(value) == 4 and all(_finite(v) for v in value)):
-        raise ValueError(f"{name} must be four finite numbers [xmin, ymin, xmax, ymax], not {_brief(value)}")
-    xmin, ymin, xmax, ymax = value
-    if (xmin >= xmax or ymin >= ymax) if strict else (xmin > xmax or ymin > ymax):
-        raise ValueError(f"{name} {value} are not ordered (xmin < xmax, ymin < ymax)")
-
-
-def _brief(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def check_meta(meta: Any) -> None:
-    """Raise ValueError naming the first field of the metadata that is missing or malformed."""
-    if not isinstance(meta, dict):
-        raise ValueError("metadata is not a JSON object")
-    missing = [k for k in REQUIRED_META if k not in meta]
-    if missing:
-        raise ValueError(f"metadata lacks {', '.join(missing)}")
-    version = meta["schema_version"]
-    if not _is_int(version) or version < 1:
-        raise ValueError(f"schema_version must be an integer >= 1, not {_brief(version)}")
-    if not isinstance(meta["abhm_version"], str):
-        raise ValueError("abhm_version must be a string")
-    if not isinstance(meta["settings"], dict):
-        raise ValueError("settings must be a mapping")
-    from abhm_cli.config import Settings
-    from abhm_cli.errors import AbhmError
-
-    try:
-        Settings.from_dict(meta["settings"], source="settings")
-    except AbhmError as exc:
-        raise ValueError(f"stored {exc.line()}") from None
-    priors = meta["priors"]
-    if not isinstance(priors, dict) or any(k not in priors or not _finite(priors[k]) for k in PRIOR_KEYS):
-        raise ValueError(f"priors must hold finite {', '.join(PRIOR_KEYS)}")
-    for key in ("weight_var", "gamma_shape", "gamma_rate", "position_var", "lengthscale"):
-        if priors[key] <= 0:
-            raise ValueError(f"priors.{key} must be positive, not {priors[key]!r}")
-    if not (_finite(meta["radius"]) and meta["radius"] > 0):
-        raise ValueError(f"radius must be a finite number > 0, not {_brief(meta['radius'])}")
-    if version >= 2 and not (_finite(meta.get("priors_spacing")) and meta["priors_spacing"] > 0):
-        raise ValueError(f"priors_spacing must be a finite number > 0, not {_brief(meta.get('priors_spacing'))}")
-    _box(meta["bounds"], "bounds", strict=True)
-    if "data_bounds" in meta:
-        _box(meta["data_bounds"], "data_bounds", strict=False)
-    if not (isinstance(meta["inputs"], list)
-            and all(isinstance(i, dict) and all(isinstance(i.get(k), str) for k in ("name", "path", "format", "sha256"))
-                    for i in meta["inputs"])):
-        raise ValueError("inputs must be a list of {name, path, format, sha256} strings")
-    if not (_is_int(meta["seed"]) and meta["seed"] >= 0):
-        raise ValueError(f"seed must be an integer >= 0, not {_brief(meta['seed'])}")
-    holdout = meta.get("holdout", {"spec": "none", "scans": 0})
-    if not (isinstance(holdout, dict) and isinstance(holdout.get("spec"), str) and _is_int(holdout.get("scans"))
-            and holdout["scans"] >= 0):
-        raise ValueError("holdout must hold a spec string and a count of scans >= 0")
-    model = meta["model"]
-    if not isinstance(model, dict):
-        raise ValueError("model must be a mapping")
-    for key in ("hinges", "kernels_per_hinge"):
-        if not (_is_int(model.get(key)) and model[key] >= 1):
-            raise ValueError(f"model.{key} must be an integer >= 1, not {_brief(model.get(key))}")
-    for key in ("aggregated", "learn_positions", "learn_lengthscales"):
-        if not isinstance(model.get(key), bool):
-            raise ValueError(f"model.{key} must be true or false, not {_brief(model.get(key))}")
-    training = meta["training"]
-    if not isinstance(training, dict):
-        raise ValueError("training must be a mapping")
-    if version >= RECORD_SCHEMA:
-        for key in ("observation", "frame_id"):
-            if key not in meta:
-                raise ValueError(f"metadata lacks {key} (schema {version})")
-    if "frame_id" in meta and not (isinstance(meta["frame_id"], str) and meta["frame_id"]):
-        raise ValueError(f"frame_id must be a frame name, not {_brief(meta['frame_id'])}")
-    if "observation" in meta:
-        observation = meta["observation"]
-        if not isinstance(observation, dict):
-            raise ValueError("observation must be a mapping")
-        if not (_finite(observation.get("resolution")) and observation["resolution"] > 0):
-            raise ValueError(f"observation.resolution must be a finite number > 0, not "
-                             f"{_brief(observation.get('resolution'))}")
-        for key in ("runs", "cells"):
-            if not (_is_int(observation.get(key)) and observation[key] >= 0):
-                raise ValueError(f"observation.{key} must be an integer >= 0, not {_brief(observation.get(key))}")
-    for key in ("steps", "samples", "train_samples"):
-        if key in training and not (_is_int(training[key]) and training[key] >= 0):
-            raise ValueError(f"training.{key} must be an integer >= 0, not {_brief(training[key])}")
-    if training.get("seconds") is not None and not (_finite(training["seconds"]) and training["seconds"] >= 0):
-        raise ValueError(f"training.seconds must be a number >= 0, not {_brief(training['seconds'])}")
-
-
-def check_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+def check_model(arrays: dict[str, np.ndarray], meta: ModelMeta) -> None:
     """Raise ValueError naming what makes ``arrays`` + ``meta`` a model abhm must not use."""
-    check_meta(meta)
+    check_meta(meta.to_dict())
     for name, (dtype, shape) in expected_arrays(meta).items():
         if name not in arrays:
             if name in OPTIONAL_ARRAYS:
@@ -287,14 +174,14 @@ def check_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     if float(np.max(arrays["log_gamma_mean"], initial=0.0)) > MAX_LOG_GAMMA:
         raise ValueError(f"log_gamma_mean beyond {MAX_LOG_GAMMA:g} (lengthscales of less than 1e-17 m)")
     drift = float(np.max(np.abs(arrays["position_mean"].astype(np.float64) - arrays["prior_positions"]), initial=0.0))
-    allowed = MAX_DRIFT * (_largest_position_std(arrays, meta) + meta["radius"])
+    allowed = MAX_DRIFT * (_largest_position_std(arrays, meta) + meta.radius)
     if drift > allowed:
         raise ValueError(f"hinges moved up to {drift:.3g} m from where they started (more than {allowed:.3g} m)")
     held = arrays.get("held_out_scans")
     if held is not None and held.size and int(held.min()) < 0:
         raise ValueError("negative held-out scan indices")
-    if "observation" in meta:
-        record = ObservationRecord(float(meta["observation"]["resolution"]), np.asarray(arrays["observed_runs"]))
+    if meta.observation is not None:
+        record = ObservationRecord(meta.observation.resolution, np.asarray(arrays["observed_runs"]))
         record.validate()
-        if record.cells != meta["observation"]["cells"]:
-            raise ValueError(f"observed_runs hold {record.cells} cells, the metadata says {meta['observation']['cells']}")
+        if record.cells != meta.observation.cells:
+            raise ValueError(f"observed_runs hold {record.cells} cells, the metadata says {meta.observation.cells}")
