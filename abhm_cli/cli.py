@@ -1,26 +1,32 @@
 """The ``abhm`` command line: parse options, call the pipeline, map errors to exit codes.
 
 Exit codes: 0 ok, 1 other failure, 2 usage error, 3 bad input, 130 interrupted (checkpoint written).
+
+Over 400 lines: one click command per abhm command (build, samples, predict, evaluate, simulate,
+inspect, config), each declaring its options, calling one library function and printing what it
+returns, beside the one error translator (``handle_errors``); the options several commands share are
+declared in cli_options.py.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import errno
 import functools
 import json
 import math
 import os
 import sys
-import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import click
 
-from abhm_cli import __version__, interrupts
-from abhm_cli.config import PLACEMENTS, InputSettings, RosSettings, default_of
+from abhm_cli import interrupts
+from abhm_cli.config import PLACEMENTS
+from abhm_cli.cli_options import (CONFIG_HELP, FLAG_NAMES, FORCE_HELP, JSON_HELP, input_files, is_stdio, map_flags,
+                                  map_options, parse_bounds, parse_floats, ros_flags, ros_options, sample_flags,
+                                  setting_option, settings_from)
 from abhm_cli.errors import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, AbhmError, InputError, TrainingInterrupted,
                              UsageError)
 
@@ -113,138 +119,11 @@ def _json_out(data: Any) -> None:
     click.echo(json.dumps(data, indent=2, default=json_default))
 
 
-STDIO = "-"
-
-
-def _is_stdio(path: Path | None) -> bool:
-    return path is not None and str(path) == STDIO
-
-
-def _floats(text: str | None, option: str) -> list[float] | None:
-    if text is None:
-        return None
-    try:
-        values = [float(v) for v in text.replace(",", " ").split()]
-    except ValueError:
-        raise UsageError(option, f"expected comma-separated numbers, got {text!r}") from None
-    if not all(math.isfinite(v) for v in values):
-        raise UsageError(option, f"expected finite numbers, got {text!r}")
-    return values
-
-
-def _bounds(text: str | None) -> tuple[float, float, float, float] | None:
-    values = _floats(text, "--bounds")
-    if values is None:
-        return None
-    if len(values) != 4 or values[0] >= values[2] or values[1] >= values[3]:
-        raise UsageError("--bounds", f"expected XMIN,YMIN,XMAX,YMAX with XMIN < XMAX and YMIN < YMAX, got {text!r}")
-    return values[0], values[1], values[2], values[3]
-
-
-def _shown(value: Any) -> str:
-    """A setting's default as help shows it."""
-    if value is None:
-        return "none"
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, list):
-        return ",".join(str(v) for v in value) or "none"
-    return str(value)
-
-
-def setting_option(*decls: str, setting: str, help: str, **kwargs: Any) -> Callable[..., Any]:
-    """An option that sets one dotted setting: its help names the setting and shows its built-in
-    default (the effective value may come from --config or ABHM_* instead)."""
-    return click.option(*decls, help=f"{help}  [setting: {setting}; default: {_shown(default_of(setting))}]",
-                        show_default=False, **kwargs)
-
-
-CONFIG_HELP = "YAML settings file; `abhm config --defaults` prints every setting with its default and meaning."
-FORCE_HELP = "Overwrite the outputs of an earlier run (only abhm's own files)."
-JSON_HELP = "Print a machine-readable JSON summary on stdout (messages stay on stderr)."
-
-input_files = click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
-
-def _reader_option(section_name: str, section: type,
-                   setting: dataclasses.Field[Any]) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """The flag of one reading setting: its name with dashes, its type, choices and help text, which
-    names the setting and shows its built-in default."""
-    kind = typing.get_type_hints(section)[setting.name]
-    dotted = f"{section_name}.{setting.name}"
-    name = "--" + setting.name.replace("_", "-")
-    text = f"{setting.metadata['help']}  [setting: {dotted}; default: {_shown(default_of(dotted))}]"
-    more = {"metavar": setting.metadata["metavar"]} if "metavar" in setting.metadata else {}
-    if kind is bool:
-        return click.option(name, is_flag=True, default=None, help=text)
-    if "choices" in setting.metadata:
-        return click.option(name, type=click.Choice(list(setting.metadata["choices"])), help=text)
-    if typing.get_origin(kind) is list:  # repeatable, each also a comma list; not given: None
-        return click.option(name, multiple=True, help=text, **more,
-                            callback=lambda _ctx, _param, given: [v for g in given for v in g.split(",") if v] or None)
-    return click.option(name, type=float if kind is float else str, help=text, **more)
-
-
-# The settings of reading logs that are flags of build, samples, evaluate and inspect: the fields of
-# these sections that carry help text (config.py), as (section name, field).
-READER_SETTINGS = [(name, f) for name, section in (("input", InputSettings), ("ros", RosSettings))
-                   for f in dataclasses.fields(section) if "help" in f.metadata]
-
-
-def ros_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    """The reading options (ROS, time window, external poses) of a command."""
-    sections = {"input": InputSettings, "ros": RosSettings}
-    for name, setting in reversed(READER_SETTINGS):
-        command = _reader_option(name, sections[name], setting)(command)
-    return command
-
-
-def _ros_flags(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Pop the reading options out of a command's keyword arguments as dotted settings."""
-    return {f"{name}.{setting.name}": kwargs.pop(setting.name) for name, setting in READER_SETTINGS}
-
-
-MAP_OPTIONS = [
-    click.option("--config", type=click.Path(path_type=Path),
-                 help="YAML settings file, over the settings stored in the model (its map section applies here; "
-                      "`abhm config --defaults` lists every setting)."),
-    setting_option("--occupied-thresh", setting="map.occupied_thresh", type=float, metavar="P",
-                   help="Cells with p >= P read occupied."),
-    setting_option("--free-thresh", setting="map.free_thresh", type=float, metavar="P",
-                   help="Known cells with p <= P read free (a trinary YAML always says nav2's 0.65 / 0.196)."),
-]
-
-
-def map_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    for option in reversed(MAP_OPTIONS):
-        command = option(command)
-    return command
-
-
-def _map_flags(occupied_thresh: float | None, free_thresh: float | None) -> dict[str, Any]:
-    return {"map.occupied_thresh": occupied_thresh, "map.free_thresh": free_thresh}
-
-
-VERSIONED = ("torch", "rosbags", "numpy", "mcap", "click", "pillow", "PyYAML", "zstandard", "lz4")
-
-
-def versions() -> str:
-    """abhm's version and those of Python and the libraries it runs on (for bug reports); read from
-    the installed packages' metadata, without importing them."""
-    from importlib import metadata
-    import platform
-
-    lines = [f"abhm {__version__}", f"python {platform.python_version()} ({platform.platform(terse=True)})"]
-    for name in VERSIONED:
-        try:
-            lines.append(f"{name.lower()} {metadata.version(name)}")
-        except metadata.PackageNotFoundError:
-            lines.append(f"{name.lower()} not installed")
-    return "\n".join(lines)
-
-
 def _print_version(ctx: click.Context, _param: click.Parameter, value: bool) -> None:
     if not value or ctx.resilient_parsing:
         return
+    from abhm_cli.versions import versions
+
     click.echo(versions())
     ctx.exit()
 
@@ -261,27 +140,6 @@ def main() -> None:
 
     for warning in unknown_environment():
         _warn(warning)
-
-
-# The command-line flag of each dotted setting, to name it in messages as the user wrote it.
-FLAG_NAMES = {
-    "samples.max_range": "--max-range", "train.seed": "--seed", "model.hinge_spacing": "--hinge-spacing",
-    "train.iterations": "--iterations", "holdout.spec": "--holdout", "model.placement": "--placement",
-    "model.aggregation_lengthscales": "--aggregate", "train.batch_size": "--batch-size", "train.threads": "--threads",
-    "samples.free_per_metre": "--free-per-metre",
-    **{f"{name}.{f.name}": "--" + f.name.replace("_", "-") for name, f in READER_SETTINGS},
-    "map.occupied_thresh": "--occupied-thresh", "map.free_thresh": "--free-thresh",
-}
-
-
-def _settings(config: Path | None, flags: dict[str, Any], base: dict[str, Any] | None = None) -> Any:
-    from abhm_cli.config import resolve_settings
-
-    return resolve_settings(config, flags, base=base, labels=FLAG_NAMES)
-
-
-def _sample_flags(max_range: float | None, seed: int | None) -> dict[str, Any]:
-    return {"samples.max_range": max_range, "train.seed": seed}
 
 
 def _progress(label: str, total: int = 0) -> Any:
@@ -326,20 +184,20 @@ def build(logs: tuple[Path, ...], out_dir: Path, config: Path | None, hinge_spac
     from abhm_cli import pipeline
 
     flags = {
-        **_sample_flags(max_range, seed),
+        **sample_flags(max_range, seed),
         "model.hinge_spacing": hinge_spacing,
         "train.iterations": iterations,
         "holdout.spec": holdout,
         "model.placement": placement,
         "model.learn_positions": False if freeze_positions else None,
         "model.learn_lengthscales": False if freeze_lengthscales else None,
-        "model.aggregation_lengthscales": _floats(aggregate, "--aggregate"),
+        "model.aggregation_lengthscales": parse_floats(aggregate, "--aggregate"),
         "train.batch_size": batch_size,
         "train.threads": threads,
-        **_ros_flags(ros),
+        **ros_flags(ros),
     }
     base = pipeline.stored_settings(out_dir) if resume else None
-    settings = _settings(config, flags, base)
+    settings = settings_from(config, flags, base)
     result = pipeline.build(list(logs), out_dir, settings, force=force, resume=resume,
                             progress=_progress("train", settings.train.iterations or 0))
     _report_input(result.sample_stats)
@@ -372,12 +230,12 @@ def samples(logs: tuple[Path, ...], out: Path, config: Path | None, max_range: f
     """Write the labelled free/occupied samples that build would train on."""
     from abhm_cli import pipeline
 
-    settings = _settings(config, {**_sample_flags(max_range, seed), "samples.free_per_metre": free_per_metre,
-                                  **_ros_flags(ros)})
-    target = sys.stdout if _is_stdio(out) else out
+    settings = settings_from(config, {**sample_flags(max_range, seed), "samples.free_per_metre": free_per_metre,
+                                  **ros_flags(ros)})
+    target = sys.stdout if is_stdio(out) else out
     stats = pipeline.write_samples(list(logs), target, settings, force=force, progress=_progress("samples"))
     _report_input(stats)
-    if not _is_stdio(out):
+    if not is_stdio(out):
         click.echo(str(out))
 
 
@@ -406,22 +264,21 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
     from abhm_cli import model_file
     from abhm_cli import predict as prediction
     from abhm_cli.atomic import check_writable
-    from abhm_cli.formats.csv_points import read_query_points, write_predictions
     from abhm_cli.publish import MapRule
 
     # Options first, before any input is read.
     if not (math.isfinite(resolution) and resolution > 0):
         raise UsageError("--resolution", f"must be a finite number of metres > 0, not {resolution!r}")
-    given_bounds = _bounds(bounds)
-    flags = _map_flags(occupied_thresh, free_thresh)
-    _settings(config, flags)
-    if _is_stdio(out) and points_file is None:
+    given_bounds = parse_bounds(bounds)
+    flags = map_flags(occupied_thresh, free_thresh)
+    settings_from(config, flags)
+    if is_stdio(out) and points_file is None:
         raise UsageError("-o", "'-' (stdout) needs --points: a raster is several files; give a prefix")
-    if as_json and _is_stdio(out):
+    if as_json and is_stdio(out):
         raise UsageError("--json", "and -o - would both write to stdout; write the CSV to a file")
-    if points_file is not None and not _is_stdio(out):
+    if points_file is not None and not is_stdio(out):
         check_writable(out, force)
-    if points_file is not None and not _is_stdio(points_file) and not points_file.exists():
+    if points_file is not None and not is_stdio(points_file) and not points_file.exists():
         raise InputError(points_file, "no such file")  # before the model is loaded
     loaded = model_file.open_model(model_path)
     settings = loaded.map_settings(config, flags, labels=FLAG_NAMES)
@@ -429,17 +286,12 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
     for warning in model_file.map_warnings(loaded, rule):
         _warn(warning)
     if points_file is not None:
-        source = sys.stdin if _is_stdio(points_file) else points_file
-        xy = read_query_points(source)
-        result = prediction.published_points(loaded.model, xy, rule, loaded.coverage)
-        target = sys.stdout if _is_stdio(out) else out
-        write_predictions(target, xy, result.occupancy, result.variance, result.known)
-        known = int(result.known.sum())
-        _info(f"{len(xy)} points, {known} known, {len(xy) - known} unknown")
+        answered = prediction.predict_query_points(loaded, sys.stdin if is_stdio(points_file) else points_file,
+                                                   sys.stdout if is_stdio(out) else out, rule)
+        _info(f"{answered.points} points, {answered.known} known, {answered.points - answered.known} unknown")
         if as_json:
-            _json_out({"model": str(model_path), "points": len(xy), "known": known, "file": str(out),
-                       "frame_id": loaded.frame_id, "map": rule.describe(loaded.coverage)})
-        elif not _is_stdio(out):
+            _json_out(answered.summary(str(out)))
+        elif not is_stdio(out):
             click.echo(str(out))
         return
     grid = prediction.RasterGrid(given_bounds or loaded.meta.raster_bounds, resolution)
@@ -495,10 +347,10 @@ def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_tru
     options = evaluation.EvaluateOptions(seed=seed, baselines=[b.strip() for b in baselines.split(",") if b.strip()],
                                          ogm_resolution=ogm_resolution, baseline_lengthscale=baseline_lengthscale,
                                          map_resolution=None if no_map_metrics else map_resolution,
-                                         ros_overrides=_ros_flags(ros))
+                                         ros_overrides=ros_flags(ros))
     options.validate()  # before any input is read
-    flags = _map_flags(occupied_thresh, free_thresh)
-    _settings(config, flags)
+    flags = map_flags(occupied_thresh, free_thresh)
+    settings_from(config, flags)
     loaded = model_file.open_model(model_path)
     options.map_rule = MapRule.from_settings(loaded.map_settings(config, flags, labels=FLAG_NAMES).map)
     if options.map_resolution is not None:
@@ -561,10 +413,10 @@ def simulate(out: Path, log_format: str | None, message: str, world: str, width:
 @handle_errors
 def inspect(logs: tuple[Path, ...], as_json: bool, strict: bool, config: Path | None, **ros: Any) -> None:
     """What is in LOGS for mapping: topics, scan geometry, frames, the poses build would use, warnings."""
-    from abhm_cli import pipeline
+    from abhm_cli import inspection
 
-    report = pipeline.inspect(list(logs), _settings(config, _ros_flags(ros)))
-    click.echo(json.dumps(report, indent=2, default=str) if as_json else pipeline.format_inspection(report))
+    report = inspection.inspect(list(logs), settings_from(config, ros_flags(ros)))
+    click.echo(json.dumps(report, indent=2, default=str) if as_json else inspection.format_inspection(report))
     if strict and not report["build_ok"]:
         raise InputError(", ".join(str(p) for p in logs), f"build would fail: {report['build_problem']}")
 
@@ -579,7 +431,7 @@ def config_command(defaults: bool, config: Path | None) -> None:
     or the effective settings (defaults < --config FILE < ABHM_* environment)."""
     from abhm_cli.config import describe_settings
 
-    click.echo(describe_settings() if defaults else describe_settings(_settings(config, {})), nl=False)
+    click.echo(describe_settings() if defaults else describe_settings(settings_from(config, {})), nl=False)
 
 
 def run() -> None:

@@ -1,6 +1,8 @@
-"""The stages wired together: inputs -> samples -> training -> model file -> predictions / reports.
+"""The build orchestrated: inputs (inputs.py) -> samples -> training -> model file, with its output
+directory, lock, resume and state; also the samples command and the simulator's log writer.
 
-cli.py calls these functions; they return plain result objects and raise AbhmError subclasses for
+Opening a model is model_file.py, querying it predict.py, scoring it evaluate.py, inspecting logs
+inspection.py. cli.py calls these functions; they return plain result objects and raise AbhmError subclasses for
 anything a user must fix. Nothing here prints; progress goes through ``Progress``.
 """
 
@@ -8,7 +10,6 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
@@ -21,7 +22,7 @@ from abhm_cli.atomic import (OutputSet, atomic_open, check_writable, is_temporar
                              remove_directories, remove_stale_temporaries)
 from abhm_cli.config import Settings, changed_settings, dump_yaml, load_yaml, parse_holdout
 from abhm_cli.errors import InputError, OutputError, TrainingInterrupted, UsageError
-from abhm_cli.formats.csv_points import read_points, write_points
+from abhm_cli.formats.csv_points import write_points
 from abhm_cli.formats.checkpoint import OLD_FORMAT as OLD_CHECKPOINT_FORMAT
 from abhm_cli.formats.model_meta import Holdout, ModelMeta, ModelShape, ObservationSummary, StoredInput, TrainingRecord
 from abhm_cli.formats.model_npz import check_model, save_model
@@ -29,10 +30,9 @@ from abhm_cli.model.abhm import posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model, plan_hinges
 from abhm_cli.observation import observe_samples
 from abhm_cli.progress import Progress
-from abhm_cli.publish import frame_warning
 from abhm_cli.samples import SampleStats, holdout_blocks
-from abhm_cli.scan import Samples, Scan
-from abhm_cli.inputs import (POINTS, ROS, InputFile, ReadScope, describe_inputs, iter_scans, load_samples, scope_of,
+from abhm_cli.scan import Samples
+from abhm_cli.inputs import (InputFile, ReadScope, describe_inputs, load_samples, scope_of,
                              sha256_of)
 from abhm_cli.locking import LOCK_FILE, directory_lock
 from abhm_cli.trajectory import PoseRecord
@@ -378,92 +378,3 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
         save_ground_truth(truth_file, sim.truth)
         render.save_image(render.grey_image(sim.truth.occupied.astype(np.float64)), truth_image)
     return [out, truth_file, truth_image]
-
-
-# -- inspect -----------------------------------------------------------------------------------
-def inspect(paths: list[Path], settings: Settings) -> dict[str, Any]:
-    """What ``build`` would read: the ROS report of abhm_cli.ros.inspect for ROS logs, a scan summary
-    for CARMEN / CSV logs and the point counts of labelled-point files."""
-    from abhm_cli.ros import inspect_logs
-
-    settings.validate()  # every setting is checked before any input is read
-    inputs = describe_inputs(paths)
-    scope = scope_of(inputs, settings)
-    report: dict[str, Any] = {"files": []}
-    for item in inputs:
-        if item.format == ROS:
-            continue
-        entry: dict[str, Any] = {"path": str(item.path), "format": item.format}
-        if item.format == POINTS:
-            points = read_points(item.path)
-            entry.update(points=len(points), occupied=int(points.occupied.sum()), groups=int(np.unique(points.t).size))
-        else:
-            skipped: dict[str, int] = {}
-            entry.update(_scan_summary(iter_scans([item], settings, skipped=skipped, scope=scope)))
-            if skipped:
-                entry["skipped"] = skipped  # outside the window, or the trajectory
-        report["files"].append(entry)
-    ros = [i.path for i in inputs if i.format == ROS]
-    if ros:
-        report["ros"] = inspect_logs(ros, settings.ros, window=scope.window, poses=scope.poses,
-                                     poses_frame=scope.poses_frame)
-    problems = []
-    for entry in report["files"]:
-        if entry.get("scans") == 0:
-            problems.append(f"{entry['path']}: no scans")
-        if entry.get("points") == 0:
-            problems.append(f"{entry['path']}: no labelled points")
-    if "ros" in report and not report["ros"]["build"]["ok"]:
-        fails = [w for w in report["ros"]["warnings"] if w.startswith("build would fail")]
-        problems.append(fails[0].removeprefix("build would fail: ") if fails else
-                        next(iter(report["ros"]["warnings"]), "no scan gets a pose"))
-    ros_frame = (report.get("ros") or {}).get("poses", {}).get("fixed_frame")
-    report["frame_id"] = ros_frame or settings.input.frame_id
-    report["warnings"] = [frame_warning(report["frame_id"])] if report["frame_id"] != "map" else []
-    report["build_ok"] = not problems
-    report["build_problem"] = problems[0] if problems else None
-    return report
-
-
-def _scan_summary(scans: Iterator[Scan]) -> dict[str, Any]:
-    count, beams, t, finite = 0, set(), [np.inf, -np.inf], [np.inf, -np.inf]
-    angles = [np.inf, -np.inf]
-    for scan in scans:
-        count += 1
-        beams.add(int(scan.ranges.shape[0]))
-        t = [min(t[0], scan.t), max(t[1], scan.t)]
-        ok = scan.ranges[np.isfinite(scan.ranges) & (scan.ranges > 0)]
-        if ok.size:
-            finite = [min(finite[0], float(ok.min())), max(finite[1], float(ok.max()))]
-        if scan.angles.size:
-            angles = [min(angles[0], float(scan.angles.min())), max(angles[1], float(scan.angles.max()))]
-    warnings = [] if count else ["no scans: build would have nothing to map"]
-    return {
-        "scans": count, "beams_per_scan": sorted(beams), "time_span": t if count else None,
-        "range_min_max": finite if np.isfinite(finite[0]) else None,
-        "angle_min_max_deg": [float(np.degrees(a)) for a in angles] if count and np.isfinite(angles[0]) else None,
-        "warnings": warnings,
-    }
-
-
-def format_inspection(report: dict[str, Any]) -> str:
-    from abhm_cli.ros import format_inspect
-
-    lines: list[str] = []
-    for entry in report["files"]:
-        lines.append(f"{entry['path']} ({entry['format']})")
-        for key, value in entry.items():
-            if key not in ("path", "format", "warnings"):
-                lines.append(f"  {key}: {value}")
-        for warning in entry.get("warnings", []):
-            lines.append(f"  warning: {warning}")
-        lines.append("")
-    if "ros" in report:
-        lines.append(format_inspect(report["ros"]))
-    if lines and lines[-1] != "":
-        lines.append("")
-    lines.append(f"Map frame: {report['frame_id']}")
-    lines += [f"  warning: {w}" for w in report["warnings"]]
-    if not report["build_ok"]:
-        lines.append(f"Build would fail: {report['build_problem']}")
-    return "\n".join(lines).rstrip() + "\n"

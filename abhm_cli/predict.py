@@ -19,7 +19,7 @@ import shutil
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO, TextIO
 
 import numpy as np
 import torch
@@ -27,11 +27,13 @@ import torch
 from abhm_cli import render
 from abhm_cli.atomic import OutputSet, atomic_open, atomic_path, check_writable, named_handle
 from abhm_cli.errors import UsageError
+from abhm_cli.formats.csv_points import read_query_points, write_predictions
 from abhm_cli.formats.nav2 import NAV2_UNKNOWN, Nav2ImageWriter, nav2_image_path, write_nav2_yaml, yaml_thresholds
 from abhm_cli.formats.png import PngWriter
 from abhm_cli.limits import format_bytes, require_memory
 from abhm_cli.model.abhm import ABHM
 from abhm_cli.model.neighbours import HingeIndex
+from abhm_cli.model_file import LoadedModel
 from abhm_cli.observation import Coverage
 from abhm_cli.publish import MapRule
 from abhm_cli.raster import RasterGrid
@@ -62,6 +64,31 @@ def published_points(model: ABHM, xy: np.ndarray, rule: MapRule, observation: Co
     observed = observation.contains(xy).astype(np.float32) if observation is not None else None
     known = rule.known(observed, v)
     return PublishedPoints(rule.publish(p, v, observed), v, np.ones(len(p), dtype=bool) if known is None else known)
+
+
+@dataclass
+class AnsweredPoints:
+    model: Path
+    points: int
+    known: int
+    frame_id: str | None
+    map: dict[str, Any]          # the publishing rule (MapRule.describe)
+
+    def summary(self, file: str) -> dict[str, Any]:
+        """What ``predict --points --json`` prints; ``file``: where the predictions went."""
+        return {"model": str(self.model), "points": self.points, "known": self.known, "file": file,
+                "frame_id": self.frame_id, "map": self.map}
+
+
+def predict_query_points(loaded: LoadedModel, source: Path | TextIO, target: Path | TextIO,
+                         rule: MapRule) -> AnsweredPoints:
+    """``predict --points``: the published map at the points of a query CSV (formats/query-points.md),
+    written as one prediction row per point, in order; ``source`` / ``target`` may be open streams."""
+    xy = read_query_points(source)
+    result = published_points(loaded.model, xy, rule, loaded.coverage)
+    write_predictions(target, xy, result.occupancy, result.variance, result.known)
+    return AnsweredPoints(loaded.path, len(xy), int(result.known.sum()), loaded.frame_id,
+                          rule.describe(loaded.coverage))
 
 
 def published_tiles(model: ABHM, grid: RasterGrid, rule: MapRule, observation: Coverage | None, *,
