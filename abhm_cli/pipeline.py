@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 import numpy as np
 import torch
 
-from abhm_cli import __version__, render
+from abhm_cli import __version__, charts, render
 from abhm_cli.atomic import (OutputSet, atomic_open, check_writable, is_temporary, make_directories,
                              remove_directories, remove_stale_temporaries)
 from abhm_cli.config import Settings, changed_settings, dump_yaml, load_yaml, parse_holdout
@@ -282,7 +282,7 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
             for row in elbo:
                 handle.write(f"{int(row[0])},{row[1]:.6g},{row[2]:.6g},{row[3]:.6g}\n")
         if len(elbo) > 1:
-            render.save_image(render.line_plot(elbo[:, 0], elbo[:, 1], "ELBO per training point", "step", "ELBO / N"),
+            render.save_image(charts.line_plot(elbo[:, 0], elbo[:, 1], "ELBO per training point", "step", "ELBO / N"),
                               out_dir / ELBO_IMAGE)
         save_model(model_path, arrays, meta)
     files = [model_path, out_dir / CONFIG_FILE, out_dir / ELBO_FILE, out_dir / POSES_FILE, checkpoint]

@@ -1,4 +1,4 @@
-"""Map images and small plots with Pillow only (no matplotlib).
+"""Map images with Pillow only (no matplotlib); the plots are charts.py.
 
 Raster convention: arrays are (H, W) with row 0 at the LOWEST y (world convention, as everywhere in
 abhm); images have their top row at the highest y, so every raster is flipped vertically here.
@@ -19,6 +19,9 @@ from abhm_cli.formats.png import PNG_COMPRESS_LEVEL
 from abhm_cli.errors import UsageError
 
 __all__ = [
+    "PALETTE",
+    "font",
+    "text_size",
     "grey_image",
     "colour_image",
     "variance_image",
@@ -27,8 +30,6 @@ __all__ = [
     "variance_pixels",
     "variance_scale",
     "hinge_image",
-    "roc_image",
-    "line_plot",
     "save_image",
 ]
 
@@ -52,7 +53,7 @@ _VIRIDIS_ANCHORS = (
 )
 # Lengthscales: a jet-like blue -> cyan -> green -> yellow -> red ramp that stays visible on white.
 _LENGTHSCALE_ANCHORS = ("1c1ca0", "0050ff", "00b4f0", "30c060", "f0d000", "ff7800", "c80000")
-_PALETTE = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (255, 127, 14), (148, 103, 189),
+PALETTE = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (255, 127, 14), (148, 103, 189),
             (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
 
 
@@ -140,188 +141,16 @@ def variance_image(var: np.ndarray, vmax: float | None = None) -> Image.Image:
 
 
 @functools.lru_cache(maxsize=8)
-def _font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
+def font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
     try:
         return ImageFont.load_default(size=size)
     except (OSError, ValueError, TypeError):  # a Pillow built without FreeType
         return ImageFont.load_default()
 
 
-def _text_size(draw: ImageDraw.ImageDraw, text: str, size: int) -> tuple[int, int]:
-    left, top, right, bottom = draw.textbbox((0, 0), text, font=_font(size))
+def text_size(draw: ImageDraw.ImageDraw, text: str, size: int) -> tuple[int, int]:
+    left, top, right, bottom = draw.textbbox((0, 0), text, font=font(size))
     return int(right - left), int(bottom - top)
-
-
-def _vertical_text(image: Image.Image, text: str, centre: tuple[int, int], size: int) -> None:
-    """Paste ``text`` rotated 90 degrees (reading upwards) centred at ``centre``."""
-    probe = ImageDraw.Draw(image)
-    w, h = _text_size(probe, text, size)
-    label = Image.new("RGBA", (w + 4, h + 6), (255, 255, 255, 0))
-    ImageDraw.Draw(label).text((2, 0), text, fill=(0, 0, 0, 255), font=_font(size))
-    label = label.rotate(90, expand=True)
-    image.paste(label, (centre[0] - label.width // 2, centre[1] - label.height // 2), label)
-
-
-def _nice_ticks(lo: float, hi: float, count: int = 5) -> np.ndarray:
-    span = hi - lo
-    raw = span / max(count, 1)
-    magnitude = 10.0 ** math.floor(math.log10(raw))
-    step = next(m * magnitude for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * magnitude >= raw * 0.999)
-    first = math.ceil(lo / step - 1e-9) * step
-    ticks = np.arange(first, hi + step * 1e-6, step)
-    return np.round(ticks / step) * step
-
-
-def _tick_label(value: float, ticks: np.ndarray) -> str:
-    """Fixed-point with as many decimals as the tick step needs; scientific for huge or tiny ranges."""
-    step = float(ticks[1] - ticks[0]) if ticks.size > 1 else 1.0
-    largest = float(np.max(np.abs(ticks))) if ticks.size else 1.0
-    if abs(value) < step * 1e-6:
-        value = 0.0
-    if largest >= 1e7 or step < 1e-4:
-        digits = max(2, min(10, int(math.ceil(math.log10(max(largest / step, 1.0)))) + 1))
-        return f"{value:.{digits}g}"
-    decimals = 0
-    while decimals < 6 and abs(round(step, decimals) - step) > 1e-9 * step:
-        decimals += 1
-    return f"{value:.{decimals}f}"
-
-
-def _padded_range(values: np.ndarray, pad: float) -> tuple[float, float]:
-    lo, hi = float(values.min()), float(values.max())
-    if hi - lo <= 1e-12 * max(1.0, abs(lo), abs(hi)):
-        half = max(abs(lo) * 0.1, 0.5)
-        return lo - half, hi + half
-    margin = (hi - lo) * pad
-    return lo - margin, hi + margin
-
-
-class _Axes:
-    """A rectangle of the image with linear data -> pixel maps, a frame and labelled ticks."""
-
-    def __init__(self, image: Image.Image, box: tuple[int, int, int, int],
-                 xrange: tuple[float, float], yrange: tuple[float, float]) -> None:
-        self.image = image
-        self.draw = ImageDraw.Draw(image)
-        self.left, self.top, self.right, self.bottom = box
-        self.xrange, self.yrange = xrange, yrange
-
-    def pixels(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        (x0, x1), (y0, y1) = self.xrange, self.yrange
-        px = self.left + (np.asarray(x, np.float64) - x0) / (x1 - x0) * (self.right - self.left)
-        py = self.bottom - (np.asarray(y, np.float64) - y0) / (y1 - y0) * (self.bottom - self.top)
-        return np.stack([px, py], axis=1)
-
-    def frame(self, xticks: np.ndarray, yticks: np.ndarray, font_size: int = 11) -> None:
-        d = self.draw
-        for t in xticks:
-            (px, _), = self.pixels(np.array([t]), np.array([self.yrange[0]]))
-            d.line([(px, self.top), (px, self.bottom)], fill=(232, 232, 232))
-            d.line([(px, self.bottom), (px, self.bottom + 4)], fill=(0, 0, 0))
-            label = _tick_label(float(t), xticks)
-            w, _ = _text_size(d, label, font_size)
-            d.text((px - w / 2, self.bottom + 6), label, fill=(0, 0, 0), font=_font(font_size))
-        for t in yticks:
-            (_, py), = self.pixels(np.array([self.xrange[0]]), np.array([t]))
-            d.line([(self.left, py), (self.right, py)], fill=(232, 232, 232))
-            d.line([(self.left - 4, py), (self.left, py)], fill=(0, 0, 0))
-            label = _tick_label(float(t), yticks)
-            w, h = _text_size(d, label, font_size)
-            d.text((self.left - 7 - w, py - h / 2 - 2), label, fill=(0, 0, 0), font=_font(font_size))
-        d.rectangle([self.left, self.top, self.right, self.bottom], outline=(0, 0, 0))
-
-    def polyline(self, x: np.ndarray, y: np.ndarray, colour: tuple[int, int, int], width: int = 2) -> None:
-        points = np.rint(self.pixels(x, y)).astype(np.int64)
-        # Consecutive points on the same pixel add nothing: 10^7-point curves shrink to ~W + H points.
-        keep = np.ones(len(points), dtype=bool)
-        keep[1:] = np.any(points[1:] != points[:-1], axis=1)
-        points = points[keep]
-        if len(points) == 1:
-            x0, y0 = points[0]
-            self.draw.ellipse([x0 - width, y0 - width, x0 + width, y0 + width], fill=colour)
-        elif len(points) > 1:
-            self.draw.line([tuple(p) for p in points.tolist()], fill=colour, width=width, joint="curve")
-
-    def dashed(self, start: tuple[float, float], end: tuple[float, float], colour: tuple[int, int, int]) -> None:
-        (ax, ay), (bx, by) = self.pixels(np.array([start[0], end[0]]), np.array([start[1], end[1]]))
-        length = math.hypot(bx - ax, by - ay)
-        dash = 6.0
-        for s in np.arange(0.0, length, 2 * dash):
-            e = min(s + dash, length)
-            self.draw.line([(ax + (bx - ax) * s / length, ay + (by - ay) * s / length),
-                            (ax + (bx - ax) * e / length, ay + (by - ay) * e / length)], fill=colour)
-
-
-def roc_image(curves: dict[str, tuple[np.ndarray, np.ndarray, float]], size: int = 480) -> Image.Image:
-    """ROC curves, one per method: axes, chance diagonal and a legend "name (AUC 0.973)"."""
-    if size < 160:
-        raise ValueError("size must be at least 160 pixels")
-    image = Image.new("RGB", (size, size), "white")
-    axes = _Axes(image, (52, 14, size - 14, size - 44), (0.0, 1.0), (0.0, 1.0))
-    ticks = np.linspace(0.0, 1.0, 6)
-    axes.frame(ticks, ticks)
-    axes.dashed((0.0, 0.0), (1.0, 1.0), (150, 150, 150))
-    entries: list[tuple[str, tuple[int, int, int]]] = []
-    for i, (name, (fpr, tpr, auc)) in enumerate(curves.items()):
-        colour = _PALETTE[i % len(_PALETTE)]
-        fpr, tpr = np.asarray(fpr, np.float64), np.asarray(tpr, np.float64)
-        ok = np.isfinite(fpr) & np.isfinite(tpr)
-        if ok.any():
-            axes.polyline(fpr[ok], tpr[ok], colour)
-        entries.append((f"{name} (AUC {auc:.3f})", colour))
-    draw = axes.draw
-    _label_axes(image, axes, "false positive rate", "true positive rate")
-    _legend(draw, entries, (axes.right - 8, axes.bottom - 8))
-    return image
-
-
-def _label_axes(image: Image.Image, axes: _Axes, xlabel: str, ylabel: str, font_size: int = 12) -> None:
-    draw = axes.draw
-    w, _ = _text_size(draw, xlabel, font_size)
-    draw.text(((axes.left + axes.right - w) / 2, axes.bottom + 22), xlabel, fill=(0, 0, 0), font=_font(font_size))
-    _vertical_text(image, ylabel, (10, (axes.top + axes.bottom) // 2), font_size)
-
-
-def _legend(draw: ImageDraw.ImageDraw, entries: list[tuple[str, tuple[int, int, int]]],
-            bottom_right: tuple[int, int], font_size: int = 11) -> None:
-    if not entries:
-        return
-    line_h = 16
-    width = max(_text_size(draw, text, font_size)[0] for text, _ in entries) + 34
-    height = line_h * len(entries) + 8
-    x1, y1 = bottom_right
-    x0, y0 = x1 - width, y1 - height
-    draw.rectangle([x0, y0, x1, y1], fill=(255, 255, 255), outline=(120, 120, 120))
-    for i, (text, colour) in enumerate(entries):
-        y = y0 + 4 + i * line_h
-        draw.line([(x0 + 6, y + line_h / 2), (x0 + 24, y + line_h / 2)], fill=colour, width=3)
-        draw.text((x0 + 30, y + 1), text, fill=(0, 0, 0), font=_font(font_size))
-
-
-def line_plot(xs: np.ndarray, ys: np.ndarray, title: str, xlabel: str, ylabel: str,
-              size: tuple[int, int] = (640, 400)) -> Image.Image:
-    """A single line with labelled axes (used for the ELBO curve); non-finite points are skipped."""
-    width, height = size
-    if width < 200 or height < 150:
-        raise ValueError("size must be at least 200 x 150 pixels")
-    x = np.asarray(xs, np.float64).ravel()
-    y = np.asarray(ys, np.float64).ravel()
-    if x.shape != y.shape:
-        raise ValueError(f"{x.size} x values for {y.size} y values")
-    ok = np.isfinite(x) & np.isfinite(y)
-    image = Image.new("RGB", (width, height), "white")
-    xr = _padded_range(x[ok], 0.0) if ok.any() else (0.0, 1.0)
-    yr = _padded_range(y[ok], 0.05) if ok.any() else (0.0, 1.0)
-    axes = _Axes(image, (78, 30, width - 18, height - 46), xr, yr)
-    axes.frame(_nice_ticks(*xr), _nice_ticks(*yr))
-    if ok.any():
-        axes.polyline(x[ok], y[ok], _PALETTE[0])
-    else:
-        axes.draw.text((axes.left + 10, axes.top + 10), "no finite values", fill=(200, 0, 0), font=_font(12))
-    tw, _ = _text_size(axes.draw, title, 14)
-    axes.draw.text(((width - tw) / 2, 8), title, fill=(0, 0, 0), font=_font(14))
-    _label_axes(image, axes, xlabel, ylabel)
-    return image
 
 
 def hinge_image(positions: np.ndarray, lengthscales: np.ndarray, bounds: tuple[float, float, float, float],
@@ -403,8 +232,8 @@ def _colour_bar(image: Image.Image, draw: ImageDraw.ImageDraw, box: tuple[int, i
         y = y1 - (value - lo) / (hi - lo) * rows
         draw.line([(x1, y), (x1 + 4, y)], fill=(0, 0, 0))
         label = f"{value:.3g} m"
-        _, h = _text_size(draw, label, font_size)
-        draw.text((x1 + 7, y - h / 2 - 2), label, fill=(0, 0, 0), font=_font(font_size))
+        _, h = text_size(draw, label, font_size)
+        draw.text((x1 + 7, y - h / 2 - 2), label, fill=(0, 0, 0), font=font(font_size))
 
 
 def save_image(image: Image.Image, path: Path) -> None:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from abhm_cli import render
+from abhm_cli import charts, render
 from abhm_cli.atomic import OutputSet, atomic_open
 
 REPORT_FILES = ("report.json", "report.md", "roc.png")
@@ -33,7 +33,7 @@ def write_report(paths: list[Path], data: dict[str, Any], curves: Curves) -> Non
             json.dump(data, handle, indent=2, default=json_default)
         with atomic_open(markdown_path) as handle:
             handle.write(markdown_report(data))
-        render.save_image(render.roc_image(curves), roc_path)
+        render.save_image(charts.roc_image(curves), roc_path)
 
 
 def json_default(value: Any) -> Any:

@@ -19,6 +19,8 @@ import time
 
 import _common as c
 
+from abhm_cli import charts, render
+
 VARIANTS = {"fixed": "fixed positions", "learned": "learned positions"}
 
 
@@ -66,15 +68,16 @@ def main() -> int:
         "settings": first["settings"], "seconds": time.monotonic() - started,
     }
     series = {v: [r for r in results if r["variant"] == v] for v in VARIANTS}
-    charts = [
-        c.line_chart([(VARIANTS[v], [r["hinges"] for r in rs], [r["auc"] for r in rs]) for v, rs in series.items()],
-                     title="AUC on the Intel held-out blocks", xlabel="number of hinges", ylabel="AUC"),
-        c.line_chart([(VARIANTS[v], [r["hinges"] for r in rs], [r["build_seconds"] for r in rs])
-                      for v, rs in series.items()],
-                     title=f"build time ({first['steps']} iterations)", xlabel="number of hinges", ylabel="seconds"),
+    images = [
+        charts.line_chart([(VARIANTS[v], [r["hinges"] for r in rs], [r["auc"] for r in rs])
+                           for v, rs in series.items()],
+                          title="AUC on the Intel held-out blocks", xlabel="number of hinges", ylabel="AUC"),
+        charts.line_chart([(VARIANTS[v], [r["hinges"] for r in rs], [r["build_seconds"] for r in rs])
+                           for v, rs in series.items()],
+                          title=f"build time ({first['steps']} iterations)", xlabel="number of hinges", ylabel="seconds"),
     ]
     png = c.RESULTS / f"{name}.png"
-    c.save_charts(charts, png)
+    render.save_image(charts.side_by_side(images), png)
     fixed_what = "lengthscales and weights learned" if not args.fixed_lengthscales else "only weights learned"
     md = [
         f"# Paper Figure 8: AUC and build time vs number of hinges ({name})", "",

@@ -39,6 +39,8 @@ from typing import Any
 
 import _common as c
 
+from abhm_cli import charts, render
+
 HINGE_RATIO_LIMIT = 1.6
 SLOPE_LIMIT = 1.1
 MEMORY_LIMIT_MB = 4096.0
@@ -183,17 +185,17 @@ def samples_part(args: argparse.Namespace, train: dict[str, Any], work: Path, na
            f"", f"![build time and peak memory vs samples]({name}.png)"]
     first = runs[0]
     reference = [first["build_seconds"] * r["samples"] / first["samples"] for r in runs]
-    charts = [
-        c.line_chart([("build", [r["samples"] for r in runs], [r["build_seconds"] for r in runs]),
-                      ("SVI loop", [r["samples"] for r in runs], [r["train_seconds"] for r in runs]),
-                      ("linear from the smallest", [r["samples"] for r in runs], reference)],
-                     title=f"build time, {'fixed epochs' if args.schedule == 'epochs' else 'fixed iterations'}",
-                     xlabel="samples", ylabel="seconds", logx=True, logy=True),
-        c.line_chart([("peak resident memory", [r["samples"] for r in runs], [r["peak_rss_mb"] for r in runs])],
-                     title="peak memory of the build process", xlabel="samples", ylabel="MB", logx=True,
-                     hlines=[(MEMORY_LIMIT_MB, "4 GB")] if memory_checked else []),
+    images = [
+        charts.line_chart([("build", [r["samples"] for r in runs], [r["build_seconds"] for r in runs]),
+                           ("SVI loop", [r["samples"] for r in runs], [r["train_seconds"] for r in runs]),
+                           ("linear from the smallest", [r["samples"] for r in runs], reference)],
+                          title=f"build time, {'fixed epochs' if args.schedule == 'epochs' else 'fixed iterations'}",
+                          xlabel="samples", ylabel="seconds", logx=True, logy=True),
+        charts.line_chart([("peak resident memory", [r["samples"] for r in runs], [r["peak_rss_mb"] for r in runs])],
+                          title="peak memory of the build process", xlabel="samples", ylabel="MB", logx=True,
+                          hlines=[(MEMORY_LIMIT_MB, "4 GB")] if memory_checked else []),
     ]
-    c.save_charts(charts, c.RESULTS / f"{name}.png")
+    render.save_image(charts.side_by_side(images), c.RESULTS / f"{name}.png")
     return {"data": data, "md": md}
 
 

@@ -86,28 +86,6 @@ def test_hinge_image_background_is_faint_and_flipped() -> None:
         render.hinge_image(np.zeros((3, 2)), np.zeros((2, 2)), (0, 0, 1, 1))
 
 
-def test_roc_image_draws_each_curve() -> None:
-    fpr = np.array([0.0, 0.0, 1.0])
-    tpr = np.array([0.0, 1.0, 1.0])
-    image = render.roc_image({"abhm": (fpr, tpr, 0.973), "ogm": (np.array([0.0, 1.0]), np.array([0.0, 1.0]), 0.5)})
-    assert image.size == (480, 480) and image.mode == "RGB"
-    pixels = np.asarray(image).astype(int)
-    first, second = render._PALETTE[0], render._PALETTE[1]
-    assert (np.all(pixels == first, axis=2)).sum() > 200
-    assert (np.all(pixels == second, axis=2)).sum() > 200
-
-
-def test_line_plot_handles_nan_and_constant() -> None:
-    xs = np.arange(100.0)
-    ys = -1e5 + xs ** 2
-    ys[10] = np.nan
-    image = render.line_plot(xs, ys, "ELBO", "iteration", "ELBO", size=(320, 240))
-    assert image.size == (320, 240)
-    blue = np.all(np.asarray(image).astype(int) == render._PALETTE[0], axis=2)
-    assert blue.sum() > 100
-    assert render.line_plot(xs, np.ones(100), "c", "x", "y").size == (640, 400)
-
-
 def test_save_image_atomic_and_format_from_suffix(tmp_path: Path) -> None:
     image = render.grey_image(_bottom_occupied())
     render.save_image(image, tmp_path / "map.png")
