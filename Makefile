@@ -4,14 +4,14 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test bench bench-paper bench-scale clean
+.PHONY: venv demo test lint bench bench-paper bench-scale clean
 
 venv: $(STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,lint]'
 	touch $(STAMP)
 
 demo: venv
@@ -19,6 +19,11 @@ demo: venv
 
 test: venv
 	$(BIN)/python -m pytest -q
+
+# ruff and mypy as configured in pyproject.toml ([tool.ruff], [tool.mypy]: the package abhm_cli).
+lint: venv
+	$(BIN)/ruff check abhm_cli
+	$(BIN)/mypy
 
 bench: venv
 	$(BIN)/python benchmarks/intel_quality.py

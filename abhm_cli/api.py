@@ -185,10 +185,11 @@ def _points(xy: Any) -> np.ndarray:
 def _grid(bounds: Sequence[float], resolution: float) -> RasterGrid:
     box = tuple(float(b) for b in bounds)
     if len(box) != 4 or not np.isfinite(box).all() or box[0] >= box[2] or box[1] >= box[3]:
-        raise UsageError("bounds", f"expected (xmin, ymin, xmax, ymax) with xmin < xmax and ymin < ymax, not {bounds!r}")
+        raise UsageError("bounds", f"expected (xmin, ymin, xmax, ymax) with xmin < xmax and ymin < ymax, "
+                                   f"not {bounds!r}")
     if not (np.isfinite(resolution) and resolution > 0):
         raise UsageError("resolution", f"must be a finite number of metres > 0, not {resolution!r}")
-    grid = RasterGrid(box, float(resolution))  # type: ignore[arg-type]
+    grid = RasterGrid(box, float(resolution))
     if grid.cells > MAX_CELLS:
         raise UsageError("resolution", f"a raster of {grid.cells:,} cells is more than {MAX_CELLS:,}")
     return grid

@@ -70,7 +70,7 @@ def handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
             else:
                 what = exc.strerror or str(exc)
             _fail(f"{where}{what}", EXIT_FAILURE)
-        except Exception as exc:  # noqa: BLE001 - the last line of defence against tracebacks
+        except Exception as exc:  # the last line of defence against tracebacks (re-raised with ABHM_DEBUG)
             if os.environ.get("ABHM_DEBUG"):
                 raise
             _fail(f"internal error: {exc.__class__.__name__}: {exc} (set ABHM_DEBUG=1 for a traceback)", EXIT_FAILURE)
@@ -169,7 +169,8 @@ def _progress(label: str, total: int = 0) -> Any:
 @setting_option("--aggregate", setting="model.aggregation_lengthscales", metavar="L1,L2,...",
                 help="Kernel aggregation: fixed lengthscales per hinge, e.g. 5,1,0.1.")
 @setting_option("--batch-size", setting="train.batch_size", type=int, metavar="N", help="Points per SVI step.")
-@setting_option("--threads", setting="train.threads", type=int, metavar="N", help="Torch CPU threads (0: torch's default).")
+@setting_option("--threads", setting="train.threads", type=int, metavar="N",
+                help="Torch CPU threads (0: torch's default).")
 @click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.npz with the stored settings.")
 @click.option("--force", is_flag=True, help=FORCE_HELP)
 @click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
@@ -389,8 +390,9 @@ def evaluate(model_path: Path, logs: tuple[Path, ...], out_dir: Path, ground_tru
 @click.option("--seed", type=int, default=0, help="Seed of the world, the path and the noise.")
 @click.option("--force", is_flag=True, help=FORCE_HELP)
 @handle_errors
-def simulate(out: Path, log_format: str | None, message: str, world: str, width: float, height: float, scans: int, beams: int,
-             max_range: float, noise: float, dropout: float, moving_objects: int, seed: int, force: bool) -> None:
+def simulate(out: Path, log_format: str | None, message: str, world: str, width: float, height: float, scans: int,
+             beams: int, max_range: float, noise: float, dropout: float, moving_objects: int, seed: int,
+             force: bool) -> None:
     """A seeded procedural world, a robot path and ray-cast lidar, written as a log plus ground truth."""
     from abhm_cli import pipeline
     from abhm_cli.simulate import SimulationSettings

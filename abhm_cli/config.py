@@ -144,7 +144,8 @@ class ModelSettings:
     # Kernel aggregation (paper section 3.1): fixed lengthscales hinged on every hinge. Empty: one
     # learned SE kernel per hinge (ABHM).
     aggregation_lengthscales: list[float] = field(default_factory=list)
-    cutoff: float = 3.0               # kernels are truncated beyond cutoff * max(prior lengthscale, aggregation ones) per axis
+    # kernels are truncated beyond cutoff * max(prior lengthscale, aggregation ones) per axis
+    cutoff: float = 3.0
     bounds_margin: float = 1.0        # metres added around the samples' extent when placing hinges
     priors: PriorSettings = field(default_factory=PriorSettings)
 
@@ -331,7 +332,8 @@ HELP: dict[str, str] = {
     "input.frame_id": "the frame the poses of CARMEN and CSV logs are in (they name none; ROS logs record their "
                       "fixed frame); stored in the model and the rasters, a warning when it is not map",
     "ros.scan_topic": "ROS: the LaserScan / PointCloud2 topic (required when a log holds several)",
-    "ros.pose_source": "ROS: where poses come from (auto: tf when a moving tf chain holds the scan frame, else the one odometry / pose topic)",
+    "ros.pose_source": "ROS: where poses come from (auto: tf when a moving tf chain holds the scan frame, else the one "
+                       "odometry / pose topic)",
     "ros.pose_topic": "ROS: the odometry or pose topic, when several exist",
     "ros.fixed_frame": "ROS: the map frame (null: the root of the tf tree above the scan frame)",
     "ros.typestore": "ROS: message definitions for bags that store none (Humble-era sqlite3)",
@@ -411,7 +413,8 @@ def describe_settings(settings: "Settings | None" = None) -> str:
     """Every setting as commented YAML: what it means, its range, and its value (the defaults unless
     ``settings`` is given). The text is itself a valid ``--config`` file."""
     values = (settings or Settings()).to_dict()
-    lines = ["# abhm settings" + ("" if settings else ", each with its default") + ". Copy, edit, pass with --config FILE.yaml.",
+    lines = ["# abhm settings" + ("" if settings else ", each with its default")
+             + ". Copy, edit, pass with --config FILE.yaml.",
              "# Precedence: defaults < --config FILE.yaml < ABHM_<SECTION>_<KEY> environment < command-line flags.",
              "# Every value is checked (finite, in its range) before any input is read; unknown keys are refused."]
 

@@ -249,8 +249,9 @@ def map_frame(inputs: list[InputFile], settings: Settings, ros_frame: str, warni
     text_logs = any(i.format != ROS for i in inputs)
     frame = ros_frame or settings.input.frame_id
     if ros_frame and text_logs and ros_frame != settings.input.frame_id:
-        warnings.append(f"the ROS logs are in frame {ros_frame!r}, the CARMEN / CSV logs in {settings.input.frame_id!r} "
-                        f"(input.frame_id): the map is recorded in {ros_frame!r}; are their poses in one frame?")
+        warnings.append(f"the ROS logs are in frame {ros_frame!r}, the CARMEN / CSV logs in "
+                        f"{settings.input.frame_id!r} (input.frame_id): the map is recorded in {ros_frame!r}; "
+                        f"are their poses in one frame?")
     if frame != "map":
         warnings.append(frame_warning(frame))
     return frame

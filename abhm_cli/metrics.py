@@ -65,7 +65,7 @@ def _minority(p: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, bool]:
     use_positive = np.count_nonzero(pos) <= pos.size // 2
     scores = p[pos] if use_positive else p[~pos]
     scores.sort()
-    return scores, use_positive
+    return scores, bool(use_positive)
 
 
 def roc_auc(p: np.ndarray, y: np.ndarray) -> float:

@@ -30,7 +30,8 @@ from abhm_cli.limits import require_memory
 from abhm_cli.raster import RasterGrid
 from abhm_cli.scan import Samples
 
-__all__ = ["ObservationRecord", "ObservationBuilder", "BoundsCoverage", "Coverage", "observe_samples", "RULE", "MAX_INDEX"]
+__all__ = ["ObservationRecord", "ObservationBuilder", "BoundsCoverage", "Coverage", "observe_samples", "RULE",
+           "MAX_INDEX"]
 
 RULE = ("a cell is observed when a training beam swept through it up to its endpoint (no-return beams: up to "
         "samples.no_return_free_cap) or holds an endpoint, or holds a labelled training point")

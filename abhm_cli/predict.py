@@ -19,7 +19,7 @@ import shutil
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, TextIO
+from typing import Any, BinaryIO, TextIO, cast
 
 import numpy as np
 import torch
@@ -99,7 +99,8 @@ def published_tiles(model: ABHM, grid: RasterGrid, rule: MapRule, observation: C
         yield rows, rule.publish(p, v, observed), v
 
 
-def raster_tiles(model: ABHM, grid: RasterGrid, *, top_down: bool = False) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
+def raster_tiles(model: ABHM, grid: RasterGrid, *,
+                 top_down: bool = False) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
     """(rows, occupancy, variance) tiles of about TILE_CELLS cells, lowest rows first (``top_down``:
     highest first; each tile's own rows stay lowest y first). The raster is a grid, so each tile is
     computed by ``ABHM.predict_grid`` (separable features, matrix products)."""
@@ -168,7 +169,7 @@ class NpyWriter:
 def _staged(path: Path) -> Iterator[tuple[Path, BinaryIO]]:
     """A staged output and its open (binary) temporary: its errors name the temporary."""
     with atomic_path(path) as tmp, named_handle(open(tmp, "wb"), tmp) as handle:
-        yield tmp, handle
+        yield tmp, cast(BinaryIO, handle)
 
 
 # Peak bytes per cell of a tile in flight: the model's grid evaluation (24 Gauss-Hermite nodes in
@@ -193,7 +194,8 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
                                          f"--resolution or smaller --bounds")
     rows_per_tile = max(1, TILE_CELLS // w)
     require_memory(rows_per_tile * w * BYTES_PER_TILE_CELL, f"predicting a raster {w} cells wide (tiles of "
-                   f"{rows_per_tile} x {w} cells)", "use smaller --bounds or a coarser --resolution", path="--resolution")
+                   f"{rows_per_tile} x {w} cells)", "use smaller --bounds or a coarser --resolution",
+                   path="--resolution")
     paths = output_paths(prefix, nav2_mode)
     nav2_image_path(paths["nav2_yaml"], nav2_mode, grid.resolution, grid.origin, rule.occupied_thresh,
                     rule.free_thresh)  # the map's parameters first

@@ -8,7 +8,8 @@ from typing import TextIO
 
 
 class Progress:
-    def __init__(self, total: int, label: str = "train", stream: TextIO | None = None, enabled: bool | None = None) -> None:
+    def __init__(self, total: int, label: str = "train", stream: TextIO | None = None,
+                 enabled: bool | None = None) -> None:
         self.total = total
         self.label = label
         self.stream = stream or sys.stderr

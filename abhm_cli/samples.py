@@ -23,7 +23,9 @@ from abhm_cli.batching import batched
 from abhm_cli.config import SampleSettings
 from abhm_cli.scan import Beams, LabelledPoints, Samples, Scan
 
-BATCH_SCANS = 2048  # scans per sampling batch: fewer, larger numpy calls contend less with the reader thread (about 10 % faster than 512, measured)
+# Scans per sampling batch: fewer, larger numpy calls contend less with the reader thread (about 10 %
+# faster than 512, measured).
+BATCH_SCANS = 2048
 
 
 @dataclass
@@ -52,7 +54,8 @@ class SampleStats:
         dropped = self.beams_dropped_nan + self.beams_dropped_inf + self.beams_dropped_nonpositive
         skipped = ""
         if self.scans_skipped:
-            skipped = " (skipped before sampling: " + ", ".join(f"{k} {v}" for k, v in sorted(self.scans_skipped.items())) + ")"
+            reasons = ", ".join(f"{k} {v}" for k, v in sorted(self.scans_skipped.items()))
+            skipped = f" (skipped before sampling: {reasons})"
         return (
             f"scans read {self.scans_read}, used {self.scans_used}, without valid beams "
             f"{self.scans_without_valid_beams}{skipped}; beams read {self.beams_read}, used {self.beams_used}, "
@@ -175,7 +178,8 @@ def _valid_beams(batch: list[Scan], stats: SampleStats | None) -> _Beams:
     )
 
 
-def _points_along(beams: _Beams, select: np.ndarray, lengths: np.ndarray, counts: np.ndarray, rng: np.random.Generator) -> LabelledPoints:
+def _points_along(beams: _Beams, select: np.ndarray, lengths: np.ndarray, counts: np.ndarray,
+                  rng: np.random.Generator) -> LabelledPoints:
     rep = np.repeat(np.flatnonzero(select), counts)
     d = rng.random(rep.shape[0]) * np.repeat(lengths, counts)
     return LabelledPoints(
@@ -197,19 +201,22 @@ def build_samples(scans: Iterable[Scan], settings: SampleSettings, stats: Sample
         if batch[0].index != seen or batch[-1].index != seen + len(batch) - 1:
             raise ValueError("scan indices must count 0, 1, 2, ... in order")
         seen += len(batch)
-        per_scan.append((np.array([s.t for s in batch]), np.array([s.x for s in batch]), np.array([s.y for s in batch])))
+        per_scan.append((np.array([s.t for s in batch]), np.array([s.x for s in batch]),
+                         np.array([s.y for s in batch])))
         first = batch[0].angles
         uniform = all(s.angles is first for s in batch)
-        columns.append(_uniform_batch(batch, first, settings, stats) if uniform else _mixed_batch(batch, settings, stats))
+        columns.append(_uniform_batch(batch, first, settings, stats) if uniform
+                       else _mixed_batch(batch, settings, stats))
         if stats is not None:
             stats.occupied_points += int(columns[-1][4].sum())
 
     def join(parts: list[np.ndarray]) -> np.ndarray:
         return np.concatenate(parts) if parts else np.zeros(0)
 
+    chunks = [[c[i] for c in columns] for i in range(5)]  # chunk lists: joined on first use, not here
+    scan_t, scan_x, scan_y = (join([p[i] for p in per_scan]) for i in range(3))
     beams = Beams(
-        *([c[i] for c in columns] for i in range(5)),  # chunk lists: joined on first use, not here
-        *(join([p[i] for p in per_scan]) for i in range(3)),
+        chunks[0], chunks[1], chunks[2], chunks[3], chunks[4], scan_t, scan_x, scan_y,
         hit_margin=settings.hit_margin, no_return_free_cap=settings.no_return_free_cap,
         free_per_metre=settings.free_per_metre, min_free_per_beam=settings.min_free_per_beam,
     )

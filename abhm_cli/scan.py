@@ -137,8 +137,8 @@ class FreeSegments:
         if not chunks:
             empty = FreeSegments.empty()
             return FreeSegments(empty.scan, empty.dx, empty.dy, empty.length, empty.count, scan_t, scan_x, scan_y)
-        columns = [np.concatenate([c[i] for c in chunks]) for i in range(5)]
-        return FreeSegments(*columns, scan_t, scan_x, scan_y)
+        scan, dx, dy, length, count = (np.concatenate([c[i] for c in chunks]) for i in range(5))
+        return FreeSegments(scan, dx, dy, length, count, scan_t, scan_x, scan_y)
 
     def draw(self, rng: np.random.Generator) -> LabelledPoints:
         owner = np.repeat(np.arange(len(self)), self.count)

@@ -6,9 +6,10 @@
    (a grid of rooms joined by doors along a random spanning tree, plus a few extra doors),
    ``corridors`` (horizontal corridors with side rooms, joined by one vertical corridor) or
    ``clutter`` (an open hall with random boxes and discs);
-2. plans a tour (abhm_cli/simulated_tour.py): greedy nearest-unvisited place (room centres, corridor stops) by BFS on a coarse
-   grid of cells whose points all keep ``ROBOT_CLEARANCE`` from obstacles, shortcut by line of sight,
-   then sampled at ``scans`` poses evenly spaced along it, with smoothed headings;
+2. plans a tour (abhm_cli/simulated_tour.py): greedy nearest-unvisited place (room centres, corridor
+   stops) by BFS on a coarse grid of cells whose points all keep ``ROBOT_CLEARANCE`` from obstacles,
+   shortcut by line of sight, then sampled at ``scans`` poses evenly spaced along it, with smoothed
+   headings;
 3. moves ``moving_objects`` discs back and forth on straight free segments near the tour;
 4. casts every beam through the raster (steps of resolution / 2 with the exact entry into the hit
    cell) and against the discs, then adds range noise, no-returns and dropouts.

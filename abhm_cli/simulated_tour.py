@@ -27,7 +27,7 @@ def plan_tour(world: World, clear: np.ndarray, n_scans: int, rng: np.random.Gene
     hc, wc = safe.shape[0] // f, safe.shape[1] // f
     # A node is free only if every fine cell in it is safe: then so is every segment between
     # 8-neighbouring free nodes (it lies in the closure of the two nodes).
-    nodes = safe[: hc * f, : wc * f].reshape(hc, f, wc, f).all(axis=(1, 3))
+    nodes = np.asarray(safe[: hc * f, : wc * f].reshape(hc, f, wc, f).all(axis=(1, 3)))
     if not nodes.any():
         raise UsageError("simulate", f"no free space {ROBOT_CLEARANCE} m from obstacles: make the world larger")
     cell = f * res

@@ -144,11 +144,11 @@ def _rooms_world(settings: WorldSpec, rng: np.random.Generator) -> World:
         for y0, y1 in ys:
             _carve(grid, res, (x0, y0, x1, y1))
     doors = []
-    for (i, j), (k, l) in _door_edges(len(xs), len(ys), rng):
+    for (i, j), (k, row) in _door_edges(len(xs), len(ys), rng):
         if k > i:   # wall between columns i and k, door along room row j
             doors.append(_door(grid, res, (xs[i][1], xs[k][0]), ys[j], True, rng))
-        else:
-            doors.append(_door(grid, res, (ys[j][1], ys[l][0]), xs[i], False, rng))
+        else:       # wall between rows j and row, door along room column i
+            doors.append(_door(grid, res, (ys[j][1], ys[row][0]), xs[i], False, rng))
     places = [((x0 + x1) / 2, (y0 + y1) / 2) for x0, x1 in xs for y0, y1 in ys]
     return World(grid, res, places, doors)
 
@@ -197,7 +197,8 @@ def _clutter_world(settings: WorldSpec, rng: np.random.Generator) -> World:
         if count >= wanted:
             break
         box = rng.random() < 0.6
-        size = (rng.uniform(0.15, 0.6), rng.uniform(0.15, 0.6), rng.uniform(0, math.pi)) if box else (rng.uniform(0.15, 0.5),)
+        size: tuple[float, ...] = ((rng.uniform(0.15, 0.6), rng.uniform(0.15, 0.6), rng.uniform(0, math.pi)) if box
+                                   else (rng.uniform(0.15, 0.5),))
         bound = math.hypot(size[0], size[1]) if box else size[0]
         margin = OUTER_WALL + OBSTACLE_GAP + bound
         if w - 2 * margin <= 0 or h - 2 * margin <= 0:
@@ -255,7 +256,7 @@ def clearance(occ: np.ndarray, res: float, cap: float) -> np.ndarray:
     return np.sqrt(d2, dtype=np.float64) * res - res * math.sqrt(2)
 
 
-def lookup(grid: np.ndarray, res: float, pts: np.ndarray, outside: bool) -> np.ndarray:
+def lookup(grid: np.ndarray, res: float, pts: np.ndarray, outside: float) -> np.ndarray:
     """Values of ``grid`` at the cells containing ``pts`` (N, 2); ``outside`` beyond the raster."""
     fc, fr = np.floor(pts[:, 0] / res), np.floor(pts[:, 1] / res)
     inside = (fc >= 0) & (fc < grid.shape[1]) & (fr >= 0) & (fr < grid.shape[0])

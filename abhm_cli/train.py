@@ -153,7 +153,7 @@ class _Batch(NamedTuple):
     step: int
     xy: torch.Tensor
     y: torch.Tensor
-    index: HingeIndex
+    table: HingeIndex   # the neighbour lists the pairs come from
     pairs: tuple[torch.Tensor, torch.Tensor]
 
 
@@ -177,7 +177,8 @@ class Trainer:
         self.n = len(samples)
         self.batch = min(settings.batch_size, self.n)
         self.steps_per_epoch = math.ceil(self.n / self.batch)
-        self.iterations = settings.iterations if settings.iterations is not None else auto_iterations(self.n, self.batch)
+        self.iterations = (settings.iterations if settings.iterations is not None
+                           else auto_iterations(self.n, self.batch))
         self.optimizer = Adam(_param_groups(model, settings.learning_rate))
         self.step = 0
         self.history: list[dict[str, float]] = []
@@ -219,7 +220,8 @@ class Trainer:
         def bad(why: str) -> InputError:
             return InputError(self.checkpoint, f"does not belong to this build ({why}); start over with --force")
 
-        if not isinstance(state, dict) or not {"step", "model", "optimizer", "table_positions", "history", "n"} <= set(state):
+        needed = {"step", "model", "optimizer", "table_positions", "history", "n"}
+        if not isinstance(state, dict) or not needed <= set(state):
             raise bad("it lacks the training state")
         if state["n"] != self.n:
             raise bad(f"it was trained on {state['n']} points, these are {self.n}")
@@ -321,7 +323,7 @@ class Trainer:
         self._ahead = None
         if ready is None or ready.step != step:
             ready = self._batch(step, index)
-        elif ready.index is not index:  # the lists were rebuilt since: same points, new pairs
+        elif ready.table is not index:  # the lists were rebuilt since: same points, new pairs
             ready = _Batch(step, ready.xy, ready.y, index, index.pairs(ready.xy))
         if self._pool is not None and step + 1 < self.iterations:
             self._ahead = self._pool.submit(self._batch, step + 1, index)
@@ -440,8 +442,8 @@ def check_divergence(trainer: Trainer, record: dict[str, float]) -> None:
             allowed = MAX_DRIFT * (math.sqrt(float(model.prior_position_var.max())) + model.radius)
             if drift > allowed:
                 stop(f"hinges flew apart (up to {drift:.3g} m from where they started)",
-                     f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or model.priors.position_var, "
-                     f"or use --freeze-positions")
+                     f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or "
+                     f"model.priors.position_var, or use --freeze-positions")
         if model.learn_lengthscales and float(model.log_gamma_mean.max()) > MAX_LOG_GAMMA:
             stop("lengthscales collapsed towards zero",
                  f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or check "

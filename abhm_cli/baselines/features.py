@@ -76,7 +76,8 @@ class SparseDesign:
     def _squares(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Phi o Phi and its transpose, built on first use."""
         if self._squared is None:
-            self._squared = tuple(_csr(a.crow_indices(), a.col_indices(), a.values() ** 2, tuple(a.shape))
+            self._squared = tuple(_csr(a.crow_indices(), a.col_indices(), a.values() ** 2,
+                                       (int(a.shape[0]), int(a.shape[1])))
                                   for a in (self._phi, self._phi_t))  # type: ignore[assignment]
         assert self._squared is not None
         return self._squared

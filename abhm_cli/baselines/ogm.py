@@ -54,7 +54,8 @@ class OccupancyGrid:
     def cells(resolution: float, bounds: tuple[float, float, float, float]) -> float:
         """How many cells a grid at ``resolution`` over ``bounds`` has (a float: it may be huge)."""
         xmin, ymin, xmax, ymax = (float(b) for b in bounds)
-        return max(1.0, math.ceil((xmax - xmin) / resolution - 1e-9)) * max(1.0, math.ceil((ymax - ymin) / resolution - 1e-9))
+        return (max(1.0, math.ceil((xmax - xmin) / resolution - 1e-9))
+                * max(1.0, math.ceil((ymax - ymin) / resolution - 1e-9)))
 
     def __init__(self, settings: OccupancyGridSettings, bounds: tuple[float, float, float, float]) -> None:
         settings.validate()
@@ -62,7 +63,8 @@ class OccupancyGrid:
         if not (math.isfinite(xmin + ymin + xmax + ymax) and xmax > xmin and ymax > ymin):
             raise UsageError(None, f"ogm bounds must be finite (xmin, ymin, xmax, ymax), got {bounds}")
         cells = self.cells(settings.resolution, bounds)
-        require_memory(cells * self.BYTES_PER_CELL, f"an occupancy grid of {cells:.3g} cells at {settings.resolution:g} m",
+        require_memory(cells * self.BYTES_PER_CELL,
+                       f"an occupancy grid of {cells:.3g} cells at {settings.resolution:g} m",
                        "use a coarser resolution")
         self.settings = settings
         self._xmin, self._ymin = xmin, ymin

@@ -127,7 +127,8 @@ class _KernelMap(Protocol):
 
 
 def _fit_with_lengthscale(data: TrainingData, loaded: LoadedModel, options: BaselineOptions,
-                          fit: Callable[[float, np.ndarray, np.ndarray], _KernelMap]) -> tuple[Predictor, dict[str, Any]]:
+                          fit: Callable[[float, np.ndarray, np.ndarray], _KernelMap],
+                          ) -> tuple[Predictor, dict[str, Any]]:
     """HM and BHM alike: choose the lengthscale (``_lengthscale``), then fit on all the training points."""
     choice = _lengthscale(data, loaded, options, lambda *a: fit(*a).probability)
     points = data.points()

@@ -45,7 +45,7 @@ def validation_mask(scan: np.ndarray, seed: int, fraction: float = VALIDATION_FR
     unique = np.unique(scan)
     rng = np.random.default_rng(seed)
     if unique.shape[0] < 2:
-        return rng.random(scan.shape[0]) < fraction
+        return np.asarray(rng.random(scan.shape[0]) < fraction)
     length = max(1, min(40, unique.shape[0] // 20))
     n_blocks = int(np.ceil(unique.shape[0] / length))
     k = min(max(int(round(fraction * n_blocks)), 1), n_blocks - 1)

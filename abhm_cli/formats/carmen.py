@@ -161,7 +161,8 @@ class CarmenReader:
             value = int(tokens[at])
         except (IndexError, ValueError):
             found = repr(tokens[at]) if at < len(tokens) else "nothing"
-            raise InputError(self.path, f"line {lineno}: {tokens[0]} {what} must be an integer, found {found}") from None
+            raise InputError(self.path,
+                             f"line {lineno}: {tokens[0]} {what} must be an integer, found {found}") from None
         if value < 0:
             raise InputError(self.path, f"line {lineno}: {tokens[0]} {what} is negative ({value})")
         return value

@@ -87,7 +87,7 @@ def save_checkpoint(path: Path, state: Any) -> None:
     entries = {**encoder.arrays, SKELETON: np.array(text)}
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
-            np.savez(handle, **entries)  # uncompressed: written every few hundred steps, read once
+            np.savez(handle, **entries)  # type: ignore[arg-type]  # uncompressed: written every few hundred steps, read once
 
 
 class _Decoder:

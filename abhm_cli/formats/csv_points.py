@@ -181,7 +181,8 @@ def _slow_parse(path: Path, columns: tuple[str, ...], row_check: RowCheck,
                 continue
             fields = line.rstrip("\r\n").split(",")
             if len(fields) != len(columns):
-                raise InputError(path, f"line {lineno}: {len(fields)} fields, expected {len(columns)} ({','.join(columns)})")
+                raise InputError(path, f"line {lineno}: {len(fields)} fields, expected {len(columns)} "
+                                       f"({','.join(columns)})")
             values = [_number(path, lineno, name, text) for name, text in zip(columns, fields)]
             problem = row_check(values, fields)
             if problem:

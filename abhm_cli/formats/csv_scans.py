@@ -78,7 +78,8 @@ class CsvScansReader:
         if not all(math.isfinite(v) for v in fixed[:6]):
             raise InputError(self.path, f"line {lineno}: t, x, y, theta, angle_min and angle_increment must be finite")
         if not range_max > 0:
-            raise InputError(self.path, f"line {lineno}: range_max must be positive (inf when unknown), found {fields[6]!r}")
+            raise InputError(self.path, f"line {lineno}: range_max must be positive (inf when unknown), "
+                                        f"found {fields[6]!r}")
         ranges = self._ranges(fields[len(_FIXED):], lineno)
         angles = grid_angles(angle_min, increment, ranges.shape[0])
         return Scan(self.scans_read, t, x, y, theta, angles, ranges, range_max, self.path.name)

@@ -119,7 +119,8 @@ def _classify(path: Path, content: list[str], suffix: str) -> str:
             return "csv-scans"
         if fields == ["t", "x", "y", "occupied"]:
             return "csv-points"
-        raise _unknown(path, f"CSV header {_clip(first)!r} is neither 't,x,y,theta,...' (scans) nor 't,x,y,occupied' (points)")
+        raise _unknown(path, f"CSV header {_clip(first)!r} is neither 't,x,y,theta,...' (scans) "
+                             f"nor 't,x,y,occupied' (points)")
     if first.split()[0] in CARMEN_KEYWORDS:
         return "carmen"
     if _looks_carmen(first):

@@ -60,13 +60,14 @@ class GroundTruth:
         self.resolution = float(self.resolution)
         self.origin = (float(self.origin[0]), float(self.origin[1]))
         if self.occupied.ndim != 2 or self.occupied.shape != self.observed.shape:
-            raise ValueError(f"occupied {self.occupied.shape} and observed {self.observed.shape} must be equal 2-D shapes")
+            raise ValueError(f"occupied {self.occupied.shape} and observed {self.observed.shape} must be equal "
+                             f"2-D shapes")
         if not (math.isfinite(self.resolution) and self.resolution > 0):
             raise ValueError(f"resolution must be positive, not {self.resolution}")
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.occupied.shape  # type: ignore[return-value]
+        return self.occupied.shape
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:

@@ -144,8 +144,8 @@ class ModelMeta:
         return cls(
             schema_version=meta["schema_version"], abhm_version=meta["abhm_version"], settings=meta["settings"],
             priors=Priors(**{k: float(meta["priors"][k]) for k in PRIOR_KEYS}), radius=float(meta["radius"]),
-            bounds=_bounds(meta["bounds"]), inputs=[StoredInput(**{k: i[k] for k in ("name", "path", "format", "sha256")})
-                                                     for i in meta["inputs"]],
+            bounds=_bounds(meta["bounds"]),
+            inputs=[StoredInput(i["name"], i["path"], i["format"], i["sha256"]) for i in meta["inputs"]],
             seed=meta["seed"], model=ModelShape(**{k: meta["model"][k] for k in (
                 "hinges", "kernels_per_hinge", "aggregated", "learn_positions", "learn_lengthscales")}),
             training=TrainingRecord(**{k: training[k] for k in TRAINING_KEYS if k in training}),

@@ -44,7 +44,7 @@ def save_model(path: Path, arrays: dict[str, np.ndarray], meta: ModelMeta) -> No
     entries["meta"] = np.array(json.dumps(meta.to_dict(), sort_keys=True))
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, **entries)
+            np.savez_compressed(handle, **entries)  # type: ignore[arg-type]  # numpy types **kwds as allow_pickle
 
 
 def load_model(path: Path) -> tuple[dict[str, np.ndarray], ModelMeta]:

@@ -141,7 +141,7 @@ class NpzReader:
                 _read_header(fp, name)
                 filled = 0
                 while filled < header.nbytes:
-                    got = fp.readinto(view[filled:])
+                    got = fp.readinto(view[filled:])  # type: ignore[attr-defined]  # a ZipExtFile has it
                     if not got:
                         raise NpzError(f"array {name!r} ends after {filled} of {header.nbytes} bytes")
                     filled += got

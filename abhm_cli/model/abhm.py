@@ -64,6 +64,14 @@ class ABHM(nn.Module):
     (``priors`` hold the values at ``priors_spacing``: lengthscale and position std scale with the
     spacing, see model/priors.py), and ``hinge_radius[m]`` truncates its kernels."""
 
+    # Buffers, registered in __init__ (nn.Module's attribute lookup would type them Tensor | Module).
+    hinge_spacing: torch.Tensor
+    hinge_radius: torch.Tensor
+    gamma_rate: torch.Tensor
+    prior_position_var: torch.Tensor
+    log_gamma_floor: torch.Tensor
+    prior_positions: torch.Tensor
+
     def __init__(
         self,
         positions: np.ndarray,
@@ -101,7 +109,7 @@ class ABHM(nn.Module):
         self.register_buffer("log_gamma_floor", torch.log(1.0 / (2.0 * (self.hinge_radius / 2.0) ** 2))[:, None, None])
 
         if fixed_lengthscales:
-            log_gamma = torch.tensor([[math.log(1.0 / (2.0 * l * l)) for l in fixed_lengthscales]] * m,
+            log_gamma = torch.tensor([[math.log(1.0 / (2.0 * ls * ls)) for ls in fixed_lengthscales]] * m,
                                      dtype=torch.float32)
         else:
             log_gamma = torch.log(gamma_mode)[:, None]
@@ -116,7 +124,8 @@ class ABHM(nn.Module):
         # learning rate moves a 0.1 m surface hinge and a 0.35 m open-space hinge alike relative to their
         # neighbours; position_mean / position_std are in metres.
         self.position_offset = nn.Parameter(torch.zeros(m, 2), requires_grad=learn_positions)
-        self.position_rho = nn.Parameter(_inverse_softplus(position_std / spacing[:, None]), requires_grad=learn_positions)
+        self.position_rho = nn.Parameter(_inverse_softplus(position_std / spacing[:, None]),
+                                         requires_grad=learn_positions)
         self.log_gamma_mean = nn.Parameter(log_gamma[:, :, None].expand(m, r, 2).clone(),
                                            requires_grad=self.learn_lengthscales)
         self.log_gamma_rho = nn.Parameter(
@@ -172,7 +181,7 @@ class ABHM(nn.Module):
     def _kernel_params(self, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Positions (M, 2) and gammas (M, R, 2): a reparameterised draw, or the posterior means."""
         pos = self.position_mean
-        log_gamma = self.log_gamma_mean
+        log_gamma: torch.Tensor = self.log_gamma_mean
         if generator is not None and self.learn_positions:
             # A draw strays at most POSITION_NOISE_CAP radii from the mean (clipped noise), so neighbour
             # lists built around the means with a fixed slack stay exact at every step.

@@ -34,7 +34,7 @@ def _over_kernels(t: torch.Tensor) -> torch.Tensor:
 
 class TruncatedKernelSum(torch.autograd.Function):
     @staticmethod
-    def forward(ctx: Any, xy: torch.Tensor, point: torch.Tensor, hinge: torch.Tensor,  # type: ignore[override]
+    def forward(ctx: Any, xy: torch.Tensor, point: torch.Tensor, hinge: torch.Tensor,
                 table: torch.Tensor, kernels: int) -> tuple[torch.Tensor, torch.Tensor]:
         r = kernels
         dtype = torch.promote_types(xy.dtype, table.dtype)
@@ -67,7 +67,7 @@ class TruncatedKernelSum(torch.autograd.Function):
         return mean, var
 
     @staticmethod
-    def backward(ctx: Any, grad_mean: torch.Tensor, grad_var: torch.Tensor) -> tuple[Any, ...]:  # type: ignore[override]
+    def backward(ctx: Any, grad_mean: torch.Tensor, grad_var: torch.Tensor) -> tuple[Any, ...]:
         point, hinge, geo, phi, phi2, par = ctx.saved_tensors
         r = ctx.kernels
         gx, gy, wm, wv = par.split(r)
@@ -92,4 +92,4 @@ class TruncatedKernelSum(torch.autograd.Function):
 def kernel_sum_pairs(xy: torch.Tensor, point: torch.Tensor, hinge: torch.Tensor, table: torch.Tensor,
                      kernels: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(mean, var) of the weighted kernel sum at ``xy`` (B, 2) over (point, hinge) pairs."""
-    return TruncatedKernelSum.apply(xy, point, hinge, table, kernels)  # type: ignore[no-any-return]
+    return TruncatedKernelSum.apply(xy, point, hinge, table, kernels)

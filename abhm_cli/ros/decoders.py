@@ -234,6 +234,12 @@ class _RepeatingLayout:
 
 
 class _LaserDecoder(_RepeatingLayout):
+    # the layout learnt from the last message decoded in full
+    stamp: struct.Struct
+    numbers: struct.Struct
+    f4: str
+    frame: str
+
     def __call__(self, raw: Any) -> LaserRecord:
         if self._matches(raw):
             sec, nsec = self.stamp.unpack_from(raw, 4)
@@ -256,6 +262,12 @@ class _PoseDecoder(_RepeatingLayout):
     ``stamp_at``: where the header stamp starts (after the CDR encapsulation, and a TFMessage's
     transform count); ``tail``: the bytes after the 7 pose doubles (a covariance, a twist).
     """
+
+    # the layout learnt from the last message decoded in full
+    stamp: struct.Struct
+    values: struct.Struct
+    parent: str
+    child: str
 
     def __init__(self, full: Callable[[Any], Any], ros1: bool, stamp_at: int, tail: int) -> None:
         super().__init__(full, ros1)

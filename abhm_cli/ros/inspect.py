@@ -133,7 +133,7 @@ def _tf_entry(tf: TransformBuffer) -> dict[str, Any]:
     return {
         "frames": sorted(tf.frames()),
         "tree": dict(sorted(tf.tree().items())),
-        "roots": sorted({tf.root_of(f) for f in tf.frames()} - {None}),  # type: ignore[arg-type]
+        "roots": sorted({tf.root_of(f) for f in tf.frames()} - {None}),
         "transforms": [
             {"parent": e.parent, "child": e.child, "static": e.static, "count": e.count,
              "start": None if e.static else e.start, "end": None if e.static else e.end}

@@ -91,7 +91,7 @@ class McapFile:
             return  # no footer: cut short (streamed, see messages)
         try:
             self.summary = reader.get_summary()
-        except (*damage_errors(), UnicodeDecodeError):
+        except damage_errors() + (UnicodeDecodeError,):
             self.summary = None
         stats = self.summary.statistics if self.summary else None
         if self.summary is None or stats is None or not self.summary.chunk_indexes:
@@ -180,7 +180,7 @@ class McapFile:
                 return
             except CRCValidationError:
                 raise
-            except (*damage_errors(), UnicodeDecodeError):
+            except damage_errors() + (UnicodeDecodeError,):
                 size = self._size()
                 if self.stream.tell() < size:
                     raise
@@ -216,7 +216,7 @@ class McapFile:
                 data = item.result()
             except CRCValidationError:
                 raise
-            except Exception:  # noqa: BLE001 - a cut chunk: recover its complete records
+            except Exception:  # a cut chunk: recover its complete records (re-raised unless cut)
                 if not cut:
                     raise
                 data = decompress_partial(record.data, record.compression)

@@ -118,7 +118,8 @@ class _PoseCollector:
     def _flush(self, key: tuple[str, str, bool]) -> None:
         rows = self.pending.pop(key, [])
         if rows:
-            self.blocks.setdefault(key, []).append(np.array([(r.stamp, *r[_POSE]) for r in rows], dtype=np.float64))
+            self.blocks.setdefault(key, []).append(np.array([(r.stamp, *r[_POSE]) for r in rows],  # type: ignore[misc]
+                                                                       dtype=np.float64))
 
     def groups(self) -> dict[_EdgeKey, np.ndarray]:
         """Rows of stamp, x y z, qx qy qz qw per edge; frame names normalised."""

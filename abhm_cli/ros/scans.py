@@ -156,12 +156,13 @@ def _rep117_ranges(batch: list[ScanRecord]) -> None:
     sizes = np.fromiter((r.ranges.shape[0] for r in lasers), np.int64, len(lasers))  # type: ignore[union-attr]
     ends = np.cumsum(sizes)
     starts = ends - sizes
-    joined = np.concatenate([r.ranges for r in lasers]).astype(np.float32, copy=False)  # type: ignore[misc]
+    joined = np.concatenate([r.ranges for r in lasers]).astype(np.float32, copy=False)
     low, high = np.minimum.reduceat(joined, starts), np.maximum.reduceat(joined, starts)
     range_min = np.fromiter((r.range_min for r in lasers), np.float64, len(lasers))
     range_max = np.fromiter((r.max_range for r in lasers), np.float64, len(lasers))
     with np.errstate(invalid="ignore"):
-        suspect = ((range_min > 0) & ~(low >= range_min)) | (~(high < np.inf) & np.isfinite(range_max) & (range_max > 0))
+        suspect = (((range_min > 0) & ~(low >= range_min))
+                   | (~(high < np.inf) & np.isfinite(range_max) & (range_max > 0)))
     for i, (a, b) in enumerate(zip(starts.tolist(), ends.tolist())):
         lasers[i].ranges = joined[a:b]
     for i in np.flatnonzero(suspect).tolist():
@@ -231,6 +232,7 @@ def _with_poses(records: Iterator[ScanRecord], plan: RosPlan, settings: RosSetti
                 if rec.ranges is None or rec.ranges.shape[0] == 0:
                     stats.skip(Skip.EMPTY)
                     continue
+                assert rec.angles is not None  # a LaserScan's record (points is None) has its angles
                 scan = Scan(index, rec.stamp, xs[i], ys[i], yaws[i], rec.angles, rec.ranges, rec.max_range, rec.source,
                             rec.frame)
             else:
