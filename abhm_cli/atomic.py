@@ -13,6 +13,10 @@ Every output abhm writes goes through ``atomic_path`` / ``atomic_open`` / ``atom
   Ctrl-C deferred while they run, and undone if one fails; on an exception nothing is renamed and
   every temporary is removed. ``predict``, ``evaluate``, ``simulate`` and the end of ``build`` write
   their files so.
+
+Over 400 lines: one protocol (locked temporaries, their stale-temporary sweep, backups of replaced
+files, the staged renames of an output set and their undo) whose parts only make sense together: the
+commit undoes exactly what the staging and the backups set up.
 """
 
 from __future__ import annotations

@@ -3,6 +3,11 @@
 Every field has a default here; ``Settings.to_dict`` is what is written to ``DIR/config.yaml``.
 Environment variables are named ``ABHM_<SECTION>_<FIELD>`` in upper case, e.g.
 ``ABHM_TRAIN_ITERATIONS=2000`` or ``ABHM_MODEL_HINGE_SPACING=0.5``.
+
+Over 400 lines: the one home of every setting. Its dataclass field (default), its range (``RULES``)
+and its meaning (``HELP``) sit here side by side, with the one way a mapping becomes Settings (merge,
+coercion, retired keys) and the order of the sources, so that adding a setting is an edit of this
+file alone: cli_options.py derives the reading flags and ``abhm config --defaults`` the documentation.
 """
 
 from __future__ import annotations

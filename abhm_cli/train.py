@@ -4,6 +4,10 @@ Every random draw is a function of (seed, step) only: the minibatch order of epo
 generator seeded with (seed, e), the reparameterisation noise of step s from (seed, s). A checkpoint
 therefore needs only the parameters, the optimiser state, the step and the neighbour table's hinge
 positions, and a resumed run ends with the same posterior as an uninterrupted one.
+
+Over 400 lines: the Trainer's state (parameters, its own Adam, the neighbour lists, the batch being
+prepared on the second core, the step) is what the loop, the checkpoint / resume and the divergence
+checks all read and write; apart, each would reach into the others.
 """
 
 from __future__ import annotations

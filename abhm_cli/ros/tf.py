@@ -13,6 +13,9 @@ Semantics (those of tf2's ``lookupTransform(target, source, time)``):
 Stamps are float seconds. Quaternions are ``(x, y, z, w)``. Everything is vectorised over stamps.
 Odometry and pose topics are fed into the same buffer as ordinary dynamic transforms
 (``parent = header.frame_id``, ``child = the body frame``), see formats/ros.md.
+
+About 400 lines: the buffer, the quaternion algebra its interpolation and chaining are written in,
+and the two ways other pose sources become a buffer (pose topics, a TUM trajectory).
 """
 
 from __future__ import annotations
