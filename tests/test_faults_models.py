@@ -87,6 +87,14 @@ def test_the_suite_model_loads(fault_model: Path) -> None:
     assert meta.model.hinges == arrays["position_mean"].shape[0] > 0
 
 
+def test_a_missing_model_or_a_directory_is_named(tmp_path: Path) -> None:
+    for path, message in ((tmp_path / "absent.npz", "no such file"),
+                          (tmp_path, "is a directory, expected a model.npz file")):
+        with pytest.raises(InputError) as info:
+            load_model(path)
+        assert (info.value.path, info.value.message) == (str(path), message)
+
+
 # -- metadata -----------------------------------------------------------------------------------
 META_CASES: list[tuple[str, Any]] = [
     ("schema_version", "1"), ("schema_version", None), ("schema_version", [1]), ("schema_version", math.nan),

@@ -219,6 +219,9 @@ def _assert_input_error(path: Path, match: str) -> None:
 def test_missing_file_and_directory(tmp_path: Path) -> None:
     _assert_input_error(tmp_path / "nope.npz", "no such file")
     _assert_input_error(tmp_path, "is a directory")
+    with pytest.raises(InputError) as info:
+        load_ground_truth(tmp_path)
+    assert info.value.message == "is a directory, not a ground-truth .npz file"
 
 
 @pytest.mark.parametrize(

@@ -45,13 +45,14 @@ _MAGIC_HINTS = (
 )
 
 
-def require_file(path: Path) -> Path:
-    """Return ``path`` as a Path if it is an existing regular file, else raise InputError."""
+def require_file(path: Path, directory: str = "is a directory, not a file") -> Path:
+    """Return ``path`` as a Path if it is an existing regular file, else raise InputError (``directory``:
+    what it says of a directory)."""
     path = Path(path)
     if not path.exists():
         raise InputError(path, "no such file")
     if path.is_dir():
-        raise InputError(path, "is a directory, not a file")
+        raise InputError(path, directory)
     return path
 
 
@@ -71,11 +72,7 @@ def is_ignorable(line: str) -> bool:
 
 def detect_format(path: Path) -> str:
     """Return one of ``FORMATS`` for ``path``, from its content first and its extension second."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "no such file")
-    if path.is_dir():
-        raise _unknown(path, "a directory")
+    path = require_file(path, _unknown(path, "a directory").message)
     try:
         with open(path, "rb") as handle:
             head = handle.read(SNIFF_BYTES)

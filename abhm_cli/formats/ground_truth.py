@@ -17,6 +17,7 @@ import numpy as np
 
 from abhm_cli.atomic import atomic_path
 from abhm_cli.errors import InputError
+from abhm_cli.formats.detect import require_file
 from abhm_cli.formats.npz_reader import NpzError, NpzReader, PickledArrayError, json_depth
 from abhm_cli.limits import require_memory
 
@@ -164,11 +165,7 @@ def save_ground_truth(path: Path, truth: GroundTruth) -> None:
 
 def load_ground_truth(path: Path) -> GroundTruth:
     """Read a ground-truth ``.npz``; anything missing or malformed raises ``InputError(path, ...)``."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "no such file")
-    if path.is_dir():
-        raise InputError(path, "is a directory, not a ground-truth .npz file")
+    path = require_file(path, "is a directory, not a ground-truth .npz file")
     arrays = _read_arrays(path)
     meta = _parse_meta(path, arrays["meta"])
     occupied = _binary_raster(path, arrays["occupied"], "occupied")

@@ -20,6 +20,7 @@ import numpy as np
 
 from abhm_cli.atomic import atomic_path
 from abhm_cli.errors import InputError
+from abhm_cli.formats.detect import require_file
 from abhm_cli.formats.model_meta import SCHEMA_VERSION, ModelMeta, check_meta
 from abhm_cli.formats.npz_reader import NpzError, NpzReader
 from abhm_cli.limits import require_memory
@@ -48,11 +49,7 @@ def save_model(path: Path, arrays: dict[str, np.ndarray], meta: ModelMeta) -> No
 
 
 def load_model(path: Path) -> tuple[dict[str, np.ndarray], ModelMeta]:
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "no such file")
-    if path.is_dir():
-        raise InputError(path, "is a directory, expected a model.npz file")
+    path = require_file(path, "is a directory, expected a model.npz file")
     try:
         with NpzReader(path) as npz:
             return _read(npz, path)
