@@ -15,7 +15,8 @@ import click
 TILE_OPTIONS = [
     click.option("--tile-size", help="Split the map into square tiles of this many metres (or 'auto': from a "
                                      "memory estimate), each an ABHM trained on its samples plus a margin."),
-    click.option("--tile-margin", type=float, help="Metres of data around each tile (default: twice the kernel radius)."),
+    click.option("--tile-margin", type=float,
+                 help="Metres of data around each tile (default: twice the kernel radius)."),
     click.option("--scheduler", help="Tiles: a running Dask scheduler, tcp://HOST:PORT (default: an embedded "
                                      "LocalCluster)."),
     click.option("--workers", type=int, help="Tiles: LocalCluster worker processes (default: one per core)."),
@@ -77,7 +78,8 @@ def _build_tiled(logs: list[Path], out_dir: Path, settings: Any, *, force: bool,
         click.echo(str(result.model_path))
 
 
-def _inspect_tiles(logs: list[Path], settings: Any, report: dict[str, Any], text: str | None) -> tuple[dict[str, Any], str | None]:
+def _inspect_tiles(logs: list[Path], settings: Any, report: dict[str, Any],
+                   text: str | None) -> tuple[dict[str, Any], str | None]:
     from abhm_cli.tiled_build import format_plan, plan
 
     report["tiles"] = plan(logs, settings)

@@ -3,6 +3,11 @@
 Every field has a default here; ``Settings.to_dict`` is what is written to ``DIR/config.yaml``.
 Environment variables are named ``ABHM_<SECTION>_<FIELD>`` in upper case, e.g.
 ``ABHM_TRAIN_ITERATIONS=2000`` or ``ABHM_MODEL_HINGE_SPACING=0.5``.
+
+Over 400 lines: the one home of every setting. Its dataclass field (default), its range (``RULES``)
+and its meaning (``HELP``) sit here side by side, with the one way a mapping becomes Settings (merge,
+coercion, retired keys) and the order of the sources, so that adding a setting is an edit of this
+file alone: cli_options.py derives the reading flags and ``abhm config --defaults`` the documentation.
 """
 
 from __future__ import annotations
@@ -146,7 +151,8 @@ class ModelSettings:
     # Kernel aggregation (paper section 3.1): fixed lengthscales hinged on every hinge. Empty: one
     # learned SE kernel per hinge (ABHM).
     aggregation_lengthscales: list[float] = field(default_factory=list)
-    cutoff: float = 3.0               # kernels are truncated beyond cutoff * max(prior lengthscale, aggregation ones) per axis
+    # kernels are truncated beyond cutoff * max(prior lengthscale, aggregation ones) per axis
+    cutoff: float = 3.0
     bounds_margin: float = 1.0        # metres added around the samples' extent when placing hinges
     priors: PriorSettings = field(default_factory=PriorSettings)
 
@@ -384,7 +390,8 @@ HELP: dict[str, str] = {
     "tiles.scheduler": "build: tcp://HOST:PORT of a running Dask scheduler (null: an embedded LocalCluster)",
     "tiles.workers": "build: worker processes of the embedded cluster (0: one per core)",
     "tiles.connect_timeout": "build: seconds to reach the scheduler (and a worker) before giving up",
-    "keyframes.min_travel": "keep a scan only when the laser moved this many metres since the last kept one (or turned)",
+    "keyframes.min_travel": "keep a scan only when the laser moved this many metres since the last kept one "
+                            "(or turned)",
     "keyframes.min_rotation_deg": "... or turned this many degrees (0 and 0: every scan is kept)",
     "observation.resolution": "build: cell side (m) of the record of the cells the training beams observed, "
                               "stored in the model and read at any output resolution",
@@ -429,7 +436,8 @@ def describe_settings(settings: "Settings | None" = None) -> str:
     """Every setting as commented YAML: what it means, its range, and its value (the defaults unless
     ``settings`` is given). The text is itself a valid ``--config`` file."""
     values = (settings or Settings()).to_dict()
-    lines = ["# abhm settings" + ("" if settings else ", each with its default") + ". Copy, edit, pass with --config FILE.yaml.",
+    lines = ["# abhm settings" + ("" if settings else ", each with its default")
+             + ". Copy, edit, pass with --config FILE.yaml.",
              "# Precedence: defaults < --config FILE.yaml < ABHM_<SECTION>_<KEY> environment < command-line flags.",
              "# Every value is checked (finite, in its range) before any input is read; unknown keys are refused."]
 

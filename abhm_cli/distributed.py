@@ -182,7 +182,8 @@ def connect(settings: TileSettings) -> Iterator[Engine]:
             client.close()
             raise ClusterError(settings.scheduler, f"the Dask scheduler has no workers after "
                                                    f"{settings.connect_timeout:g} s ({exc.__class__.__name__}); start "
-                                                   "some with `dask worker ADDRESS --nworkers 1 --nthreads 1`") from None
+                                                   "some with `dask worker ADDRESS --nworkers 1 --nthreads 1`"
+                               ) from None
         workers = len(client.scheduler_info().get("workers", {}))
     else:
         workers = settings.workers or default_workers()

@@ -4,7 +4,7 @@ slam_toolbox (``minimum_travel_distance`` / ``minimum_travel_heading``), gmappin
 ``angularUpdate``) and Cartographer's motion filter keep a scan when the sensor translated or rotated
 at least a threshold since the last scan they kept. At 40 Hz consecutive scans are nearly the same
 view; keeping one per few centimetres or degrees cuts the samples without losing what they saw.
-The first scan is always kept. Applied to the scan stream before sampling (``pipeline.iter_scans``).
+The first scan is always kept. Applied to the scan stream before sampling (``inputs.iter_scans``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ from abhm_cli.scan import Scan
 REASON = "keyframe filter (moved < min-travel and turned < min-rotation)"
 
 
-def keyframes(scans: Iterable[Scan], settings: KeyframeSettings, dropped: dict[str, int] | None = None) -> Iterator[Scan]:
+def keyframes(scans: Iterable[Scan], settings: KeyframeSettings,
+              dropped: dict[str, int] | None = None) -> Iterator[Scan]:
     """The scans of ``scans`` that are keyframes; ``dropped[REASON]`` counts the others."""
     if not settings.enabled:
         yield from scans

@@ -14,7 +14,8 @@ class Progress:
     """The training bar on a terminal; elsewhere (a log file, CI) one line once the first
     ESTIMATE_AFTER steps are timed, estimating the whole run."""
 
-    def __init__(self, total: int, label: str = "train", stream: TextIO | None = None, enabled: bool | None = None) -> None:
+    def __init__(self, total: int, label: str = "train", stream: TextIO | None = None,
+                 enabled: bool | None = None) -> None:
         self.total = total
         self.label = label
         self.stream = stream or sys.stderr
@@ -109,7 +110,8 @@ class CountProgress:
     """Items done of a total with rate and ETA on one line of stderr (only on a terminal); e.g. the
     tiles of a tiled build. Hook: tiles (issue 11)."""
 
-    def __init__(self, total: int, label: str = "tiles", stream: TextIO | None = None, enabled: bool | None = None) -> None:
+    def __init__(self, total: int, label: str = "tiles", stream: TextIO | None = None,
+                 enabled: bool | None = None) -> None:
         self.total = total
         self.label = label
         self.stream = stream or sys.stderr

@@ -135,7 +135,8 @@ class ShardWriter:
         for k, a, b in zip(uniq.tolist(), starts.tolist(), ends.tolist()):
             sel = row[a:b]
             rec = np.empty(sel.shape[0], POINT)
-            rec["x"], rec["y"], rec["t"], rec["scan"], rec["occupied"] = x[sel], y[sel], t[sel], scan[sel], occupied[sel]
+            rec["x"], rec["y"], rec["t"] = x[sel], y[sel], t[sel]
+            rec["scan"], rec["occupied"] = scan[sel], occupied[sel]
             index = _unpack(k)
             self._append(index, POINTS, rec)
             c = self._counts(index)
@@ -246,7 +247,8 @@ def read_shard(source: Path | str | bytes) -> tuple[np.ndarray, np.ndarray]:
     data = source if isinstance(source, bytes) else Path(source).read_bytes()
     if data[:8] != MAGIC[:8]:
         raise ValueError("not an abhm shard")
-    points, segments = [], []
+    points: list[np.ndarray] = []
+    segments: list[np.ndarray] = []
     at = len(MAGIC)
     while at < len(data):
         kind, n = (int(v) for v in np.frombuffer(data, "<u8", 2, at))
@@ -268,7 +270,8 @@ def shard_samples(points: np.ndarray, segments: np.ndarray, held: np.ndarray | N
     if held is not None and held.size:
         points = points[~np.isin(points["scan"], held)]
         segments = segments[~np.isin(segments["scan"], held)]
-    labelled = LabelledPoints(points["t"], points["x"], points["y"], points["occupied"], points["scan"].astype(np.int64))
+    labelled = LabelledPoints(points["t"], points["x"], points["y"], points["occupied"],
+                              points["scan"].astype(np.int64))
     s = segments.shape[0]
     free = FreeSegments(np.arange(s, dtype=np.int32), segments["dx"].astype(np.float32),
                         segments["dy"].astype(np.float32), segments["length"].astype(np.float32),

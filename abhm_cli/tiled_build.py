@@ -66,11 +66,10 @@ from abhm_cli.locking import directory_lock
 from abhm_cli.model.abhm import gauss_hermite_sigmoid
 from abhm_cli.model.priors import derive_priors
 from abhm_cli.observation import ObservationRecord
-from abhm_cli.pipeline import (BUILD_FILES, CONFIG_FILE, MODEL_FILE, POSES_FILE, STATE_FILE, InputFile,
-                               check_same_inputs, describe_inputs, make_build_directory, own_files, read_scans,
-                               resume_settings, scope_of, sha256_of)
+from abhm_cli.inputs import InputFile, ReadScope, describe_inputs, read_scans, scope_of, sha256_of
+from abhm_cli.pipeline import (BUILD_FILES, CONFIG_FILE, MODEL_FILE, POSES_FILE, STATE_FILE, check_same_inputs,
+                               make_build_directory, own_files, resume_settings)
 from abhm_cli.progress import CountProgress
-from abhm_cli.read_scope import ReadScope
 from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks, prefetched_batches
 from abhm_cli.scan import Beams
 from abhm_cli.shards import ShardWriter, TileCounts
@@ -412,11 +411,11 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
             with interrupts.deferred():  # the result and its record land together
                 with atomic_path(results_dir / f"{key}.npz") as tmp:
                     with open(tmp, "wb") as handle:
-                        np.savez(handle, **arrays)
+                        np.savez(handle, **arrays)  # type: ignore[arg-type]  # numpy types **kwds as allow_pickle
                 info = {k: float(arrays[k]) for k in RUN_INFO if k in arrays}
                 data["done"][key] = {"fingerprint": model_print, **info, "samples": int(arrays["counts"][0]),
                                      "occupied": int(arrays["counts"][1])}
-                manifest.save()  # type: ignore[union-attr]
+                manifest.save()
             finished[0] += 1
             bar.update(finished[0])
 
@@ -633,7 +632,7 @@ def plan(paths: list[Path], settings: Settings) -> dict[str, Any]:
     writer = ShardWriter(None, grid)
     stats = SampleStats()
     _stream(inputs, settings, stats, writer, scope)
-    tiles = []
+    tiles: list[dict[str, Any]] = []
     hinges = hinges_in(size + 2 * margin, settings.model.hinge_spacing)
     for index, counts in sorted(writer.counts.items(), key=lambda kv: kv[0][::-1]):
         tiles.append({"key": tile_key(index), "core": list(grid.core(index)), **counts.to_dict(),

@@ -159,10 +159,10 @@ class DensityHistogram:
 
     def __init__(self, cell: float = 2.5) -> None:
         self.cell = cell
-        self.keys = np.zeros(0, np.int64)
-        self.points = np.zeros(0, np.float64)     # hits (and given labelled points)
-        self.segments = np.zeros(0, np.float64)   # free segments touching the cell (counted once each)
-        self.free = np.zeros(0, np.float64)       # free samples
+        self.keys: np.ndarray = np.zeros(0, np.int64)
+        self.points: np.ndarray = np.zeros(0, np.float64)     # hits (and given labelled points)
+        self.segments: np.ndarray = np.zeros(0, np.float64)   # free segments touching the cell (counted once each)
+        self.free: np.ndarray = np.zeros(0, np.float64)       # free samples
 
     def _key(self, xy: np.ndarray) -> np.ndarray:
         c = np.floor(xy / self.cell).astype(np.int64)

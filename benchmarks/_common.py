@@ -1,9 +1,10 @@
 """Shared by the benchmark scripts: the Intel protocol, measured builds (in this process or a fresh
-child), the training-scan validation split, result files and simple PNG line charts.
+child), the training-scan validation split and result files.
 
 The Intel protocol is the one of intel_quality.py: ``--holdout blocks:0.1:40 --seed 0`` on
 ../shared/data/intel/intel.gfs.log, then ``evaluate`` on the held-out scans (Ramos & Ott test
-points, evaluate seed 0). Everything goes through the package's public pipeline functions.
+points, evaluate seed 0). Everything goes through the package's public pipeline functions; charts
+are abhm_cli/charts.py's.
 
 A build measured in a child process (``isolate=True``) reports that process's peak resident memory
 (``VmHWM`` of /proc/self/status: ``ru_maxrss`` of a child would carry over the forking parent's
@@ -142,7 +143,12 @@ def build_task(spec: dict[str, Any]) -> dict[str, Any]:
     """
     from abhm_cli.config import resolve_settings
     from abhm_cli.evaluate import EvaluateOptions, evaluate
-    from abhm_cli.pipeline import build, open_model
+    from abhm_cli.pipeline import build
+
+    try:
+        from abhm_cli.model_file import open_model
+    except ImportError:  # a revision before abhm_cli/model_file.py (run_in_child(code=...))
+        from abhm_cli.pipeline import open_model
 
     rss_start = rss_mb()
     settings = resolve_settings(None, spec.get("flags") or {}, environ={})
@@ -242,16 +248,16 @@ def _worker(out_path: str) -> int:
 
 
 def _json_default(value: Any) -> Any:
+    """numpy values and paths as JSON. Not abhm_cli.reports.json_default: a child may import another
+    revision's abhm_cli (``run_in_child(code=...)``), which need not have it."""
     import numpy as np
 
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    if isinstance(value, np.ndarray):
-        return value.tolist()
     if isinstance(value, Path):
         return str(value)
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
     raise TypeError(type(value))
 
 
@@ -276,7 +282,7 @@ def intel_training_scans(flags: dict[str, Any] | None = None) -> tuple[list[Any]
     import numpy as np
 
     from abhm_cli.config import parse_holdout, resolve_settings
-    from abhm_cli.pipeline import describe_inputs, iter_scans, load_samples
+    from abhm_cli.inputs import describe_inputs, iter_scans, load_samples
     from abhm_cli.samples import SampleStats, holdout_blocks
 
     settings = resolve_settings(None, intel_flags(**(flags or {})), environ={})
@@ -349,8 +355,10 @@ def fmt(value: Any, digits: int = 4) -> str:
 
 def write_results(name: str, data: dict[str, Any], markdown: list[str]) -> None:
     """benchmarks/results/NAME.json and NAME.md; the Markdown is printed too."""
+    from abhm_cli.reports import json_default
+
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{name}.json").write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    (RESULTS / f"{name}.json").write_text(json.dumps(data, indent=2, default=json_default) + "\n")
     text = "\n".join(markdown).rstrip() + "\n"
     (RESULTS / f"{name}.md").write_text(text)
     print(text, end="")
@@ -368,168 +376,6 @@ def workspace(keep: Path | None = None) -> Any:
         yield tmp
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-# -- charts --------------------------------------------------------------------------------------
-PALETTE = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207)]
-
-
-def _font(size: int) -> Any:
-    from PIL import ImageFont
-
-    try:
-        return ImageFont.load_default(size=size)
-    except (OSError, ValueError, TypeError):
-        return ImageFont.load_default()
-
-
-def _linear_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
-    raw = (hi - lo) / max(count, 1)
-    magnitude = 10.0 ** math.floor(math.log10(raw))
-    step = next(m * magnitude for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * magnitude >= raw * 0.999)
-    first = math.ceil(lo / step - 1e-9) * step
-    ticks = []
-    value = first
-    while value <= hi + step * 1e-6:
-        ticks.append(round(value / step) * step)
-        value += step
-    return ticks
-
-
-def _log_ticks(lo: float, hi: float) -> list[float]:
-    """Tick values (data units) for a log axis spanning 10**lo .. 10**hi."""
-    decades = list(range(math.floor(lo), math.ceil(hi) + 1))
-    ticks = [10.0 ** d for d in decades if lo - 1e-9 <= d <= hi + 1e-9]
-    if len(ticks) < 2:
-        ticks = [m * 10.0 ** d for d in decades for m in (1, 2, 5) if lo - 1e-9 <= math.log10(m * 10.0 ** d) <= hi + 1e-9]
-    return ticks
-
-
-def _label(value: float) -> str:
-    if value == 0:
-        return "0"
-    if abs(value) >= 1e5 or abs(value) < 1e-3:
-        mantissa, exponent = f"{value:.0e}".split("e")
-        return f"{mantissa}e{int(exponent)}"
-    return f"{value:.4g}"
-
-
-def line_chart(series: Sequence[tuple[str, Sequence[float], Sequence[float]]], *, title: str, xlabel: str,
-               ylabel: str, logx: bool = False, logy: bool = False,
-               hlines: Sequence[tuple[float, str]] = (), size: tuple[int, int] = (560, 380)) -> Any:
-    """Lines with markers, one per (label, xs, ys); dashed horizontal reference lines ``hlines``."""
-    from PIL import Image, ImageDraw
-
-    width, height = size
-    image = Image.new("RGB", size, "white")
-    draw = ImageDraw.Draw(image)
-    left, top, right, bottom = 74, 30, width - 16, height - 50
-    tx = (lambda v: math.log10(v)) if logx else (lambda v: float(v))
-    ty = (lambda v: math.log10(v)) if logy else (lambda v: float(v))
-
-    def ok(v: float, log: bool) -> bool:
-        return v is not None and math.isfinite(v) and (v > 0 or not log)
-
-    xs = [tx(x) for _, sx, _ in series for x in sx if ok(x, logx)]
-    ys = [ty(y) for _, _, sy in series for y in sy if ok(y, logy)]
-    ys += [ty(y) for y, _ in hlines if ok(y, logy)]
-    if not xs or not ys:
-        draw.text((left, top), "no data", fill=(200, 0, 0), font=_font(12))
-        return image
-
-    def padded(values: list[float]) -> tuple[float, float]:
-        lo, hi = min(values), max(values)
-        if hi - lo < 1e-12:
-            return lo - 0.5, hi + 0.5
-        return lo - 0.06 * (hi - lo), hi + 0.06 * (hi - lo)
-
-    (x0, x1), (y0, y1) = padded(xs), padded(ys)
-
-    def px(x: float) -> float:
-        return left + (x - x0) / (x1 - x0) * (right - left)
-
-    def py(y: float) -> float:
-        return bottom - (y - y0) / (y1 - y0) * (bottom - top)
-
-    font = _font(11)
-    xticks = _log_ticks(x0, x1) if logx else _linear_ticks(x0, x1)
-    yticks = _log_ticks(y0, y1) if logy else _linear_ticks(y0, y1)
-    for t in xticks:
-        p = px(tx(t))
-        draw.line([(p, top), (p, bottom)], fill=(232, 232, 232))
-        label = _label(t)
-        w = draw.textlength(label, font=font)
-        draw.text((p - w / 2, bottom + 5), label, fill=(0, 0, 0), font=font)
-    for t in yticks:
-        p = py(ty(t))
-        draw.line([(left, p), (right, p)], fill=(232, 232, 232))
-        label = _label(t)
-        w = draw.textlength(label, font=font)
-        draw.text((left - 6 - w, p - 7), label, fill=(0, 0, 0), font=font)
-    draw.rectangle([left, top, right, bottom], outline=(0, 0, 0))
-    for y, label in hlines:
-        if not ok(y, logy):
-            continue
-        p = py(ty(y))
-        for s in range(left, right, 12):
-            draw.line([(s, p), (min(s + 6, right), p)], fill=(120, 120, 120))
-        draw.text((left + 6, p - 14), label, fill=(90, 90, 90), font=font)
-    legend = []
-    for i, (label, sx, sy) in enumerate(series):
-        colour = PALETTE[i % len(PALETTE)]
-        points = [(px(tx(x)), py(ty(y))) for x, y in zip(sx, sy) if ok(x, logx) and ok(y, logy)]
-        if len(points) > 1:
-            draw.line(points, fill=colour, width=2)
-        for cx, cy in points:
-            draw.ellipse([cx - 3, cy - 3, cx + 3, cy + 3], fill=colour)
-        legend.append((label, colour))
-    if legend:
-        line_h = 15
-        box_w = max(draw.textlength(label, font=font) for label, _ in legend) + 34
-        box_h = line_h * len(legend) + 6
-        drawn = []   # the lines' points, and 10 points along every segment between them
-        for _, sx, sy in series:
-            pts = [(px(tx(x)), py(ty(y))) for x, y in zip(sx, sy) if ok(x, logx) and ok(y, logy)]
-            drawn += pts
-            for (ax, ay), (bx, by) in zip(pts, pts[1:]):
-                drawn += [(ax + (bx - ax) * k / 10, ay + (by - ay) * k / 10) for k in range(1, 10)]
-        corners = [(left + 8, top + 8), (right - 8 - box_w, top + 8), (right - 8 - box_w, bottom - 8 - box_h),
-                   (left + 8, bottom - 8 - box_h)]
-
-        def covered(corner: tuple[float, float]) -> int:
-            ax, ay = corner
-            return sum(ax - 4 <= qx <= ax + box_w + 4 and ay - 4 <= qy <= ay + box_h + 4 for qx, qy in drawn)
-
-        bx, by = min(corners, key=covered)
-        draw.rectangle([bx, by, bx + box_w, by + box_h], fill=(255, 255, 255), outline=(150, 150, 150))
-        for i, (label, colour) in enumerate(legend):
-            y = by + 4 + i * line_h
-            draw.line([(bx + 6, y + 7), (bx + 24, y + 7)], fill=colour, width=3)
-            draw.text((bx + 30, y), label, fill=(0, 0, 0), font=font)
-    title_font = _font(13)
-    draw.text(((width - draw.textlength(title, font=title_font)) / 2, 8), title, fill=(0, 0, 0), font=title_font)
-    draw.text(((left + right - draw.textlength(xlabel, font=font)) / 2, bottom + 24), xlabel, fill=(0, 0, 0), font=font)
-    label_w = int(draw.textlength(ylabel, font=font)) + 4
-    strip = Image.new("RGB", (label_w, 16), "white")
-    ImageDraw.Draw(strip).text((2, 1), ylabel, fill=(0, 0, 0), font=font)
-    strip = strip.rotate(90, expand=True)
-    image.paste(strip, (4, max(0, (top + bottom) // 2 - strip.height // 2)))
-    return image
-
-
-def save_charts(images: Sequence[Any], path: Path) -> None:
-    """The charts side by side in one PNG."""
-    from PIL import Image
-
-    width = sum(im.width for im in images)
-    height = max(im.height for im in images)
-    sheet = Image.new("RGB", (width, height), "white")
-    x = 0
-    for im in images:
-        sheet.paste(im, (x, 0))
-        x += im.width
-    path.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(path, format="PNG")
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ AUC_BAR, MNLL_BAR = 0.003, 0.01
 def tiled_task(spec: dict[str, Any]) -> dict[str, Any]:
     from abhm_cli.config import resolve_settings
     from abhm_cli.evaluate import EvaluateOptions, evaluate
-    from abhm_cli.pipeline import open_model
+    from abhm_cli.model_file import open_model
     from abhm_cli.tiled_build import build_tiled
 
     settings = resolve_settings(None, spec["flags"], environ={})
@@ -38,7 +38,7 @@ def tiled_task(spec: dict[str, Any]) -> dict[str, Any]:
     loaded = open_model(result.model_path)
     started = time.monotonic()
     report = evaluate(loaded, [c.INTEL], out / "report", options=EvaluateOptions(seed=0), force=True)
-    tiles = loaded.meta["tiles"]["tiles"]
+    tiles = loaded.model.meta["tiles"]["tiles"]
     return {"build_seconds": seconds, "train_seconds": result.train_seconds, "ingest_seconds": result.ingest_seconds,
             "eval_seconds": time.monotonic() - started, "tiles": result.tiles, "hinges": result.hinges,
             "samples": result.samples, "train_samples": result.train_samples, "held_out_scans": result.held_out_scans,
@@ -51,7 +51,8 @@ def tiled_task(spec: dict[str, Any]) -> dict[str, Any]:
 def untiled_task(spec: dict[str, Any]) -> dict[str, Any]:
     from abhm_cli.config import resolve_settings
     from abhm_cli.evaluate import EvaluateOptions, evaluate
-    from abhm_cli.pipeline import build, open_model
+    from abhm_cli.model_file import open_model
+    from abhm_cli.pipeline import build
 
     settings = resolve_settings(None, spec["flags"], environ={})
     out = Path(spec["out"])

@@ -66,8 +66,11 @@ def build_task(spec: dict[str, Any]) -> dict[str, Any]:
     seconds = time.monotonic() - started
     manifest = json.loads((Path(spec["out"]) / "tiles" / "manifest.json").read_text())
     shards = sum(p.stat().st_size for p in (Path(spec["out"]) / "tiles" / "shards").glob("*.shard"))
-    steps = {t["key"]: t["steps"] for t in __import__("abhm_cli.pipeline", fromlist=["open_model"]).open_model(
-        result.model_path).meta["tiles"]["tiles"]}
+    from abhm_cli.tiled_model import TiledModel
+
+    tiled = TiledModel(result.model_path)
+    steps = {t["key"]: t["steps"] for t in tiled.meta["tiles"]["tiles"]}
+    tiled.close()
     return {"seconds": seconds, "train_seconds": result.train_seconds, "ingest_seconds": manifest["ingest_seconds"],
             "tile_steps": list(steps.values()),
             "client_peak_mb": c.peak_rss_mb(), "tile_seconds": result.tile_seconds,

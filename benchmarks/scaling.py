@@ -39,6 +39,8 @@ from typing import Any
 
 import _common as c
 
+from abhm_cli import charts, render
+
 HINGE_RATIO_LIMIT = 1.6
 SLOPE_LIMIT = 1.1
 MEMORY_LIMIT_MB = 4096.0
@@ -111,7 +113,7 @@ def _simulated_log(path: Path, scans: int, seed: int) -> Path:
 
 def _count_samples(path: Path) -> int:
     from abhm_cli.config import resolve_settings
-    from abhm_cli.pipeline import describe_inputs, load_samples
+    from abhm_cli.inputs import describe_inputs, load_samples
     from abhm_cli.samples import SampleStats
 
     return len(load_samples(describe_inputs([path]), resolve_settings(None, {}, environ={}), SampleStats()))
@@ -183,17 +185,17 @@ def samples_part(args: argparse.Namespace, train: dict[str, Any], work: Path, na
            f"", f"![build time and peak memory vs samples]({name}.png)"]
     first = runs[0]
     reference = [first["build_seconds"] * r["samples"] / first["samples"] for r in runs]
-    charts = [
-        c.line_chart([("build", [r["samples"] for r in runs], [r["build_seconds"] for r in runs]),
-                      ("SVI loop", [r["samples"] for r in runs], [r["train_seconds"] for r in runs]),
-                      ("linear from the smallest", [r["samples"] for r in runs], reference)],
-                     title=f"build time, {'fixed epochs' if args.schedule == 'epochs' else 'fixed iterations'}",
-                     xlabel="samples", ylabel="seconds", logx=True, logy=True),
-        c.line_chart([("peak resident memory", [r["samples"] for r in runs], [r["peak_rss_mb"] for r in runs])],
-                     title="peak memory of the build process", xlabel="samples", ylabel="MB", logx=True,
-                     hlines=[(MEMORY_LIMIT_MB, "4 GB")] if memory_checked else []),
+    images = [
+        charts.line_chart([("build", [r["samples"] for r in runs], [r["build_seconds"] for r in runs]),
+                           ("SVI loop", [r["samples"] for r in runs], [r["train_seconds"] for r in runs]),
+                           ("linear from the smallest", [r["samples"] for r in runs], reference)],
+                          title=f"build time, {'fixed epochs' if args.schedule == 'epochs' else 'fixed iterations'}",
+                          xlabel="samples", ylabel="seconds", logx=True, logy=True),
+        charts.line_chart([("peak resident memory", [r["samples"] for r in runs], [r["peak_rss_mb"] for r in runs])],
+                          title="peak memory of the build process", xlabel="samples", ylabel="MB", logx=True,
+                          hlines=[(MEMORY_LIMIT_MB, "4 GB")] if memory_checked else []),
     ]
-    c.save_charts(charts, c.RESULTS / f"{name}.png")
+    render.save_image(charts.side_by_side(images), c.RESULTS / f"{name}.png")
     return {"data": data, "md": md}
 
 
@@ -219,14 +221,14 @@ def predict_task(spec: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
     import torch
 
-    from abhm_cli.pipeline import open_model
+    from abhm_cli.model_file import open_model
     from abhm_cli.predict import RasterGrid, predict_points, predict_raster, raster_tiles
 
     if spec.get("threads"):
         torch.set_num_threads(int(spec["threads"]))
     rss_start = c.rss_mb()
     loaded = open_model(Path(spec["model"]))
-    xmin, ymin, xmax, ymax = loaded.meta.get("data_bounds", loaded.meta["bounds"])
+    xmin, ymin, xmax, ymax = loaded.meta.raster_bounds
     n = int(spec["cells"])
     side = max(xmax - xmin, ymax - ymin)
     cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2

@@ -62,7 +62,7 @@ def main() -> int:
     from distributed import Client, LocalCluster
 
     from abhm_cli.config import parse_holdout, resolve_settings
-    from abhm_cli.pipeline import describe_inputs
+    from abhm_cli.inputs import describe_inputs
     from abhm_cli.samples import holdout_blocks
     from abhm_cli.tiled_build import ingest, tile_margin
     from abhm_cli.tiles import TileGrid, tile_key, tile_seed

@@ -35,8 +35,13 @@ def walls_task(spec: dict[str, Any]) -> dict[str, Any]:
     import time
 
     from abhm_cli.config import resolve_settings
-    from abhm_cli.pipeline import build, open_model
+    from abhm_cli.pipeline import build
     from abhm_cli.predict import raster_tiles
+
+    try:
+        from abhm_cli.model_file import open_model
+    except ImportError:  # a revision before abhm_cli/model_file.py (275558b)
+        from abhm_cli.pipeline import open_model  # type: ignore[attr-defined,no-redef]
 
     try:
         from abhm_cli.raster import RasterGrid
@@ -74,7 +79,7 @@ def score(run: dict[str, Any], log: Path) -> None:
     from abhm_cli.baselines.counting_grid import CountingGrid, CountingGridSettings
     from abhm_cli.config import Settings
     from abhm_cli.map_metrics import wall_scores
-    from abhm_cli.pipeline import describe_inputs, iter_scans
+    from abhm_cli.inputs import describe_inputs, iter_scans
     from abhm_cli.raster import RasterGrid
 
     settings = Settings()

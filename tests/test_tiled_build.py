@@ -25,7 +25,7 @@ from abhm_cli.distributed import Engine, connect, train_tile
 from abhm_cli.errors import UsageError
 from abhm_cli.formats.csv_scans import write_csv_scans
 from abhm_cli.formats.tiled_model_npz import is_tiled
-from abhm_cli.pipeline import open_model
+from abhm_cli.model_file import open_model
 from abhm_cli.raster import RasterGrid
 from abhm_cli.simulate import SimulationSettings, simulate
 from abhm_cli.tiled_build import _task, build_tiled
@@ -83,7 +83,7 @@ def test_build_starts_and_stops_its_own_local_cluster(log: Path, tmp_path: Path)
     settings = resolve_settings(None, {**FLAGS, "train.iterations": 5})
     result = build_tiled([log], tmp_path / "own", settings, progress=False)
     assert result.workers == 2 and result.address.startswith("tcp://127.0.0.1:")
-    assert open_model(tmp_path / "own" / "model.npz").meta["training"]["steps"] == 5
+    assert open_model(tmp_path / "own" / "model.npz").meta.training.steps == 5
     # What a finished build leaves: its outputs, no shards, no lock.
     assert sorted(p.name for p in (tmp_path / "own").iterdir()) == ["build.json", "config.yaml", "model.npz",
                                                                     "poses.tum"]
@@ -97,7 +97,7 @@ def test_local_cluster_build_writes_one_tiled_model(built: Path, log: Path) -> N
     assert is_tiled(model)
     loaded = open_model(model)
     assert isinstance(loaded.model, TiledModel)
-    meta = loaded.meta
+    meta = loaded.model.meta   # the tiled file's metadata (loaded.meta: what every model has, typed)
     assert meta["schema_version"] == 3 and meta["layout"] == "tiled" and meta["tiles"]["size"] == 8.0
     assert len(meta["tiles"]["tiles"]) >= 6 and loaded.held_out_scans.size > 0
     # Every tile shares the map's bias (its occupied fraction), as one untiled model would have.
@@ -129,9 +129,9 @@ def test_tiled_model_records_what_its_beams_observed(built: Path, log: Path, tmp
     from abhm_cli.publish import MapRule
 
     loaded = open_model(built / "model.npz")
-    assert loaded.frame_id == "map" and loaded.meta["observation"]["runs"] > 0
+    assert loaded.frame_id == "map" and loaded.meta.observation is not None and loaded.meta.observation.runs > 0
     record = loaded.observation
-    assert record is not None and record.cells == loaded.meta["observation"]["cells"]
+    assert record is not None and record.cells == loaded.meta.observation.cells
     flat = {k: v for k, v in FLAGS.items() if not k.startswith("tiles.")}
     build([log], tmp_path / "flat", resolve_settings(None, {**flat, "train.iterations": 1}))
     untiled = open_model(tmp_path / "flat" / "model.npz")
@@ -141,7 +141,7 @@ def test_tiled_model_records_what_its_beams_observed(built: Path, log: Path, tmp
     common = record.cells + untiled.observation.cells - union
     assert common / union > 0.995, (record.cells, untiled.observation.cells, union)
     # Published: an unobserved point inside the tiles' bounds is unknown, an observed one known.
-    xmin, ymin, xmax, ymax = loaded.meta["bounds"]
+    xmin, ymin, xmax, ymax = loaded.meta.bounds
     grid = np.stack(np.meshgrid(np.linspace(xmin + 0.05, xmax - 0.05, 60), np.linspace(ymin + 0.05, ymax - 0.05, 40)),
                     axis=-1).reshape(-1, 2)
     seen = record.contains(grid)
@@ -157,7 +157,7 @@ def test_tiled_model_records_what_its_beams_observed(built: Path, log: Path, tmp
 
     report = json.loads(r.stdout)
     assert report["frame_id"] == "map" and report["observation"]["cells"] == record.cells
-    assert report["tiles"]["count"] == len(loaded.meta["tiles"]["tiles"])
+    assert report["tiles"]["count"] == len(loaded.model.meta["tiles"]["tiles"])
 
 
 def _tile_task(built: Path, key: str, settings, fingerprint: str | None = None):
@@ -384,7 +384,7 @@ def test_tiled_models_are_read_as_strictly_as_untiled_ones(built: Path, tmp_path
     from abhm_cli.formats.model_npz import load_model
 
     model = built / "model.npz"
-    key = open_model(model).meta["tiles"]["tiles"][0]["key"]
+    key = open_model(model).model.meta["tiles"]["tiles"][0]["key"]
     runner = CliRunner()
 
     def refused(name: str, change, message: str, query: bool = False) -> None:

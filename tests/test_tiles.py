@@ -230,7 +230,7 @@ def test_ingest_memory_does_not_grow_with_the_log(tmp_path: Path, monkeypatch: p
     """Shards are written batch by batch: 4x the scans, about the same peak memory."""
     from abhm_cli import tiled_build
     from abhm_cli.formats.csv_scans import write_csv_scans
-    from abhm_cli.pipeline import describe_inputs
+    from abhm_cli.inputs import describe_inputs
 
     monkeypatch.setattr(tiled_build, "INGEST_BATCH", 40)
     peaks = []

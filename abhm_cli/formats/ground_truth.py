@@ -17,6 +17,7 @@ import numpy as np
 
 from abhm_cli.atomic import atomic_path
 from abhm_cli.errors import InputError
+from abhm_cli.formats.detect import require_file
 from abhm_cli.formats.npz_reader import NpzError, NpzReader, PickledArrayError, json_depth
 from abhm_cli.limits import require_memory
 
@@ -60,13 +61,14 @@ class GroundTruth:
         self.resolution = float(self.resolution)
         self.origin = (float(self.origin[0]), float(self.origin[1]))
         if self.occupied.ndim != 2 or self.occupied.shape != self.observed.shape:
-            raise ValueError(f"occupied {self.occupied.shape} and observed {self.observed.shape} must be equal 2-D shapes")
+            raise ValueError(f"occupied {self.occupied.shape} and observed {self.observed.shape} must be equal "
+                             f"2-D shapes")
         if not (math.isfinite(self.resolution) and self.resolution > 0):
             raise ValueError(f"resolution must be positive, not {self.resolution}")
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.occupied.shape  # type: ignore[return-value]
+        return self.occupied.shape
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
@@ -163,11 +165,7 @@ def save_ground_truth(path: Path, truth: GroundTruth) -> None:
 
 def load_ground_truth(path: Path) -> GroundTruth:
     """Read a ground-truth ``.npz``; anything missing or malformed raises ``InputError(path, ...)``."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "no such file")
-    if path.is_dir():
-        raise InputError(path, "is a directory, not a ground-truth .npz file")
+    path = require_file(path, "is a directory, not a ground-truth .npz file")
     arrays = _read_arrays(path)
     meta = _parse_meta(path, arrays["meta"])
     occupied = _binary_raster(path, arrays["occupied"], "occupied")

@@ -26,7 +26,8 @@ import numpy as np
 
 from abhm_cli.atomic import atomic_path
 from abhm_cli.errors import InputError
-from abhm_cli.formats.model_npz import (LOAD_FACTOR, MAX_META_DEPTH, SCHEMA_VERSION, check_arrays, check_meta, read_arrays)
+from abhm_cli.formats.model_meta import SCHEMA_VERSION, ModelMeta, check_meta
+from abhm_cli.formats.model_npz import LOAD_FACTOR, MAX_META_DEPTH, check_arrays, read_arrays
 from abhm_cli.formats.npz_reader import NpzError, NpzReader
 from abhm_cli.limits import require_memory
 from abhm_cli.model.abhm import HINGE_ARRAYS, POSTERIOR_ARRAYS
@@ -44,13 +45,14 @@ def entry(key: str, name: str) -> str:
     return f"tiles/{key}/{name}"
 
 
-def tile_view(meta: dict[str, Any], tile: dict[str, Any]) -> dict[str, Any]:
-    """What the untiled checks need to know of one tile: its dimensions, its step count and the
-    model-wide priors and radius (``model_npz.expected_arrays``, ``check_arrays``)."""
-    return {"schema_version": SCHEMA_VERSION, "priors": meta["priors"], "priors_spacing": meta["priors_spacing"],
-            "radius": meta["radius"], "bounds": tile["hinge_bounds"],
-            "model": {"hinges": tile["hinges"], "kernels_per_hinge": meta["model"]["kernels_per_hinge"]},
-            "training": {"steps": tile["steps"]}}
+def tile_view(meta: dict[str, Any], tile: dict[str, Any]) -> ModelMeta:
+    """One tile as the untiled checks see a model (``model_npz.expected_arrays``, ``check_arrays``):
+    a schema 2 model of the tile's hinges, steps and hinge bounds, with the map's priors and radius;
+    no hold-out or observation record of its own (the map's are stored once, at the top level)."""
+    view = {key: value for key, value in meta.items() if key not in ("holdout", "observation", "tiles", "layout")}
+    return ModelMeta.from_dict({**view, "schema_version": SCHEMA_VERSION, "bounds": tile["hinge_bounds"],
+                                "model": {**meta["model"], "hinges": tile["hinges"]},
+                                "training": {"steps": tile["steps"]}})
 
 
 # -- writing ------------------------------------------------------------------------------------------
@@ -65,7 +67,7 @@ class TiledModelWriter:
         with self._zip.open(name + ".npy", "w", force_zip64=True) as handle:
             np.lib.format.write_array(handle, np.asanyarray(array), allow_pickle=False)
 
-    def add_tile(self, key: str, arrays: dict[str, np.ndarray], view: dict[str, Any]) -> None:
+    def add_tile(self, key: str, arrays: dict[str, np.ndarray], view: ModelMeta) -> None:
         """One tile's arrays, checked as ``read_tile`` will check them (``view``: ``tile_view``)."""
         chosen = {name: np.asarray(arrays[name]) for name in TILE_ARRAYS}
         check_arrays(chosen, view)

@@ -83,8 +83,8 @@ def plan_hinges(samples: Samples, bounds: Bounds, settings: ModelSettings, seed:
     if settings.placement != "data":
         xmin, ymin, xmax, ymax = bounds
         require_hinges(bounding_box_hinges(bounds, settings),
-                       f"a {settings.placement} placement over the {xmax - xmin:.4g} x {ymax - ymin:.4g} m bounding box "
-                       f"at model.hinge_spacing {settings.hinge_spacing:g} m",
+                       f"a {settings.placement} placement over the {xmax - xmin:.4g} x {ymax - ymin:.4g} m "
+                       f"bounding box at model.hinge_spacing {settings.hinge_spacing:g} m",
                        "use model.placement data (hinges only where the samples are), a coarser model.hinge_spacing "
                        "or a smaller model.bounds_margin")
         positions = place_hinges(settings.placement, bounds, settings.hinge_spacing, seed)
