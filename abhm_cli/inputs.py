@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+import numpy as np
+
 from abhm_cli.config import InputSettings, Settings
 from abhm_cli.errors import InputError, UsageError
 from abhm_cli.formats.carmen import CarmenReader
@@ -252,6 +254,25 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
         names = ", ".join(i.path.name for i in inputs)
         raise InputError(inputs[0].path if len(inputs) == 1 else names, f"no usable scans ({stats.summary()})")
     return samples
+
+
+MAX_COORDINATE = 1e5  # metres from the origin; float32 training keeps 8 mm there, and nothing past it maps well
+
+
+def check_coordinates(samples: Samples, inputs: list[InputFile]) -> None:
+    """Refuse samples beyond MAX_COORDINATE from the origin: a corrupt pose or point, or a log in a
+    global frame (UTM), which would cost precision and, placed on a grid, memory."""
+    extent = samples.extent_points()
+    if extent.size == 0:
+        return
+    far = np.abs(extent).max(axis=1)
+    worst = int(np.argmax(np.where(np.isfinite(far), far, np.inf)))
+    if not np.isfinite(far[worst]) or far[worst] > MAX_COORDINATE:
+        x, y = extent[worst]
+        names = inputs[0].path if len(inputs) == 1 else ", ".join(i.path.name for i in inputs)
+        raise InputError(names, f"samples reach ({x:.4g}, {y:.4g}), more than {MAX_COORDINATE:g} m from the origin: "
+                                f"a corrupt pose or point, or a log in a global frame (UTM): give its poses relative "
+                                f"to a local origin")
 
 
 def map_frame(inputs: list[InputFile], settings: Settings, ros_frame: str, warnings: list[str]) -> str:

@@ -32,7 +32,7 @@ from abhm_cli.observation import observe_samples
 from abhm_cli.progress import Progress
 from abhm_cli.samples import SampleStats, holdout_blocks
 from abhm_cli.scan import Samples
-from abhm_cli.inputs import (InputFile, ReadScope, describe_inputs, load_samples, scope_of,
+from abhm_cli.inputs import (InputFile, ReadScope, check_coordinates, describe_inputs, load_samples, scope_of,
                              sha256_of)
 from abhm_cli.locking import LOCK_FILE, directory_lock
 from abhm_cli.trajectory import PoseRecord
@@ -231,25 +231,6 @@ def _remove_build_files(out_dir: Path, written: bool) -> None:
     if written:
         for name in BUILD_FILES:
             (out_dir / name).unlink(missing_ok=True)
-
-
-MAX_COORDINATE = 1e5  # metres from the origin; float32 training keeps 8 mm there, and nothing past it maps well
-
-
-def check_coordinates(samples: Samples, inputs: list[InputFile]) -> None:
-    """Refuse samples beyond MAX_COORDINATE from the origin: a corrupt pose or point, or a log in a
-    global frame (UTM), which would cost precision and, placed on a grid, memory."""
-    extent = samples.extent_points()
-    if extent.size == 0:
-        return
-    far = np.abs(extent).max(axis=1)
-    worst = int(np.argmax(np.where(np.isfinite(far), far, np.inf)))
-    if not np.isfinite(far[worst]) or far[worst] > MAX_COORDINATE:
-        x, y = extent[worst]
-        names = inputs[0].path if len(inputs) == 1 else ", ".join(i.path.name for i in inputs)
-        raise InputError(names, f"samples reach ({x:.4g}, {y:.4g}), more than {MAX_COORDINATE:g} m from the origin: "
-                                f"a corrupt pose or point, or a log in a global frame (UTM): give its poses relative "
-                                f"to a local origin")
 
 
 def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, samples: Samples, train: Samples,

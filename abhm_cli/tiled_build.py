@@ -14,7 +14,10 @@
    committed together (``atomic.OutputSet``); then ``DIR/tiles`` is removed (``keep_tiles`` keeps it).
 
 The build directory is locked for the run (``locking.directory_lock``), as for an untiled build.
-This module sits beside ``pipeline`` (cli -> tiled_build -> pipeline -> model / formats).
+This module sits beside ``pipeline`` (cli -> tiled_build -> pipeline -> model / formats). Over 400
+lines: it is the one orchestrator of a tiled build (ingest, hold-out, the tiles' run with its resume
+record, assembly, the plan ``inspect`` shows), as ``pipeline`` is of an untiled one; the tiles' own
+machinery is in tiles.py, shards.py, distributed.py and tiled_model.py.
 
 Decisions where issue 11 is silent (also in README "Large maps" and formats/model-npz.md):
 
