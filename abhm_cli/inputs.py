@@ -32,7 +32,7 @@ from abhm_cli.progress import Progress
 from abhm_cli.publish import frame_warning
 from abhm_cli.ros import RosStats, is_ros_log, read_ros_scans
 from abhm_cli.samples import SampleStats, build_samples, count_free
-from abhm_cli.scan import Samples, Scan
+from abhm_cli.scan import LabelledPoints, Samples, Scan
 from abhm_cli.time_window import TimeWindow, parse_time
 from abhm_cli.trajectory import PoseRecord, with_trajectory
 
@@ -239,16 +239,7 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
         built = build_samples(scans, settings.samples, stats)
         count_free(built, stats)
         parts.append(built)
-    offset = stats.scans_read
-    for item in inputs:
-        if item.format == POINTS:
-            points = read_points(item.path)
-            points.scan = points.scan + offset
-            offset = int(points.scan.max()) + 1 if len(points) else offset
-            stats.occupied_points += int(points.occupied.sum())
-            stats.free_points += int(len(points) - points.occupied.sum())
-            stats.sources[item.path.name] = len(points)
-            parts.append(Samples(points))
+    parts.extend(Samples(points) for points in labelled_point_files(inputs, stats))
     samples = Samples.concatenate(parts)
     if len(samples) == 0:
         names = ", ".join(i.path.name for i in inputs)
@@ -273,6 +264,22 @@ def check_coordinates(samples: Samples, inputs: list[InputFile]) -> None:
         raise InputError(names, f"samples reach ({x:.4g}, {y:.4g}), more than {MAX_COORDINATE:g} m from the origin: "
                                 f"a corrupt pose or point, or a log in a global frame (UTM): give its poses relative "
                                 f"to a local origin")
+
+
+def labelled_point_files(inputs: list[InputFile], stats: SampleStats) -> Iterator[LabelledPoints]:
+    """The labelled-point files among ``inputs``, in order, each counted in ``stats``; their scan
+    numbers continue after the scans read so far (``stats.scans_read``), so a hold-out by scans never
+    mixes them up with a log's."""
+    offset = stats.scans_read
+    for item in inputs:
+        if item.format == POINTS:
+            points = read_points(item.path)
+            points.scan = points.scan + offset
+            offset = int(points.scan.max()) + 1 if len(points) else offset
+            stats.occupied_points += int(points.occupied.sum())
+            stats.free_points += int(len(points) - points.occupied.sum())
+            stats.sources[item.path.name] = len(points)
+            yield points
 
 
 def map_frame(inputs: list[InputFile], settings: Settings, ros_frame: str, warnings: list[str]) -> str:

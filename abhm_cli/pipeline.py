@@ -12,7 +12,8 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TextIO
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TextIO, TypeVar
 
 import numpy as np
 import torch
@@ -40,6 +41,8 @@ from abhm_cli.train import Trainer, TrainingDiverged, TrainResult, history_array
 
 if TYPE_CHECKING:
     from abhm_cli.simulate import SimulationSettings
+
+T = TypeVar("T")
 
 
 # -- build -------------------------------------------------------------------------------------
@@ -141,17 +144,27 @@ def build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool =
     leaves the directory as it found it (less an older build's files, with --force); one that is
     interrupted leaves its settings and last checkpoint, which ``--resume`` continues.
     """
+    return locked_build(out_dir, settings, force=force, resume=resume, own=(*BUILD_FILES, OLD_CHECKPOINT_FILE),
+                        body=lambda: _build(paths, out_dir, settings, force=force, resume=resume, progress=progress))
+
+
+def locked_build(out_dir: Path, settings: Settings, *, force: bool, resume: bool, own: tuple[str, ...],
+                 body: Callable[[], T]) -> T:
+    """What every build (untiled or tiled) runs inside: ``--resume`` and ``--force`` exclusive, the
+    settings checked before any input is read, the directory made and locked, the temporaries of a
+    killed run beside the files ``own`` names removed; when ``body`` fails, the directories this call
+    made are removed again (only if empty: what this run made and nothing else)."""
     if resume and force:
         raise UsageError(out_dir, "--resume and --force exclude each other (continue, or start over)")
-    settings.validate()  # every setting is checked before any input is read
+    settings.validate()
     created = make_build_directory(out_dir)
     try:
         with directory_lock(out_dir):
-            for name in (*BUILD_FILES, OLD_CHECKPOINT_FILE):
-                remove_stale_temporaries(out_dir / name)  # left by a killed run
-            return _build(paths, out_dir, settings, force=force, resume=resume, progress=progress)
+            for name in own:
+                remove_stale_temporaries(out_dir / name)
+            return body()
     except BaseException:
-        remove_directories(created)  # only if empty: what this run made and nothing else
+        remove_directories(created)
         raise
 
 

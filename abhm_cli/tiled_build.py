@@ -57,21 +57,20 @@ import numpy as np
 import torch
 
 from abhm_cli import __version__, interrupts
-from abhm_cli.atomic import (OutputSet, atomic_open, atomic_path, remove_directories, remove_stale_temporaries)
+from abhm_cli.atomic import (OutputSet, atomic_open, atomic_path)
 from abhm_cli.config import Settings, dump_yaml, parse_holdout
 from abhm_cli.config_tiles import default_margin
 from abhm_cli.distributed import (RUN_INFO, Engine, TileTask, connect, default_workers, engine_of, run_tiles)
 from abhm_cli.errors import AbhmError, ClusterError, InputError, OutputError, UsageError
-from abhm_cli.formats.csv_points import read_points
 from abhm_cli.formats.tiled_model_npz import tile_view, write_tiled_model
 from abhm_cli.limits import format_bytes, memory_budget, require_memory
-from abhm_cli.locking import directory_lock
 from abhm_cli.model.abhm import gauss_hermite_sigmoid
 from abhm_cli.model.priors import derive_priors
 from abhm_cli.observation import ObservationRecord
-from abhm_cli.inputs import InputFile, ReadScope, describe_inputs, read_scans, scope_of, sha256_of
+from abhm_cli.inputs import (POINTS, InputFile, ReadScope, describe_inputs, labelled_point_files, read_scans,
+                             scope_of, sha256_of)
 from abhm_cli.pipeline import (BUILD_FILES, CONFIG_FILE, MODEL_FILE, POSES_FILE, STATE_FILE, check_same_inputs,
-                               make_build_directory, own_files, resume_settings)
+                               locked_build, own_files, resume_settings)
 from abhm_cli.progress import CountProgress
 from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks, prefetched_batches
 from abhm_cli.scan import Beams
@@ -207,7 +206,7 @@ def _stream(inputs: list[InputFile], settings: Settings, stats: SampleStats, sin
             scope: ReadScope, poses: PoseRecord | None = None) -> ScanTally:
     """Every sample of the inputs into ``sink`` (a ShardWriter or a DensityHistogram), batch by batch."""
     tally = ScanTally()
-    scan_inputs = [i for i in inputs if i.format != "csv-points"]
+    scan_inputs = [i for i in inputs if i.format != POINTS]
     if scan_inputs:
         scans = read_scans(scan_inputs, settings, stats, poses, scope)
         for batch in prefetched_batches(scans, INGEST_BATCH, depth=2):
@@ -223,20 +222,12 @@ def _stream(inputs: list[InputFile], settings: Settings, stats: SampleStats, sin
             else:
                 _histogram_beams(sink, beams)
             tally.add_beams(beams, offset)
-    offset = stats.scans_read
-    for item in inputs:
-        if item.format == "csv-points":
-            points = read_points(item.path)
-            points.scan = points.scan + offset
-            offset = int(points.scan.max()) + 1 if len(points) else offset
-            stats.occupied_points += int(points.occupied.sum())
-            stats.free_points += int(len(points) - points.occupied.sum())
-            stats.sources[item.path.name] = len(points)
-            if isinstance(sink, ShardWriter):
-                sink.add_labelled(points)
-            else:
-                sink.add(points.xy, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
-            tally.add(points.scan, np.ones(len(points)), points.occupied)
+    for points in labelled_point_files(inputs, stats):
+        if isinstance(sink, ShardWriter):
+            sink.add_labelled(points)
+        else:
+            sink.add(points.xy, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+        tally.add(points.scan, np.ones(len(points)), points.occupied)
     return tally
 
 
@@ -334,19 +325,9 @@ def build_tiled(paths: list[Path], out_dir: Path, settings: Settings, *, force: 
     found it (less an older build's files, with --force); an interrupted one, or one whose cluster
     was lost, keeps its settings and finished tiles for ``--resume``.
     """
-    if resume and force:
-        raise UsageError(out_dir, "--resume and --force exclude each other (continue, or start over)")
-    settings.validate()  # every setting is checked before any input is read
-    created = make_build_directory(out_dir)
-    try:
-        with directory_lock(out_dir):
-            for name in (*BUILD_FILES, TILES_DIR):
-                remove_stale_temporaries(out_dir / name)  # left by a killed run
-            return _build(paths, out_dir, settings, force=force, resume=resume, progress=progress, client=client,
-                          keep_tiles=keep_tiles)
-    except BaseException:
-        remove_directories(created)  # only if empty: what this run made and nothing else
-        raise
+    return locked_build(out_dir, settings, force=force, resume=resume, own=(*BUILD_FILES, TILES_DIR),
+                        body=lambda: _build(paths, out_dir, settings, force=force, resume=resume, progress=progress,
+                                            client=client, keep_tiles=keep_tiles))
 
 
 def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool, resume: bool, progress: bool | None,
