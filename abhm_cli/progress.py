@@ -10,17 +10,25 @@ from typing import TextIO
 ESTIMATE_AFTER = 20  # steps timed before the one-line estimate of the whole run (when no bar is drawn)
 
 
-class Progress:
-    """The training bar on a terminal; elsewhere (a log file, CI) one line once the first
-    ESTIMATE_AFTER steps are timed, estimating the whole run."""
+class _Line:
+    """A count towards ``total`` drawn on one line of ``stream`` (stderr), by default only when it is
+    a terminal."""
 
-    def __init__(self, total: int, label: str = "train", stream: TextIO | None = None,
-                 enabled: bool | None = None) -> None:
+    def __init__(self, total: int, label: str, stream: TextIO | None, enabled: bool | None) -> None:
         self.total = total
         self.label = label
         self.stream = stream or sys.stderr
         self.enabled = self.stream.isatty() if enabled is None else enabled
         self.start = time.monotonic()
+
+
+class Progress(_Line):
+    """The training bar on a terminal; elsewhere (a log file, CI) one line once the first
+    ESTIMATE_AFTER steps are timed, estimating the whole run."""
+
+    def __init__(self, total: int, label: str = "train", stream: TextIO | None = None,
+                 enabled: bool | None = None) -> None:
+        super().__init__(total, label, stream, enabled)
         self.start_step = 0
         self._last_draw = 0.0
         self._estimated = False
@@ -106,17 +114,13 @@ class Ticker:
             self._drawn = False
 
 
-class CountProgress:
+class CountProgress(_Line):
     """Items done of a total with rate and ETA on one line of stderr (only on a terminal); e.g. the
     tiles of a tiled build. Hook: tiles (issue 11)."""
 
     def __init__(self, total: int, label: str = "tiles", stream: TextIO | None = None,
                  enabled: bool | None = None) -> None:
-        self.total = total
-        self.label = label
-        self.stream = stream or sys.stderr
-        self.enabled = self.stream.isatty() if enabled is None else enabled
-        self.start = time.monotonic()
+        super().__init__(total, label, stream, enabled)
         self.done = 0
 
     def text(self, done: int, now: float | None = None) -> str:
