@@ -142,7 +142,9 @@ def main() -> int:
                          "wall recall", "area ratio"], table), "",
         f"Walls: each map at {report.data['map']['resolution']:g} m over the model's data bounds against a counting "
         f"grid of the {reference['scans_used']} training scans ({reference['occupied_cells']} occupied cells; "
-        f"GUIDE §8): precision = share of the map's cells with p >= 0.65 within 0.1 m of a grid-occupied cell, "
+        f"GUIDE §8): precision = share of the map's occupied cells as published (known, p >= "
+        f"{settings.map.occupied_thresh:g}; every method through the model's observation record) within 0.1 m of "
+        f"a grid-occupied cell, "
         f"recall = share of grid-occupied cells within 0.05 m of the map's, area ratio = map / grid cells.", "",
         f"Distance to the paper's Intel figures: AUC {PAPER['auc'] - abhm['auc']:+.4f}, "
         f"MNLL {abhm['mnll'] - PAPER['mnll']:+.4f}. ABHM ahead of every baseline on AUC and MNLL: "
