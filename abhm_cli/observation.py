@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +41,7 @@ _OFFSET = np.int64(2**30)   # rows and columns lie in (-2**30, 2**30): keys stay
 _LOW = np.int64(0xFFFFFFFF)
 CHUNK_ENTRIES = 1 << 20   # cell entries per vectorised traversal step
 MERGE_BYTES_PER_CELL = 24  # a merge holds the keys, their concatenation and unique's sorted copy
+BITMAP_CELLS = 1 << 26     # a box of at most this many cells (64 MB) is marked in a bitmap, not sorted
 
 
 def _keys(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -55,7 +56,10 @@ def _split_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class ObservationBuilder:
     """Collects observed cells from segments and points; ``record()`` gives the runs."""
 
-    def __init__(self, resolution: float) -> None:
+    def __init__(self, resolution: float, box: tuple[float, float, float, float] | None = None) -> None:
+        """``box`` (xmin, ymin, xmax, ymax), where the cells will mostly fall: when it holds at most
+        BITMAP_CELLS cells they are marked in a bitmap over it (no sort); cells outside it, or
+        without a box, are kept as sorted keys."""
         if not (math.isfinite(resolution) and resolution > 0):
             raise ValueError(f"observation resolution must be a positive number of metres, not {resolution!r}")
         self.resolution = float(resolution)
@@ -64,6 +68,26 @@ class ObservationBuilder:
         self._pending_size = 0
         self.segments = 0
         self.dropped = 0   # segments or points beyond MAX_INDEX cells from the origin
+        self._bitmap: np.ndarray | None = None
+        if box is not None and all(math.isfinite(v) for v in box):
+            c0, r0 = math.floor(box[0] / self.resolution) - 1, math.floor(box[1] / self.resolution) - 1
+            w, h = math.floor(box[2] / self.resolution) + 2 - c0, math.floor(box[3] / self.resolution) + 2 - r0
+            if 0 < w * h <= BITMAP_CELLS and max(abs(c0), abs(r0), abs(c0 + w), abs(r0 + h)) < MAX_INDEX:
+                self._origin, self._width, self._height = (r0, c0), w, h
+                self._bitmap = np.zeros(w * h, dtype=bool)
+
+    def _add_cells(self, rows: np.ndarray, cols: np.ndarray) -> None:
+        """Observe the cells (rows, cols), given as integral floats within MAX_INDEX of the origin."""
+        if self._bitmap is not None and rows.size:
+            r = rows.astype(np.int64) - self._origin[0]
+            c = cols.astype(np.int64) - self._origin[1]
+            inside = (r >= 0) & (r < self._height) & (c >= 0) & (c < self._width)
+            if inside.all():
+                self._bitmap[r * self._width + c] = True
+                return
+            self._bitmap[r[inside] * self._width + c[inside]] = True
+            rows, cols = rows[~inside], cols[~inside]
+        self._add_keys(_keys(rows, cols))
 
     def _add_keys(self, keys: np.ndarray) -> None:
         if keys.size == 0:
@@ -90,7 +114,7 @@ class ObservationBuilder:
         with np.errstate(invalid="ignore"):
             inside = (np.abs(u) < MAX_INDEX) & (np.abs(v) < MAX_INDEX)
         self.dropped += int(u.size - np.count_nonzero(inside))
-        self._add_keys(_keys(v[inside], u[inside]))
+        self._add_cells(v[inside], u[inside])
 
     def add_segments(self, ox: np.ndarray, oy: np.ndarray, dx: np.ndarray, dy: np.ndarray,
                      length: np.ndarray) -> None:
@@ -112,7 +136,7 @@ class ObservationBuilder:
         if u0.size == 0:
             return
         # the two ends
-        self._add_keys(_keys(np.floor(np.concatenate([v0, v1])), np.floor(np.concatenate([u0, u1]))))
+        self._add_cells(np.floor(np.concatenate([v0, v1])), np.floor(np.concatenate([u0, u1])))
         # grid lines crossed: integers k with min < k < max, per axis
         lo_u, hi_u = np.minimum(u0, u1), np.maximum(u0, u1)
         lo_v, hi_v = np.minimum(v0, v1), np.maximum(v0, v1)
@@ -142,13 +166,18 @@ class ObservationBuilder:
         both = np.concatenate([k - 1, k])
         other = np.concatenate([b, b])
         if axis == 0:
-            self._add_keys(_keys(other, both))
+            self._add_cells(other, both)
         else:
-            self._add_keys(_keys(both, other))
+            self._add_cells(both, other)
 
     def record(self) -> "ObservationRecord":
         self._merge()
-        return ObservationRecord.from_keys(self.resolution, self._merged)
+        keys = self._merged
+        if self._bitmap is not None:
+            flat = np.flatnonzero(self._bitmap)
+            marked = _keys(flat // self._width + self._origin[0], flat % self._width + self._origin[1])
+            keys = np.union1d(marked, keys) if keys.size else marked
+        return ObservationRecord.from_keys(self.resolution, keys)
 
 
 BEAMS_PER_STEP = 1 << 18
@@ -157,22 +186,42 @@ BEAMS_PER_STEP = 1 << 18
 def observe_samples(samples: Samples, resolution: float) -> "ObservationRecord":
     """The record of training samples: every beam from its laser to its endpoint (a no-return beam
     to ``no_return_free_cap``), given free segments over their length, and the cells of the labelled
-    points (the beams' endpoints among them)."""
-    builder = ObservationBuilder(resolution)
+    points (the beams' endpoints among them). A first pass finds the box the segments and points
+    span, so that the cells are marked in a bitmap over it when it is small enough."""
     beams = samples.beams
-    if beams is not None:
-        for start in range(0, len(beams), BEAMS_PER_STEP):
-            part = slice(start, start + BEAMS_PER_STEP)
-            scan, r, hit = beams.scan[part], beams.r[part], beams.hit[part]
-            length = np.where(hit, r, np.minimum(r, np.float32(beams.no_return_free_cap)))
-            builder.add_segments(beams.scan_x[scan], beams.scan_y[scan], beams.dx[part], beams.dy[part], length)
-    else:
-        free = samples.free
-        for start in range(0, len(free), BEAMS_PER_STEP):
-            part = slice(start, start + BEAMS_PER_STEP)
-            scan = free.scan[part]
-            builder.add_segments(free.scan_x[scan], free.scan_y[scan], free.dx[part], free.dy[part], free.length[part])
+
+    def segments() -> Iterator[tuple[np.ndarray, ...]]:
+        if beams is not None:
+            for start in range(0, len(beams), BEAMS_PER_STEP):
+                part = slice(start, start + BEAMS_PER_STEP)
+                scan, r, hit = beams.scan[part], beams.r[part], beams.hit[part]
+                length = np.where(hit, r, np.minimum(r, np.float32(beams.no_return_free_cap)))
+                yield beams.scan_x[scan], beams.scan_y[scan], beams.dx[part], beams.dy[part], length
+        else:
+            free = samples.free
+            for start in range(0, len(free), BEAMS_PER_STEP):
+                part = slice(start, start + BEAMS_PER_STEP)
+                scan = free.scan[part]
+                yield free.scan_x[scan], free.scan_y[scan], free.dx[part], free.dy[part], free.length[part]
+
     points = samples.points
+    lows, highs = [], []
+    with np.errstate(invalid="ignore"):
+        for ox, oy, dx, dy, length in segments():
+            ex, ey = ox + dx * length, oy + dy * length
+            lows.append((np.nanmin(np.minimum(ox, ex), initial=np.inf), np.nanmin(np.minimum(oy, ey), initial=np.inf)))
+            highs.append((np.nanmax(np.maximum(ox, ex), initial=-np.inf),
+                          np.nanmax(np.maximum(oy, ey), initial=-np.inf)))
+        if len(points):
+            lows.append((np.nanmin(points.x), np.nanmin(points.y)))
+            highs.append((np.nanmax(points.x), np.nanmax(points.y)))
+    box = None
+    if lows:
+        lo, hi = np.min(np.array(lows), axis=0), np.max(np.array(highs), axis=0)
+        box = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+    builder = ObservationBuilder(resolution, box)
+    for ox, oy, dx, dy, length in segments():
+        builder.add_segments(ox, oy, dx, dy, length)
     builder.add_points(points.x, points.y)
     return builder.record()
 

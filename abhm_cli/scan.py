@@ -121,7 +121,7 @@ class FreeSegments:
     def oy(self) -> np.ndarray:
         return self.scan_y[self.scan]
 
-    def select(self, mask: np.ndarray) -> "FreeSegments":
+    def select(self, mask: np.ndarray | slice) -> "FreeSegments":
         return FreeSegments(self.scan[mask], self.dx[mask], self.dy[mask], self.length[mask], self.count[mask],
                             self.scan_t, self.scan_x, self.scan_y)
 
@@ -270,6 +270,10 @@ class Samples:
                                else self.free.scan.astype(np.int64)])
 
     def without_scans(self, scans: np.ndarray) -> "Samples":
+        """These samples less those of ``scans``; itself when there are none to drop (no copy of the
+        beams, and what was derived from them is shared)."""
+        if scans.size == 0:
+            return self
         given = self._given.select(~np.isin(self._given.scan, scans))
         if self.beams is not None:
             return Samples(given, beams=self.beams.select(~np.isin(self.beams.scan, scans)))

@@ -139,3 +139,32 @@ def test_union_of_overlapping_records_is_the_record_of_their_cells() -> None:
     joined = ObservationRecord.union(0.1, [np.array([[2, 0, 5]], np.int32), np.array([[2, 5, 9], [3, 0, 1]], np.int32)])
     assert joined.runs.tolist() == [[2, 0, 9], [3, 0, 1]]
     assert ObservationRecord.union(0.1, []).runs.shape == (0, 3)
+
+
+@pytest.mark.parametrize("box", [(-5.0, -5.0, 5.0, 5.0), (-1.0, -0.5, 1.0, 0.5), (100.0, 100.0, 101.0, 101.0)])
+def test_the_bitmap_over_a_box_records_what_the_sorted_keys_record(box: tuple[float, float, float, float]) -> None:
+    """A box around the data (the bitmap), one that holds part of it (the rest as keys), one beside it."""
+    ox, oy, dx, dy, length = random_segments(3000, seed=5)
+    px, py = np.random.default_rng(6).uniform(-4, 4, (2, 500))
+    plain, boxed = ObservationBuilder(0.05), ObservationBuilder(0.05, box)
+    assert boxed._bitmap is not None
+    for builder in (plain, boxed):
+        builder.add_segments(ox, oy, dx, dy, length)
+        builder.add_points(px, py)
+    assert np.array_equal(plain.record().runs, boxed.record().runs)
+
+
+def test_samples_are_recorded_through_the_bitmap_when_their_box_is_small() -> None:
+    rng = np.random.default_rng(2)
+    scans = [Scan(i, 0.1 * i, float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1)), float(rng.uniform(0, 6)),
+                  np.linspace(-1.5, 1.5, 61), rng.uniform(0.5, 6.0, 61).astype(np.float32), max_range=5.0)
+             for i in range(40)]
+    samples = build_samples(iter(scans), SampleSettings(), None)
+    record = observe_samples(samples, 0.05)
+    builder = ObservationBuilder(0.05)
+    beams = samples.beams
+    assert beams is not None
+    length = np.where(beams.hit, beams.r, np.minimum(beams.r, np.float32(beams.no_return_free_cap)))
+    builder.add_segments(beams.scan_x[beams.scan], beams.scan_y[beams.scan], beams.dx, beams.dy, length)
+    builder.add_points(samples.points.x, samples.points.y)
+    assert record.cells > 0 and np.array_equal(record.runs, builder.record().runs)

@@ -79,6 +79,9 @@ def require_hinges(count: int, what: str, advice: str) -> None:
     require_memory(count * BYTES_PER_HINGE, f"{what} ({count:,} hinges)", advice)
 
 
+SEGMENTS_PER_SWEEP = 1 << 18   # free segments swept at once: bounds the float64 copies (40 B a segment)
+
+
 def plan_hinges(samples: Samples, bounds: Bounds, settings: ModelSettings, seed: int) -> HingePlan:
     if settings.placement != "data":
         xmin, ymin, xmax, ymax = bounds
@@ -92,17 +95,19 @@ def plan_hinges(samples: Samples, bounds: Bounds, settings: ModelSettings, seed:
     hits = samples.points.xy[samples.points.occupied == 1]
     free_points = samples.points.xy[samples.points.occupied == 0]
     free = samples.free
-    origins = np.stack([free.ox, free.oy], axis=1)
-    directions = np.stack([free.dx, free.dy], axis=1).astype(np.float64)
-    lengths = free.length.astype(np.float64)
-    sweep = float(np.sum(np.floor(np.maximum(lengths, 0) / (settings.hinge_spacing / 2)) + 2))
+    sweep = float(np.sum(np.floor(np.maximum(free.length, 0) / (settings.hinge_spacing / 2)) + 2))
     nx, ny = grid_shape(bounds, settings.hinge_spacing)
     if nx * ny > BITMAP_CELLS:  # no bitmap: the cells are collected as keys, at most one a sample point
         require_memory(16 * sweep, f"finding the cells the beams swept at model.hinge_spacing "
                                    f"{settings.hinge_spacing:g} m ({sweep:.3g} sample points)",
                        "use a coarser model.hinge_spacing")
-    swept = swept_cells(origins, directions, lengths, settings.hinge_spacing)
-    reached = occupied_cells(np.concatenate([hits, free_points, swept]), settings.hinge_spacing)
+    swept = []
+    for start in range(0, len(free.scan), SEGMENTS_PER_SWEEP):  # float64 copies of a chunk at a time
+        part = free.select(slice(start, start + SEGMENTS_PER_SWEEP))
+        swept.append(swept_cells(np.stack([part.ox, part.oy], axis=1),
+                                 np.stack([part.dx, part.dy], axis=1).astype(np.float64),
+                                 part.length.astype(np.float64), settings.hinge_spacing))
+    reached = occupied_cells(np.concatenate([hits, free_points, *swept]), settings.hinge_spacing)
     parts = [reached]
     spacing = [np.full(reached.shape[0], settings.hinge_spacing)]
     surface = np.zeros((0, 2))
