@@ -42,6 +42,8 @@ from typing import Any
 
 import _common as c
 
+from abhm_cli import charts, render
+
 
 def simulate_task(spec: dict[str, Any]) -> dict[str, Any]:
     from abhm_cli.pipeline import simulate_log
@@ -203,17 +205,17 @@ def main() -> int:
     md += c.markdown_table(["machines", "workers", "build s", "speed-up"],
                            [[e["machines"], e["workers"], f"{e['seconds']:.0f}", f"{e['speedup']:.1f}"] for e in extrapolation])
     c.write_results(name, data, md)
-    charts = [
-        c.line_chart([("measured", [r["workers"] for r in runs], [r["speedup_train"] for r in runs]),
+    images = [
+        charts.line_chart([("measured", [r["workers"] for r in runs], [r["speedup_train"] for r in runs]),
                       ("ideal", [r["workers"] for r in runs], [float(r["workers"]) for r in runs])],
                      title="tile phase speed-up", xlabel="workers", ylabel="speed-up"),
-        c.line_chart([("tile time", list(range(1, len(spread) + 1)), spread)], title="tile times, sorted (1 worker)",
+        charts.line_chart([("tile time", list(range(1, len(spread) + 1)), spread)], title="tile times, sorted (1 worker)",
                      xlabel="tile", ylabel="seconds"),
-        c.line_chart([("extrapolated", [e["machines"] for e in extrapolation], [e["seconds"] for e in extrapolation])],
+        charts.line_chart([("extrapolated", [e["machines"] for e in extrapolation], [e["seconds"] for e in extrapolation])],
                      title=f"build time vs machines ({args.workers_per_machine} workers each)", xlabel="machines",
                      ylabel="seconds", logx=True, logy=True),
     ]
-    c.save_charts(charts, c.RESULTS / f"{name}.png")
+    render.save_image(charts.side_by_side(images), c.RESULTS / f"{name}.png")
     return 0
 
 
