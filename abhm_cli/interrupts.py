@@ -102,11 +102,10 @@ def installed() -> Iterator[None]:
         finally:
             _state.exiting = True  # the command is over: a late Ctrl-C changes nothing
         return
-    previous = signal.signal(signal.SIGINT, _handler)
     try:
-        yield
+        with _installed():
+            yield
     finally:
-        signal.signal(signal.SIGINT, previous)
         _state = _State()
 
 

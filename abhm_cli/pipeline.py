@@ -310,16 +310,22 @@ def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, 
                        result, time.monotonic() - started, stats, files, poses_written, meta.frame_id or "", summary)
 
 
+def read_build_json(path: Path, what: str) -> Any:
+    """A JSON file a build wrote into its directory (``what`` names it in errors): unreadable or not
+    JSON is bad input, exit 3, saying to start over."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError.from_os_error(path, exc) from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        raise InputError(path, f"corrupt {what} (not the JSON abhm wrote); start over with --force") from None
+
+
 def _read_state(out_dir: Path) -> dict[str, Any] | None:
     path = out_dir / STATE_FILE
     if not path.exists():
         return None
-    try:
-        state = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError.from_os_error(path, exc) from None
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
-        raise InputError(path, "corrupt build state (not the JSON abhm wrote); start over with --force") from None
+    state = read_build_json(path, "build state")
     if not isinstance(state, dict) or not isinstance(state.get("inputs"), list) or \
             not all(isinstance(i, dict) and isinstance(i.get("sha256"), str) for i in state["inputs"]):
         raise InputError(path, "corrupt build state (no list of inputs); start over with --force")

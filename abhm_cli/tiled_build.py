@@ -70,7 +70,7 @@ from abhm_cli.observation import ObservationRecord
 from abhm_cli.inputs import (POINTS, InputFile, ReadScope, describe_inputs, labelled_point_files, read_scans,
                              scope_of, sha256_of)
 from abhm_cli.pipeline import (BUILD_FILES, CONFIG_FILE, MODEL_FILE, POSES_FILE, STATE_FILE, check_same_inputs,
-                               locked_build, own_files, resume_settings)
+                               locked_build, own_files, read_build_json, resume_settings)
 from abhm_cli.progress import CountProgress
 from abhm_cli.samples import SampleStats, build_samples, count_free, holdout_blocks, prefetched_batches
 from abhm_cli.scan import Beams
@@ -294,12 +294,7 @@ class Manifest:
 
     @classmethod
     def load(cls, path: Path) -> "Manifest":
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise InputError.from_os_error(path, exc) from None
-        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
-            raise InputError(path, "corrupt tile manifest (not the JSON abhm wrote); start over with --force") from None
+        data = read_build_json(path, "tile manifest")
         if not isinstance(data, dict) or data.get("version") != MANIFEST_VERSION:
             raise InputError(path, "tile manifest of another abhm version; start over with --force")
         return cls(path, data)
