@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, NoReturn
 
 import numpy as np
 import torch
@@ -31,7 +31,8 @@ from abhm_cli.config import TrainSettings
 from abhm_cli.errors import AbhmError, InputError, TrainingInterrupted
 from abhm_cli.formats.checkpoint import load_checkpoint, save_checkpoint
 from abhm_cli.formats.model_npz import MAX_DRIFT, MAX_LOG_GAMMA
-from abhm_cli.model.abhm import ABHM, POSITION_NOISE_CAP
+from abhm_cli.model.abhm import ABHM, PARAMETER_NAMES, POSITION_NOISE_CAP
+from abhm_cli.model.elbo import HingeConstants, elbo_gradient, kl_term, touched_hinges
 from abhm_cli.limits import require_memory
 from abhm_cli.model.neighbours import BYTES_PER_ENTRY, HingeIndex, index_entries
 from abhm_cli.progress import Progress
@@ -50,6 +51,7 @@ class TrainResult:
     seconds: float
     history: list[dict[str, float]] = field(default_factory=list)
     resumed_from: int | None = None
+    rebuilds: int = 0  # of the neighbour lists, in this run
 
 
 def _generator(stream: int, seed: int, counter: int) -> torch.Generator:
@@ -58,79 +60,82 @@ def _generator(stream: int, seed: int, counter: int) -> torch.Generator:
     return g
 
 
-def _param_groups(model: ABHM, lr: float) -> list[dict[str, Any]]:
-    kernel = [p for n, p in model.named_parameters() if n.startswith(("position_", "log_gamma_")) and p.requires_grad]
-    weights = [p for n, p in model.named_parameters() if n.startswith(("weight_", "bias_")) and p.requires_grad]
-    groups: list[dict[str, Any]] = [{"params": weights, "lr": lr, "name": "weights"}]
-    if kernel:
-        groups.append({"params": kernel, "lr": lr, "name": "kernels"})
-    return groups
+# torch's own fused Adam step (a private op, so looked up rather than assumed).
+_FUSED_ADAM = getattr(torch, "_fused_adam_", None)
 
 
 class Adam:
-    """Adam (Kingma & Ba) over parameter groups, as torch.optim.Adam computes it.
+    """Adam (Kingma & Ba) over row blocks of one parameter array, as torch.optim.Adam computes it.
 
     Our own because torch.optim imports torch._dynamo on first use (2.5 s of every build, measured),
-    and so that a group whose learning rate is 0 (the kernels during warm-up) costs nothing: its
-    moments start when it starts learning. ``state_dict`` has torch's layout (state by parameter
-    index: step, exp_avg, exp_avg_sq; param_groups with their parameters' indices).
+    because the gradient is computed by hand (model/elbo.py) and because a block (``ABHM.trainable_rows``:
+    weights, kernels) is contiguous, so each update is one op over it. A group whose learning rate is
+    0 (the kernels during warm-up) costs nothing: its moments start when it starts learning.
+    ``state_dict``: state by group index (step, exp_avg, exp_avg_sq), and the groups.
+
+    The update is torch's fused CPU Adam kernel where the installed torch has it (what
+    ``torch.optim.Adam(fused=True)`` calls): one pass over the block instead of seven ops, 0.43 against
+    2.6 ms for 69k hinges (it runs over every hinge at every step); the op-by-op form otherwise.
     """
 
-    def __init__(self, groups: list[dict[str, Any]], betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8) -> None:
-        self.param_groups = groups
+    fused = True
+
+    def __init__(self, param: torch.Tensor, groups: dict[str, slice], lr: float,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        self.param = param
+        self.param_groups: list[dict[str, Any]] = [{"name": name, "rows": rows, "lr": lr}
+                                                   for name, rows in groups.items()]
         self.betas = betas
         self.eps = eps
-        self.state: dict[torch.Tensor, dict[str, torch.Tensor]] = {}
+        self.state: dict[int, dict[str, torch.Tensor]] = {}
 
-    def _params(self) -> list[torch.Tensor]:
-        return [p for group in self.param_groups for p in group["params"]]
-
-    def zero_grad(self) -> None:
-        for p in self._params():
-            p.grad = None
+    def block(self, index: int) -> torch.Tensor:
+        return self.param.data[self.param_groups[index]["rows"]]
 
     @torch.no_grad()
-    def step(self) -> None:
+    def step(self, grad: torch.Tensor) -> None:
         beta1, beta2 = self.betas
-        for group in self.param_groups:
+        for i, group in enumerate(self.param_groups):
             lr = group["lr"]
             if lr == 0.0:
                 continue
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                state = self.state.get(p)
-                if state is None:
-                    state = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p),
-                             "exp_avg_sq": torch.zeros_like(p)}
-                    self.state[p] = state
-                state["step"] += 1
-                t = float(state["step"])
-                state["exp_avg"].lerp_(p.grad, 1 - beta1)
-                state["exp_avg_sq"].mul_(beta2).addcmul_(p.grad, p.grad, value=1 - beta2)
-                denom = (state["exp_avg_sq"].sqrt() / math.sqrt(1 - beta2**t)).add_(self.eps)
-                p.addcdiv_(state["exp_avg"], denom, value=-lr / (1 - beta1**t))
+            p, g = self.block(i), grad[group["rows"]]
+            state = self.state.get(i)
+            if state is None:
+                state = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p), "exp_avg_sq": torch.zeros_like(p)}
+                self.state[i] = state
+            state["step"] += 1
+            if _FUSED_ADAM is not None and self.fused:
+                _FUSED_ADAM([p], [g], [state["exp_avg"]], [state["exp_avg_sq"]], [], [state["step"]], lr=lr,
+                            beta1=beta1, beta2=beta2, weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
+                continue
+            t = float(state["step"])
+            state["exp_avg"].lerp_(g, 1 - beta1)
+            state["exp_avg_sq"].mul_(beta2).addcmul_(g, g, value=1 - beta2)
+            denom = (state["exp_avg_sq"].sqrt() / math.sqrt(1 - beta2**t)).add_(self.eps)
+            p.addcdiv_(state["exp_avg"], denom, value=-lr / (1 - beta1**t))
 
     def state_dict(self) -> dict[str, Any]:
-        index = {p: i for i, p in enumerate(self._params())}
-        return {"state": {index[p]: dict(moments) for p, moments in self.state.items()},
-                "param_groups": [{"lr": g["lr"], "name": g["name"], "params": [index[p] for p in g["params"]]}
+        return {"state": {i: dict(moments) for i, moments in self.state.items()},
+                "param_groups": [{"lr": g["lr"], "name": g["name"], "rows": [g["rows"].start, g["rows"].stop]}
                                  for g in self.param_groups]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        params = self._params()
         groups = state["param_groups"]
-        if [len(g["params"]) for g in groups] != [len(g["params"]) for g in self.param_groups]:
+        mine = [(g["name"], [g["rows"].start, g["rows"].stop]) for g in self.param_groups]
+        if [(g["name"], list(g["rows"])) for g in groups] != mine:
             raise ValueError("optimiser groups do not match the model's parameters")
-        for group, stored in zip(self.param_groups, groups):
-            group["lr"] = float(stored["lr"])
-        loaded: dict[torch.Tensor, dict[str, torch.Tensor]] = {}
+        loaded: dict[int, dict[str, torch.Tensor]] = {}
         for key, moments in state["state"].items():
             i = int(key)
-            if not 0 <= i < len(params) or set(moments) != {"step", "exp_avg", "exp_avg_sq"}:
+            if not 0 <= i < len(self.param_groups) or set(moments) != {"step", "exp_avg", "exp_avg_sq"}:
                 raise ValueError(f"optimiser state {key!r} does not fit the model")
-            loaded[params[i]] = {k: torch.as_tensor(v) for k, v in moments.items()}
+            loaded[i] = {k: torch.as_tensor(v) for k, v in moments.items()}
+            for k in ("exp_avg", "exp_avg_sq"):
+                if loaded[i][k].shape != self.block(i).shape:
+                    raise ValueError(f"optimiser state {k!r} does not fit its parameters")
+        for group, stored in zip(self.param_groups, groups):
+            group["lr"] = float(stored["lr"])
         self.state = loaded
 
 
@@ -179,7 +184,15 @@ class _Batch(NamedTuple):
     xy: torch.Tensor
     y: torch.Tensor
     table: HingeIndex   # the neighbour lists the pairs come from
-    pairs: tuple[torch.Tensor, torch.Tensor]
+    point: torch.Tensor
+    local: torch.Tensor    # each pair's hinge as an index into touched
+    touched: torch.Tensor  # the hinges the pairs hold
+
+
+def _make_batch(step: int, xy: torch.Tensor, y: torch.Tensor, table: HingeIndex) -> _Batch:
+    point, hinge = table.pairs(xy)
+    touched, local = touched_hinges(hinge, table.count)
+    return _Batch(step, xy, y, table, point, local, touched)
 
 
 class Trainer:
@@ -205,12 +218,14 @@ class Trainer:
         self.steps_per_epoch = math.ceil(self.n / self.batch)
         self.iterations = (settings.iterations if settings.iterations is not None
                            else auto_iterations(self.n, self.batch))
-        self.optimizer = Adam(_param_groups(model, settings.learning_rate))
+        self.optimizer = Adam(model.theta, model.trainable_rows(), settings.learning_rate)
+        self.constants = HingeConstants.of(model)
         self.step = 0
         self.history: list[dict[str, float]] = []
-        self.table_positions = model.position_mean.detach().clone()
+        self.table_offsets = model.theta.detach()[model.rows.position_offset].clone()
         self.table_slack = self._slack()
-        self.table = HingeIndex(self.table_positions, model.hinge_radius + self.table_slack)
+        self._set_limits()
+        self.table = self._build_lists(self.table_offsets)
         self.rebuilds = 0
         self._pool: ThreadPoolExecutor | None = None
         self._ahead: Future[_Batch] | None = None
@@ -225,7 +240,7 @@ class Trainer:
             "step": self.step,
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "table_positions": self.table_positions,
+            "table_offsets": self.table_offsets,
             "table_slack": self.table_slack,
             "history": history_array(self.history),
             "n": self.n,
@@ -237,7 +252,7 @@ class Trainer:
         """The most bytes a checkpoint of this model can hold: parameters, Adam's two moments per
         parameter, the table positions, and room for a long loss history."""
         params = sum(t.numel() * t.element_size() for t in self.model.state_dict().values())
-        return 4 * params + self.table_positions.numel() * 8 + (64 << 20)
+        return 4 * params + self.table_offsets.numel() * 8 + (64 << 20)
 
     def load_checkpoint(self) -> None:
         """Restore the state; a checkpoint that is not one of this model's is bad input (exit 3)."""
@@ -246,7 +261,7 @@ class Trainer:
         def bad(why: str) -> InputError:
             return InputError(self.checkpoint, f"does not belong to this build ({why}); start over with --force")
 
-        needed = {"step", "model", "optimizer", "table_positions", "history", "n"}
+        needed = {"step", "model", "optimizer", "table_offsets", "history", "n"}
         if not isinstance(state, dict) or not needed <= set(state):
             raise bad("it lacks the training state")
         if state["n"] != self.n:
@@ -257,9 +272,9 @@ class Trainer:
         history = np.asarray(state["history"]) if isinstance(state["history"], np.ndarray) else None
         if history is None or history.dtype != np.float64 or history.ndim != 2 or history.shape[1] != 4:
             raise bad("its loss history is malformed")
-        positions = state["table_positions"]
-        if not (isinstance(positions, torch.Tensor) and positions.shape == self.table_positions.shape
-                and positions.dtype == self.table_positions.dtype):
+        offsets = state["table_offsets"]
+        if not (isinstance(offsets, torch.Tensor) and offsets.shape == self.table_offsets.shape
+                and offsets.dtype == self.table_offsets.dtype):
             raise bad("its neighbour table does not match the hinges")
         slack = state.get("table_slack")
         if not (isinstance(slack, torch.Tensor) and slack.shape == self.table_slack.shape
@@ -272,21 +287,21 @@ class Trainer:
             raise bad(str(exc).splitlines()[0]) from None
         # load_state_dict checks the parameters' shapes, not the optimiser moments': check them here,
         # and that everything is finite, so a tampered file fails now and not in the first step.
-        for param, moments in self.optimizer.state.items():
+        for moments in self.optimizer.state.values():
             for key, value in moments.items():
-                if not isinstance(value, torch.Tensor) or (key != "step" and value.shape != param.shape):
-                    raise bad(f"optimiser state {key!r} does not fit its parameter")
                 if not bool(torch.isfinite(value).all()):
                     raise bad(f"non-finite optimiser state {key!r}")
         if not all(bool(torch.isfinite(t).all()) for t in self.model.state_dict().values()) \
-                or not np.all(np.isfinite(history)) or not bool(torch.isfinite(positions).all()) \
+                or not np.all(np.isfinite(history)) or not bool(torch.isfinite(offsets).all()) \
                 or not bool(torch.isfinite(slack).all()):
             raise bad("non-finite values")
         self.step = step
         self.history = [dict(zip(("step", "elbo", "nll", "kl"), map(float, row))) for row in history]
-        self.table_positions = positions
+        self.table_offsets = offsets
         self.table_slack = slack
-        self.table = HingeIndex(self.table_positions, self.model.hinge_radius + self.table_slack)
+        self._set_limits()
+        self.table = self._build_lists(self.table_offsets)
+        self.constants = HingeConstants.of(self.model)
 
     # -- one step ------------------------------------------------------------------------------
     def _batch_indices(self, step: int) -> torch.Tensor:
@@ -327,19 +342,31 @@ class Trainer:
         draw (at most POSITION_NOISE_CAP radii from it) could leave the slack: every point's candidates
         then hold every hinge whose window can contain it, at every step."""
         if self.model.learn_positions:
-            mean = self.model.position_mean.detach()
-            moved = (mean - self.table_positions).abs().max(dim=1).values
-            if bool((moved > self.table_slack - POSITION_NOISE_CAP * self.model.hinge_radius).any()):
-                self.table_positions = mean.clone()
-                self.table = HingeIndex(self.table_positions, self.model.hinge_radius + self.table_slack)
+            offsets = self.model.theta.detach()[self.model.rows.position_offset]
+            moved = (offsets - self.table_offsets).abs_()  # in spacings, per axis
+            if bool((torch.maximum(moved[0], moved[1]) > self._move_limit).any()):
+                self.table_offsets = offsets.clone()
+                self.table = self._build_lists(self.table_offsets)
                 self.rebuilds += 1
         return self.table
+
+    def _build_lists(self, offsets: torch.Tensor) -> HingeIndex:
+        """Neighbour lists at the hinge positions of ``offsets`` (2, M)."""
+        model = self.model
+        positions = model.prior_positions + model.hinge_spacing[:, None] * offsets.t()
+        return HingeIndex(positions, model.hinge_radius + self.table_slack)
+
+    def _set_limits(self) -> None:
+        """How far (in spacings, on either axis) a mean may move from the lists' position before a draw
+        could leave the slack."""
+        model = self.model
+        self._move_limit = (self.table_slack - POSITION_NOISE_CAP * model.hinge_radius) / model.hinge_spacing
 
     def _batch(self, step: int, index: HingeIndex) -> _Batch:
         """The minibatch of ``step`` and its neighbour pairs under ``index``: a function of the seed,
         the step and the index only, so it can be prepared while the step before runs."""
         xy, y = self._points(self._batch_indices(step), _generator(_POINTS_STREAM, self.settings.seed, step))
-        return _Batch(step, xy, y, index, index.pairs(xy))
+        return _make_batch(step, xy, y, index)
 
     def _next_batch(self, step: int) -> _Batch:
         """The batch of ``step``: the one prepared ahead when it was made for this step and the current
@@ -350,7 +377,7 @@ class Trainer:
         if ready is None or ready.step != step:
             ready = self._batch(step, index)
         elif ready.table is not index:  # the lists were rebuilt since: same points, new pairs
-            ready = _Batch(step, ready.xy, ready.y, index, index.pairs(ready.xy))
+            ready = _make_batch(step, ready.xy, ready.y, index)
         if self._pool is not None and step + 1 < self.iterations:
             self._ahead = self._pool.submit(self._batch, step + 1, index)
         return ready
@@ -358,26 +385,25 @@ class Trainer:
     def run_step(self) -> dict[str, float]:
         step = self.step
         noise = _generator(_NOISE_STREAM, self.settings.seed, step)
-        table, _ = self.model.hinge_table(noise)
+        # The KL part runs over every hinge, not over the batch: on the second core, beside the kernel
+        # sum and before the next batch is prepared (x1.6 instead of x1.9 per step for 4x the hinges).
+        kl = self._pool.submit(kl_term, self.model, self.constants, self.n) if self._pool is not None else None
         batch = self._next_batch(step)
-        mean, var = self.model.logit_moments(batch.xy, batch.pairs, table=table)
-        logits = mean + var.sqrt() * torch.randn(mean.shape, generator=noise)
-        nll = torch.nn.functional.binary_cross_entropy_with_logits(logits, batch.y, reduction="mean")
-        kl = self.model.kl() / self.n
-        loss = nll + kl
+        nll, kl_value, grad = elbo_gradient(self.model, self.constants, self.n, batch.xy, batch.y, batch.point,
+                                            batch.local, batch.touched, noise, kl)
         self._set_learning_rates(step)
-        self.optimizer.zero_grad()
-        loss.backward()
-        self.optimizer.step()
+        self.optimizer.step(grad)
         self.step = step + 1
-        return {"step": float(self.step), "elbo": -loss.item(), "nll": nll.item(), "kl": kl.item()}
+        record = {"nll": nll.item(), "kl": kl_value.item()}
+        return {"step": float(self.step), "elbo": -(record["nll"] + record["kl"]), **record}
 
     @contextlib.contextmanager
     def running(self, prefetch: bool | None = None) -> Iterator[None]:
         """How steps run: with ``train.threads`` 0 (auto) on a machine with two or more cores, one torch
-        thread runs the step while a second core prepares the next batch (its points and neighbour
-        pairs). A step's ops are too small for torch's own threads to pay (measured on Intel: 12.6 ms a
-        step this way, 17.3 with one torch thread alone, 14.2 with two); results are the same either way.
+        thread runs the step while a second core computes the KL part of its gradient and prepares the
+        next batch (its points and neighbour pairs). A step's ops are too small for torch's own threads
+        to pay (measured on Intel before the KL moved there: 12.6 ms a step this way, 17.3 with one torch
+        thread alone, 14.2 with two); results are the same either way.
         ``prefetch``: whether to use that second thread (None: when there are two cores or more; a tiled
         build's workers, one core each, do not: abhm_cli/distributed.py)."""
         cores = os.cpu_count() or 1
@@ -413,7 +439,8 @@ class Trainer:
             with self.running(prefetch), interrupts.soft(interrupted.set):
                 while self.step < self.iterations and not interrupted.is_set():
                     record = self.run_step()
-                    check_divergence(self, record)
+                    check_divergence(self, record, parameters=self.step % HISTORY_EVERY == 0
+                                     or self.step % self.settings.checkpoint_every == 0)
                     if self.step % HISTORY_EVERY == 0 or self.step == self.iterations:
                         self.history.append(record)
                     if progress:
@@ -423,10 +450,11 @@ class Trainer:
         finally:
             if progress:
                 progress.close()
+        check_parameters(self)
         self.save_checkpoint()
         if interrupted.is_set():
             raise TrainingInterrupted(self.step, self.checkpoint)
-        return TrainResult(self.step, time.monotonic() - start, self.history, resumed_from)
+        return TrainResult(self.step, time.monotonic() - start, self.history, resumed_from, self.rebuilds)
 
 
 # -- divergence ------------------------------------------------------------------------------------
@@ -448,38 +476,55 @@ def likely_setting(settings: TrainSettings) -> str:
             f"gamma_shape, position_var)")
 
 
-def check_divergence(trainer: Trainer, record: dict[str, float]) -> None:
-    """Stop training that diverged, before it is checkpointed or written as a model."""
-    model = trainer.model
-    step = trainer.step
+def _stop(trainer: Trainer, what: str, advice: str | None = None) -> NoReturn:
+    raise TrainingDiverged(None, f"training diverged at step {trainer.step}: {what}; "
+                                 f"{advice or likely_setting(trainer.settings)}. No model was written.")
 
-    def stop(what: str, advice: str | None = None) -> None:
-        raise TrainingDiverged(None, f"training diverged at step {step}: {what}; "
-                                     f"{advice or likely_setting(trainer.settings)}. No model was written.")
 
+def check_divergence(trainer: Trainer, record: dict[str, float], parameters: bool = True) -> None:
+    """Stop training that diverged, before it is checkpointed or written as a model.
+
+    The step's record is checked at every step: its KL covers every learned parameter, so a
+    non-finite one shows there at once. ``parameters``: also check their magnitudes
+    (``check_parameters``), which a step can only move by about the learning rate; the trainer does
+    that every HISTORY_EVERY steps, before every checkpoint and at the end (a pass over every hinge
+    at every step cost 2.7 ms a step for 69k hinges)."""
     bad = {k: v for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)}
     if bad:  # whatever the step reports (ELBO, NLL, KL, ...), all of it must stay finite
+        check_parameters(trainer)  # names the parameter where one holds the non-finite values
         name, value = next(iter(bad.items()))
-        stop(f"the {'ELBO' if name == 'elbo' else name} became {value:g}")
+        _stop(trainer, f"the {'ELBO' if name == 'elbo' else name} became {value:g}")
+    if parameters:
+        check_parameters(trainer)
+
+
+def check_parameters(trainer: Trainer) -> None:
+    """Stop training whose parameters are non-finite or have run away (see ``check_divergence``)."""
+    model = trainer.model
     with torch.no_grad():
-        for name, param in model.named_parameters():
-            if not bool(torch.isfinite(param).all()):
-                stop(f"{name} holds non-finite values")
-        if float(model.weight_mean.abs().max()) > MAX_WEIGHT or float(model.bias_mean.abs()) > MAX_WEIGHT:
-            stop(f"weights grew beyond {MAX_WEIGHT:g}",
-                 f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or model.priors.weight_var "
-                 f"(now {model.priors.weight_var:g})")
+        theta, rows = model.theta, model.rows
+        if not (bool(torch.isfinite(theta).all()) and math.isfinite(float(model.bias_mean))
+                and math.isfinite(float(model.bias_rho))):
+            for name in (*PARAMETER_NAMES, "bias_mean", "bias_rho"):
+                values = theta[getattr(rows, name)] if name in PARAMETER_NAMES else getattr(model, name)
+                if not bool(torch.isfinite(values).all()):
+                    _stop(trainer, f"{name} holds non-finite values")
+        weights = theta[rows.weight_mean]
+        if float(weights.abs().max()) > MAX_WEIGHT or float(model.bias_mean.abs()) > MAX_WEIGHT:
+            _stop(trainer, f"weights grew beyond {MAX_WEIGHT:g}",
+                  f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or model.priors.weight_var "
+                  f"(now {model.priors.weight_var:g})")
         if model.learn_positions:
-            drift = float((model.position_mean - model.prior_positions).abs().max())
+            drift = float((theta[rows.position_offset] * model.hinge_spacing).abs().max())
             allowed = MAX_DRIFT * (math.sqrt(float(model.prior_position_var.max())) + model.radius)
             if drift > allowed:
-                stop(f"hinges flew apart (up to {drift:.3g} m from where they started)",
-                     f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or "
-                     f"model.priors.position_var, or use --freeze-positions")
-        if model.learn_lengthscales and float(model.log_gamma_mean.max()) > MAX_LOG_GAMMA:
-            stop("lengthscales collapsed towards zero",
-                 f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or check "
-                 f"model.priors.lengthscale and gamma_shape")
+                _stop(trainer, f"hinges flew apart (up to {drift:.3g} m from where they started)",
+                      f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or "
+                      f"model.priors.position_var, or use --freeze-positions")
+        if model.learn_lengthscales and float(theta[rows.log_gamma_mean].max()) > MAX_LOG_GAMMA:
+            _stop(trainer, "lengthscales collapsed towards zero",
+                  f"lower train.learning_rate (now {trainer.settings.learning_rate:g}) or check "
+                  f"model.priors.lengthscale and gamma_shape")
 
 
 def history_array(history: list[dict[str, float]]) -> np.ndarray:

@@ -164,6 +164,7 @@ def build_task(spec: dict[str, Any]) -> dict[str, Any]:
         # reading the logs, sampling, placing hinges, writing the model: everything but the SVI loop
         "other_seconds": build_seconds - result.train.seconds,
         "step_ms": 1000.0 * result.train.seconds / max(result.train.steps, 1),
+        "rebuilds": getattr(result.train, "rebuilds", None),  # neighbour-list rebuilds (absent in older code)
         "model_path": str(result.model_path), "settings": settings.to_dict(),
     }
     loaded = open_model(result.model_path)

@@ -3,8 +3,10 @@
     .venv/bin/python benchmarks/scaling.py [--hinges] [--samples] [--predict] [--quick]   # none given: all
 
 --hinges  Intel, default settings under the Intel protocol, at hinge spacing S and S/2 (4x the
-          hinges) with the same --iterations: build-time and training-step-time ratios.
-          Requirement: build time at S/2 at most 1.6x that at S.
+          hinges) with the same --iterations, --repeats times each, alternating: ratios of the
+          median build and training-step times. Requirement: both at most 1.6x at S/2 what they
+          are at S. --set model.placement=grid gives exactly 4x the hinges (data placement's
+          surface hinges do not follow the spacing).
 --samples Build time and peak memory (of the build's own process) at --sizes samples (default
           10^5, 10^6, 10^7) of simulated logs (abhm simulate's default 30 x 20 m rooms world, more
           scans along the same tour for more samples: the map and its hinges stay the same, only
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import statistics
 import time
 from pathlib import Path
 from typing import Any
@@ -51,38 +54,46 @@ PREDICT_LIMIT = 1e6
 # -- (a) hinges --------------------------------------------------------------------------------
 def hinges_part(args: argparse.Namespace, train: dict[str, Any], work: Path) -> tuple[dict[str, Any], Path]:
     runs = []
-    for spacing in (args.spacing, args.spacing / 2):
-        flags = c.intel_flags(**{"model.hinge_spacing": spacing}, **train)
-        run = c.measure_build([c.INTEL], flags, work / f"hinges_{spacing:g}", isolate=True)
-        run["spacing"] = spacing
-        runs.append(run)
-        print(f"  s={spacing:g}: {run['hinges']} hinges, build {run['build_seconds']:.1f} s, "
-              f"{run['step_ms']:.1f} ms/step, AUC {run['auc']:.4f}", flush=True)
-    coarse, fine = runs
-    build_ratio = fine["build_seconds"] / coarse["build_seconds"]
+    spacings = (args.spacing, args.spacing / 2)
+    for repeat in range(args.repeats):  # alternating, so a slow spell of the machine hits both spacings
+        for spacing in spacings:
+            flags = c.intel_flags(**{"model.hinge_spacing": spacing}, **train)
+            run = c.measure_build([c.INTEL], flags, work / f"hinges_{spacing:g}_{repeat}", isolate=True)
+            run["spacing"] = spacing
+            runs.append(run)
+            print(f"  s={spacing:g}: {run['hinges']} hinges, build {run['build_seconds']:.1f} s, "
+                  f"{run['step_ms']:.1f} ms/step, AUC {run['auc']:.4f}", flush=True)
+
+    def median(spacing: float, key: str) -> float:
+        return float(statistics.median(r[key] for r in runs if r["spacing"] == spacing))
+
+    coarse, fine = runs[0], runs[1]
+    build_ratio = median(spacings[1], "build_seconds") / median(spacings[0], "build_seconds")
+    step_ratio = median(spacings[1], "step_ms") / median(spacings[0], "step_ms")
     data = {
         "part": "hinge scaling", "dataset": "intel.gfs.log", "protocol": c.INTEL_PROTOCOL, "quick": args.quick,
-        "iterations": coarse["steps"],
+        "iterations": coarse["steps"], "repeats": args.repeats,
         "runs": [{k: r.get(k) for k in ("spacing", "hinges", "build_seconds", "train_seconds", "other_seconds",
-                                        "step_ms", "auc", "mnll", "peak_rss_mb")} for r in runs],
+                                        "step_ms", "rebuilds", "auc", "mnll", "peak_rss_mb")} for r in runs],
         "hinge_ratio": fine["hinges"] / coarse["hinges"],
         "build_time_ratio": build_ratio,
-        "step_time_ratio": fine["step_ms"] / coarse["step_ms"],
-        "requirement": f"build time ratio <= {HINGE_RATIO_LIMIT}",
-        "pass": build_ratio <= HINGE_RATIO_LIMIT,
+        "step_time_ratio": step_ratio,
+        "requirement": f"build time and step time ratios <= {HINGE_RATIO_LIMIT}",
+        "pass": build_ratio <= HINGE_RATIO_LIMIT and step_ratio <= HINGE_RATIO_LIMIT,
         "settings": coarse["settings"],
     }
     md = [
         f"Intel, default settings, {c.INTEL_PROTOCOL}; {coarse['steps']} iterations, batch "
-        f"{coarse['settings']['train']['batch_size']} at both spacings; each build in its own process.", "",
+        f"{coarse['settings']['train']['batch_size']} at both spacings; each build in its own process, the two "
+        f"spacings alternating, {args.repeats} time(s) each; ratios of the medians.", "",
     ]
     md += c.markdown_table(
-        ["spacing m", "hinges", "build s", "SVI s", "other s", "ms/step", "AUC", "MNLL", "peak MB"],
+        ["spacing m", "hinges", "build s", "SVI s", "other s", "ms/step", "list rebuilds", "AUC", "MNLL", "peak MB"],
         [[f"{r['spacing']:g}", r["hinges"], c.fmt(r["build_seconds"], 1), c.fmt(r["train_seconds"], 1),
-          c.fmt(r["other_seconds"], 1), c.fmt(r["step_ms"], 1), c.fmt(r["auc"]), c.fmt(r["mnll"]),
-          c.fmt(r["peak_rss_mb"], 0)] for r in runs])
+          c.fmt(r["other_seconds"], 1), c.fmt(r["step_ms"], 1), r.get("rebuilds", ""), c.fmt(r["auc"]),
+          c.fmt(r["mnll"]), c.fmt(r["peak_rss_mb"], 0)] for r in runs])
     md += ["", f"- hinges x{data['hinge_ratio']:.2f}: build time x{build_ratio:.2f}, training step x"
-           f"{data['step_time_ratio']:.2f}", f"- requirement build time ratio <= {HINGE_RATIO_LIMIT}: "
+           f"{step_ratio:.2f} (medians)", f"- requirement build time and step time ratios <= {HINGE_RATIO_LIMIT}: "
            f"**{'PASS' if data['pass'] else 'FAIL'}**", "- other s: reading, sampling, hinge placement, model file "
            "(build minus the SVI loop)."]
     return {"data": data, "md": md}, Path(coarse["model_path"])
@@ -316,6 +327,7 @@ def main() -> int:
     parser.add_argument("--samples", action="store_true", help="part (b): samples scaling, simulated logs")
     parser.add_argument("--predict", action="store_true", help="part (c): predict speed")
     parser.add_argument("--spacing", type=float, help="(a) the coarser hinge spacing S (m); default: the default")
+    parser.add_argument("--repeats", type=int, default=3, help="(a) builds at each spacing, alternating (medians)")
     parser.add_argument("--iterations", type=int,
                         help="SVI steps of (a), of the (c) model and of (b) with --schedule iterations (default: project's)")
     parser.add_argument("--sizes", default="1e5,1e6,1e7", help="(b) sample counts")

@@ -93,7 +93,7 @@ def from_model(path: Path, batch: int) -> Case:
 
     model = open_model(path).model
     with torch.no_grad():
-        table, _ = model.hinge_table(torch.Generator().manual_seed(0))
+        table = model.hinge_table()
     pos = model.position_mean.detach()
     g = torch.Generator().manual_seed(0)
     xy = pos[torch.randint(0, pos.shape[0], (batch,), generator=g)] + 0.3 * torch.randn(batch, 2, generator=g)

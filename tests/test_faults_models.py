@@ -443,7 +443,7 @@ def test_a_real_old_checkpoint_is_refused_not_unpickled(interrupted_build: Path,
         load_checkpoint(golden / "checkpoint_v0.1_torch.pt")
 
 
-@pytest.mark.parametrize("change", ["moment_shape", "moment_nan", "param_nan", "n"])
+@pytest.mark.parametrize("change", ["moment_shape", "moment_nan", "param_nan", "n", "per_parameter_layout"])
 def test_tampered_checkpoint_values_are_refused_on_load(interrupted_build: Path, fault_world: Path,
                                                         change: str) -> None:
     path = interrupted_build / "checkpoint.npz"
@@ -455,7 +455,9 @@ def test_tampered_checkpoint_values_are_refused_on_load(interrupted_build: Path,
         moments = next(iter(state["optimizer"]["state"].values()))
         moments["exp_avg_sq"] = moments["exp_avg_sq"] * float("nan")
     elif change == "param_nan":
-        state["model"]["weight_mean"] = state["model"]["weight_mean"] * float("nan")
+        state["model"]["theta"] = state["model"]["theta"] * float("nan")
+    elif change == "per_parameter_layout":  # as written before the single theta array
+        state["model"]["weight_mean"] = state["model"].pop("theta")
     else:
         state["n"] += 1
     save_checkpoint(path, state)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from abhm_cli.config import ModelSettings, PriorSettings
-from abhm_cli.model.abhm import ABHM, kl_lognormal_gamma, kl_normal, model_from_arrays, posterior_arrays
+from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
 from abhm_cli.model.build import HingePlan, make_model
 from abhm_cli.model.hinges import halton, place_hinges
 from abhm_cli.model.neighbours import HingeIndex
@@ -83,20 +83,6 @@ def test_logit_moments_match_a_dense_computation() -> None:
     torch.testing.assert_close(var, expected_var, rtol=1e-4, atol=1e-6)
 
 
-def test_kl_terms_match_monte_carlo() -> None:
-    torch.manual_seed(0)
-    mu, sigma = torch.tensor([-1.0, 0.5]), torch.tensor([0.3, 0.8])
-    shape, rate = 2.0, 3.0
-    z = mu + sigma * torch.randn(400_000, 2)
-    log_q = torch.distributions.LogNormal(mu, sigma).log_prob(torch.exp(z))
-    log_p = torch.distributions.Gamma(shape, rate).log_prob(torch.exp(z))
-    mc = (log_q - log_p).mean(0).sum()
-    assert float(kl_lognormal_gamma(mu, sigma, shape, rate)) == pytest.approx(float(mc), abs=0.02)
-    m, s = torch.tensor([0.3]), torch.tensor([0.5])
-    exact = torch.distributions.kl_divergence(torch.distributions.Normal(m, s), torch.distributions.Normal(1.0, 2.0))
-    assert float(kl_normal(m, s, 1.0, 4.0)) == pytest.approx(float(exact.sum()), rel=1e-6)
-
-
 def test_gauss_hermite_predictive_matches_sampling() -> None:
     model = small_model()
     with torch.no_grad():
@@ -136,8 +122,7 @@ def test_frozen_variants_have_no_trainable_kernel_parameters() -> None:
     settings = ModelSettings(hinge_spacing=0.5, placement="grid", learn_positions=False, learn_lengthscales=False)
     positions = place_hinges("grid", BOUNDS, 0.5, 0)
     model = make_model(HingePlan(positions, np.full(len(positions), 0.5), len(positions), 0), settings, 0.3)
-    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
-    assert trainable == {"weight_mean", "weight_rho"}  # the bias stays at the occupied fraction
+    assert model.trainable_rows() == {"weights": slice(0, 2)}  # the bias stays at the occupied fraction
     assert model.bias_mean.item() == pytest.approx(math.log(0.3 / 0.7), rel=1e-5)
 
 

@@ -44,7 +44,7 @@ def test_pairs_are_the_padded_candidates_without_padding(seed: int) -> None:
 
 
 def test_far_apart_hinges_stay_exact() -> None:
-    # cells of 0.1 m over 2000 km: far more cells than int32 keys can number (int64 keys)
+    # cells of 0.1 m over 2000 km: far more cells than packed keys can number (the two-sort path)
     pos = torch.tensor([[0.0, 0.0], [0.2, 0.1], [1e6, -1e6], [-1e6, 1e6]], dtype=torch.float64)
     index = HingeIndex(pos, 0.3)
     xy = torch.tensor([[1e6 + 0.1, -1e6 - 0.25], [0.1, 0.05], [-1e6, 1e6 + 0.29], [5e5, 0.0]], dtype=torch.float64)
@@ -53,10 +53,10 @@ def test_far_apart_hinges_stay_exact() -> None:
     assert sum(lists.table.numel() for lists in index._lists) < 1000
 
 
-def test_int32_and_int64_keys_build_the_same_lists(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_packed_and_wide_keys_build_the_same_lists(monkeypatch: pytest.MonkeyPatch) -> None:
     pos, reach, xy = layout(4, m=500)
     narrow = HingeIndex(pos, reach)
-    monkeypatch.setattr(neighbours, "_INT32_CELLS", 0)
+    monkeypatch.setattr(neighbours, "_PACKED_CELLS", 0)
     wide = HingeIndex(pos, reach)
     for a, b in zip(narrow._lists, wide._lists):
         assert torch.equal(a.members, b.members) and torch.equal(a.keys, b.keys) and torch.equal(a.offsets, b.offsets)

@@ -104,6 +104,18 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path) -> None:
         np.testing.assert_array_equal(value, posterior_arrays(resumed.model)[name], err_msg=name)
 
 
+def test_same_posterior_with_or_without_the_batch_thread(tmp_path) -> None:
+    points = wall_samples()
+    for name in "ab":
+        (tmp_path / name).mkdir()
+    threaded = trainer(tmp_path / "a", points, iterations=150)
+    threaded.train(prefetch=True)
+    assert threaded.rebuilds >= 3  # the neighbour lists were rebuilt while the next batch was prepared
+    single = trainer(tmp_path / "b", points, iterations=150)
+    single.train(prefetch=False)
+    assert torch.equal(threaded.model.theta, single.model.theta)
+
+
 def test_sigint_stops_after_the_step_and_checkpoints(tmp_path) -> None:
     import os
     import signal
@@ -141,13 +153,17 @@ def test_stationary_variants_keep_frozen_parameters(tmp_path, kwargs) -> None:
     assert not np.array_equal(before["weight_mean"], after["weight_mean"])
 
 
-@pytest.mark.parametrize("tamper,fragment", [
-    (lambda m: m.weight_mean.data.__setitem__((0, 0), float("nan")), "weight_mean holds non-finite values"),
-    (lambda m: m.weight_mean.data.mul_(0).add_(1e7), "weights grew beyond"),
-    (lambda m: m.position_offset.data.add_(1e4), "hinges flew apart"),
-    (lambda m: m.log_gamma_mean.data.add_(100.0), "lengthscales collapsed"),
+@pytest.mark.parametrize("tamper,fragment,step", [
+    # non-finite values show in the next step's KL, which covers every learned parameter
+    (lambda m: m.weight_mean.data.__setitem__((0, 0), float("nan")), "weight_mean holds non-finite values", 8),
+    (lambda m: m.position_rho.data.__setitem__((3, 1), float("inf")), "position_rho holds non-finite values", 8),
+    # magnitudes are checked every HISTORY_EVERY (10) steps and before every checkpoint
+    (lambda m: m.weight_mean.data.mul_(0).add_(1e7), "weights grew beyond", 10),
+    (lambda m: m.position_offset.data.add_(1e4), "hinges flew apart", 10),
+    (lambda m: m.log_gamma_mean.data.__setitem__((0, 0, 0), 85.0), "lengthscales collapsed", 10),
+    (lambda m: m.log_gamma_mean.data.add_(100.0), "lengthscales collapsed", 8),  # its KL overflows at once
 ])
-def test_divergence_is_detected_after_the_step_before_any_checkpoint(tmp_path, tamper, fragment) -> None:
+def test_divergence_is_detected_after_the_step_before_any_checkpoint(tmp_path, tamper, fragment, step) -> None:
     from abhm_cli.train import TrainingDiverged
 
     t = trainer(tmp_path, wall_points(), iterations=50)
@@ -162,5 +178,19 @@ def test_divergence_is_detected_after_the_step_before_any_checkpoint(tmp_path, t
     t.run_step = step_then_tamper  # type: ignore[method-assign]
     with pytest.raises(TrainingDiverged, match=fragment) as info:
         t.train()
-    assert "training diverged at step 7" in info.value.line() and "learning_rate" in info.value.line()
+    assert f"training diverged at step {step}" in info.value.line() and "learning_rate" in info.value.line()
     assert not (tmp_path / "checkpoint.npz").exists()  # checkpoints come every 25 steps: none yet
+
+
+def test_fused_and_op_by_op_adam_agree(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from abhm_cli.train import Adam
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    fused = trainer(tmp_path / "a", wall_points(), iterations=30)
+    fused.train()
+    monkeypatch.setattr(Adam, "fused", False)  # the form a torch without the fused kernel runs
+    plain = trainer(tmp_path / "b", wall_points(), iterations=30)
+    plain.train()
+    torch.testing.assert_close(fused.model.theta, plain.model.theta, rtol=1e-3, atol=1e-4)
+    assert not torch.equal(fused.model.theta, trainer(tmp_path / "b", wall_points()).model.theta)  # it trained

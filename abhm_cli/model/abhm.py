@@ -7,7 +7,14 @@ Feature phi_{m,r}(x) = exp(-sum_d gamma_{m,r,d} (x_d - x_{m,d})^2), truncated wh
 |x_d - x_{m,d}| >= ``radius`` on either axis (a square window: the feature stays a product of one
 factor per axis, so a raster is two matrix products, see ``grid_moments``);
 logit f(x) = b + sum_{m,r} w_{m,r} phi_{m,r}(x).  R > 1 is kernel aggregation (section 3.1) with
-fixed lengthscales. Torch only, no I/O.
+fixed lengthscales.
+
+Every per-hinge variational parameter lives in one (P, M) array ``theta``, one row per parameter
+component and one column per hinge (``ParameterRows`` names the rows), so the work a training step
+does over every hinge (the KL and its gradient, Adam, the divergence checks) is a few passes over
+contiguous rows instead of dozens of small ops per parameter; ``weight_mean`` etc. are views of it in
+the shapes of formats/model-npz.md. Training computes its gradient by hand (model/elbo.py). Torch
+only, no I/O.
 """
 
 from __future__ import annotations
@@ -37,20 +44,24 @@ def _inverse_softplus(value: torch.Tensor) -> torch.Tensor:
     return value + torch.log(-torch.expm1(-value))
 
 
-def kl_normal(mean: torch.Tensor, std: torch.Tensor, prior_mean: torch.Tensor | float,
-              prior_var: torch.Tensor | float) -> torch.Tensor:
-    var = torch.as_tensor(prior_var, dtype=mean.dtype)
-    return (0.5 * torch.log(var) - torch.log(std) + (std**2 + (mean - prior_mean) ** 2) / (2 * var) - 0.5).sum()
+class ParameterRows:
+    """Which rows of ``ABHM.theta`` hold which parameter, for R kernels per hinge: the weights, then
+    the log gammas (x axis rows for the R kernels, then y axis), then the positions (x, y). The weight
+    rows, and the kernel rows (lengthscales and positions), are each one contiguous block."""
+
+    def __init__(self, kernels: int) -> None:
+        r = kernels
+        self.kernels = r
+        self.weight_mean = slice(0, r)
+        self.weight_rho = slice(r, 2 * r)
+        self.log_gamma_mean = slice(2 * r, 4 * r)
+        self.log_gamma_rho = slice(4 * r, 6 * r)
+        self.position_offset = slice(6 * r, 6 * r + 2)
+        self.position_rho = slice(6 * r + 2, 6 * r + 4)
+        self.count = 6 * r + 4
 
 
-def kl_lognormal_gamma(mu: torch.Tensor, sigma: torch.Tensor, shape: float, rate: torch.Tensor | float) -> torch.Tensor:
-    """KL(LogNormal(mu, sigma) || Gamma(shape, rate)), in closed form; ``rate`` broadcasts against mu."""
-    rate = torch.as_tensor(rate, dtype=mu.dtype)
-    entropy = mu + 0.5 + torch.log(sigma) + 0.5 * math.log(2 * math.pi)
-    expected_log_prior = (
-        shape * torch.log(rate) - math.lgamma(shape) + (shape - 1) * mu - rate * torch.exp(mu + 0.5 * sigma**2)
-    )
-    return (-entropy - expected_log_prior).sum()
+PARAMETER_NAMES = ("weight_mean", "weight_rho", "log_gamma_mean", "log_gamma_rho", "position_offset", "position_rho")
 
 
 def _per_hinge(value: float | np.ndarray | None, m: int, default: float) -> torch.Tensor:
@@ -71,6 +82,8 @@ class ABHM(nn.Module):
     prior_position_var: torch.Tensor
     log_gamma_floor: torch.Tensor
     prior_positions: torch.Tensor
+    bias_mean: torch.Tensor
+    bias_rho: torch.Tensor
 
     def __init__(
         self,
@@ -113,32 +126,69 @@ class ABHM(nn.Module):
                                      dtype=torch.float32)
         else:
             log_gamma = torch.log(gamma_mode)[:, None]
-        r = log_gamma.shape[1]
+        r = int(log_gamma.shape[1])
         if init_position_std is not None:
             position_std = torch.full((m, 2), float(init_position_std))
         else:
             position_std = (0.05 * torch.sqrt(self.prior_position_var))[:, None].expand(m, 2)
         pos = torch.as_tensor(positions, dtype=torch.float32)
         self.register_buffer("prior_positions", pos.clone())
-        # Positions are learned as offsets from the prior in units of the hinge's own spacing, so one
-        # learning rate moves a 0.1 m surface hinge and a 0.35 m open-space hinge alike relative to their
-        # neighbours; position_mean / position_std are in metres.
-        self.position_offset = nn.Parameter(torch.zeros(m, 2), requires_grad=learn_positions)
-        self.position_rho = nn.Parameter(_inverse_softplus(position_std / spacing[:, None]),
-                                         requires_grad=learn_positions)
-        self.log_gamma_mean = nn.Parameter(log_gamma[:, :, None].expand(m, r, 2).clone(),
-                                           requires_grad=self.learn_lengthscales)
-        self.log_gamma_rho = nn.Parameter(
-            torch.full((m, r, 2), inverse_softplus(init_log_gamma_std)), requires_grad=self.learn_lengthscales
-        )
-        self.weight_mean = nn.Parameter(torch.full((m, r), float(priors.weight_mean)))
-        self.weight_rho = nn.Parameter(torch.full((m, r), inverse_softplus(init_weight_std)))
+        self.rows = ParameterRows(r)
+        self.theta = nn.Parameter(torch.empty(self.rows.count, m), requires_grad=False)
+        with torch.no_grad():
+            # Positions are learned as offsets from the prior in units of the hinge's own spacing, so one
+            # learning rate moves a 0.1 m surface hinge and a 0.35 m open-space hinge alike relative to
+            # their neighbours; position_mean / position_std are in metres.
+            self.position_offset.zero_()
+            self.position_rho.copy_(_inverse_softplus(position_std / spacing[:, None]))
+            self.log_gamma_mean.copy_(log_gamma[:, :, None].expand(m, r, 2))
+            self.log_gamma_rho.fill_(inverse_softplus(init_log_gamma_std))
+            self.weight_mean.fill_(float(priors.weight_mean))
+            self.weight_rho.fill_(inverse_softplus(init_weight_std))
         # The bias is the logit where no kernel reaches: space no beam observed. It stays at the given
         # prior (the training samples' occupied fraction) instead of being learned: learned, it sank
         # to the logit of free space (sigmoid(b) = 0.02 on Intel), so space first seen in the held-out
         # scans was predicted free (held-out MNLL 0.122 and ECE 0.020 learned, 0.105 and 0.008 fixed).
-        self.bias_mean = nn.Parameter(torch.tensor(float(bias)), requires_grad=False)
-        self.bias_rho = nn.Parameter(torch.tensor(inverse_softplus(init_weight_std)), requires_grad=False)
+        self.register_buffer("bias_mean", torch.tensor(float(bias)))
+        self.register_buffer("bias_rho", torch.tensor(inverse_softplus(init_weight_std)))
+
+    # Views of theta in the shapes of the model file: (M, R), (M, R, 2) and (M, 2).
+    @property
+    def weight_mean(self) -> torch.Tensor:
+        return self.theta[self.rows.weight_mean].t()
+
+    @property
+    def weight_rho(self) -> torch.Tensor:
+        return self.theta[self.rows.weight_rho].t()
+
+    def _axes(self, rows: slice) -> torch.Tensor:
+        return self.theta[rows].view(2, self.rows.kernels, -1).permute(2, 1, 0)
+
+    @property
+    def log_gamma_mean(self) -> torch.Tensor:
+        return self._axes(self.rows.log_gamma_mean)
+
+    @property
+    def log_gamma_rho(self) -> torch.Tensor:
+        return self._axes(self.rows.log_gamma_rho)
+
+    @property
+    def position_offset(self) -> torch.Tensor:
+        return self.theta[self.rows.position_offset].t()
+
+    @property
+    def position_rho(self) -> torch.Tensor:
+        return self.theta[self.rows.position_rho].t()
+
+    def trainable_rows(self) -> dict[str, slice]:
+        """The rows of ``theta`` training updates, by group: ``weights`` always, ``kernels`` (one
+        contiguous block of lengthscale and / or position rows) unless both are frozen."""
+        groups = {"weights": slice(self.rows.weight_mean.start, self.rows.weight_rho.stop)}
+        first = self.rows.log_gamma_mean.start if self.learn_lengthscales else self.rows.position_offset.start
+        last = self.rows.position_rho.stop if self.learn_positions else self.rows.log_gamma_rho.stop
+        if self.learn_lengthscales or self.learn_positions:
+            groups["kernels"] = slice(first, last)
+        return groups
 
     @property
     def hinges(self) -> int:
@@ -178,55 +228,28 @@ class ABHM(nn.Module):
         widens each window for the movement a trainer allows before rebuilding."""
         return HingeIndex(self.position_mean.detach(), self.hinge_radius + slack)
 
-    def _kernel_params(self, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Positions (M, 2) and gammas (M, R, 2): a reparameterised draw, or the posterior means."""
-        pos = self.position_mean
+    def _kernel_params(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Positions (M, 2) and gammas (M, R, 2) at the posterior means (lengthscales capped)."""
         log_gamma: torch.Tensor = self.log_gamma_mean
-        if generator is not None and self.learn_positions:
-            # A draw strays at most POSITION_NOISE_CAP radii from the mean (clipped noise), so neighbour
-            # lists built around the means with a fixed slack stay exact at every step.
-            cap = (POSITION_NOISE_CAP * self.hinge_radius)[:, None]
-            noise = self.position_std() * torch.randn(pos.shape, generator=generator)
-            pos = pos + torch.maximum(torch.minimum(noise, cap), -cap)
-        if generator is not None and self.learn_lengthscales:
-            log_gamma = log_gamma + self.log_gamma_std() * torch.randn(log_gamma.shape, generator=generator)
         if self.learn_lengthscales:
             log_gamma = torch.maximum(log_gamma, self.log_gamma_floor)
-        return pos, torch.exp(log_gamma)
+        return self.position_mean, torch.exp(log_gamma)
 
-    def hinge_table(self, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(hinge table for ``kernel_sum`` with a zero padding row, the positions used in it)."""
-        pos, gamma = self._kernel_params(generator)
+    def hinge_table(self) -> torch.Tensor:
+        """The hinge table for ``kernel_sum_pairs`` at the posterior means, with a zero padding row.
+        (Training draws its own table for the hinges a batch touches: model/elbo.py.)"""
+        pos, gamma = self._kernel_params()
         rows = torch.cat([pos, gamma[:, :, 0], gamma[:, :, 1], self.weight_mean, self.weight_std() ** 2,
                           (self.hinge_radius**2)[:, None]], dim=1)
-        return torch.cat([rows, torch.zeros(1, rows.shape[1])]), pos
+        return torch.cat([rows, torch.zeros(1, rows.shape[1])])
 
-    def logit_moments(
-        self, xy: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor], generator: torch.Generator | None = None,
-        table: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def logit_moments(self, xy: torch.Tensor,
+                      pairs: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and variance of the logit at ``xy`` (B, 2) given (point, candidate hinge) ``pairs``
-        (``HingeIndex.pairs``).
-
-        With a generator, positions and lengthscales are one reparameterised sample (training); the
-        weights are integrated out analytically (local reparameterisation). ``table`` is a
-        ``hinge_table`` already drawn for this step.
-        """
-        if table is None:
-            table = self.hinge_table(generator)[0]
-        mean, var = kernel_sum_pairs(xy, pairs[0], pairs[1], table, self.kernels_per_hinge)
+        (``HingeIndex.pairs``), positions and lengthscales at their posterior means, the weights
+        integrated out."""
+        mean, var = kernel_sum_pairs(xy, pairs[0], pairs[1], self.hinge_table(), self.kernels_per_hinge)
         return mean + self.bias_mean, var + softplus(self.bias_rho) ** 2
-
-    def kl(self) -> torch.Tensor:
-        p = self.priors
-        total = kl_normal(self.weight_mean, self.weight_std(), p.weight_mean, p.weight_var)
-        if self.learn_positions:
-            total = total + kl_normal(self.position_mean, self.position_std(), self.prior_positions,
-                                      self.prior_position_var[:, None])
-        if self.learn_lengthscales:
-            total = total + kl_lognormal_gamma(self.log_gamma_mean, self.log_gamma_std(), p.gamma_shape,
-                                               self.gamma_rate[:, None, None])
-        return total
 
     @torch.no_grad()
     def predict(self, xy: torch.Tensor, table: HingeIndex, chunk: int = 65536) -> tuple[torch.Tensor, torch.Tensor]:
@@ -249,7 +272,7 @@ class ABHM(nn.Module):
         Features are separable, phi(x, y) = kx(x) ky(y) with the truncation per axis, so the sums over
         hinges are matrix products Ky^T diag(w) Kx over the hinges near the block only.
         """
-        pos, gamma = self._kernel_params(None)
+        pos, gamma = self._kernel_params()
         r = self.hinge_radius
         near = ((pos[:, 0] > xs.min() - r) & (pos[:, 0] < xs.max() + r)
                 & (pos[:, 1] > ys.min() - r) & (pos[:, 1] < ys.max() + r)).nonzero().squeeze(1)

@@ -10,21 +10,22 @@ hinges, never the bounding box of the map.
 
 The lists are stored unpadded (CSR: one array of members, per-cell offsets), which is all ``pairs``
 needs; the padded (cells, widest list) table of ``candidates`` (padding index ``M``, a dummy hinge
-the model masks out) is built on its first use only. A rebuild is one stable sort of the
-(cell, hinge) keys, in int32 where the level's cells fit.
+the model masks out) is built on its first use only. A rebuild is one sort of the (cell, hinge)
+entries, packed into one int64 each where the level's cells fit in 31 bits.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 CELLS_PER_REACH = 3.0
 # A level holds reaches within this factor of its smallest, so its cell size suits all of them.
 LEVEL_RATIO = 2.0
 BYTES_PER_ENTRY = 40  # key, hinge id and sort temporaries per (cell, hinge) pair while building
-_INT32_CELLS = 2**31 - 1  # levels with fewer cells in their bounding box sort int32 keys (about twice as fast)
+_PACKED_CELLS = 2**31 - 1  # levels with fewer cells in their bounding box sort packed (cell, hinge) keys
 
 
 def index_entries(positions: torch.Tensor, reach: torch.Tensor) -> int:
@@ -52,23 +53,29 @@ def _levels(reach: torch.Tensor) -> list[tuple[torch.Tensor, float]]:
 
 
 def _entries(lo: torch.Tensor, span: torch.Tensor, stride: int, ids: torch.Tensor,
-             dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+             packed: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(cell key, hinge id) of every cell in every hinge's window, ``lo`` its first cell (relative to the
-    level's origin) and ``span`` its cells per axis. Generated per window shape (a level holds few:
-    usually one or two), so no per-entry division or mask."""
-    base = (lo[:, 0] * stride + lo[:, 1]).to(dtype)
+    level's origin) and ``span`` its cells per axis; ``packed``: as one int64 key << 32 | id per entry
+    (and None). Generated per window shape (a level holds few: usually one or two), so no per-entry
+    division or mask."""
+    base = lo[:, 0] * stride + lo[:, 1]
+    shift = 32 if packed else 0
+    if packed:
+        base = (base << shift) | ids
     ny = int(span[:, 1].max()) + 1
     code = span[:, 0] * ny + span[:, 1]
     keys, owners = [], []
     for shape in torch.unique(code).tolist():
         sx, sy = divmod(shape, ny)
         sel = torch.nonzero(code == shape).squeeze(1)
-        offsets = ((torch.arange(sx, dtype=dtype) * stride)[:, None] + torch.arange(sy, dtype=dtype)).view(-1)
+        offsets = (((torch.arange(sx) * stride)[:, None] + torch.arange(sy)).view(-1)) << shift
         keys.append((base.index_select(0, sel)[:, None] + offsets).view(-1))
-        owners.append(ids.index_select(0, sel).repeat_interleave(sx * sy))
-    if len(keys) == 1:
-        return keys[0], owners[0]
-    return torch.cat(keys), torch.cat(owners)
+        if not packed:
+            owners.append(ids.index_select(0, sel).repeat_interleave(sx * sy))
+    key = keys[0] if len(keys) == 1 else torch.cat(keys)
+    if packed:
+        return key, None
+    return key, owners[0] if len(owners) == 1 else torch.cat(owners)
 
 
 class _CellLists:
@@ -85,10 +92,18 @@ class _CellLists:
         self.stride = int(hi[:, 1].max()) - self.iy0 + 1
         cells = (int(hi[:, 0].max()) - self.ix0 + 1) * self.stride
         origin = torch.tensor([self.ix0, self.iy0])
-        key, owner = _entries(lo - origin, hi - lo + 1, self.stride, ids,
-                              torch.int32 if cells <= _INT32_CELLS else torch.int64)
-        key, order = torch.sort(key, stable=True)  # stable: within a cell, window shape then hinge order
-        self.members = owner.index_select(0, order)
+        key, owner = _entries(lo - origin, hi - lo + 1, self.stride, ids, cells <= _PACKED_CELLS)
+        if owner is None:
+            # (cell, hinge) packed into one int64 is unique, so any sort orders it the same way (within a
+            # cell by hinge id); numpy's SIMD sort of packed keys takes about a third of the time of
+            # torch's stable sort of the keys with their order (measured, 3.4 M entries).
+            packed = np.sort(key.numpy())
+            key = torch.from_numpy(packed >> 32)
+            self.members = torch.from_numpy(packed & 0xFFFFFFFF)
+        else:  # the same order by two stable sorts: by hinge, then by cell
+            by_owner = torch.sort(owner, stable=True).indices
+            key, order = torch.sort(key.index_select(0, by_owner), stable=True)
+            self.members = owner.index_select(0, by_owner.index_select(0, order))
         keys, counts = torch.unique_consecutive(key, return_counts=True)
         self.keys = keys.to(torch.int64)
         self.width = int(counts.max())
