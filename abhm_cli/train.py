@@ -131,8 +131,8 @@ class Adam:
             if not 0 <= i < len(self.param_groups) or set(moments) != {"step", "exp_avg", "exp_avg_sq"}:
                 raise ValueError(f"optimiser state {key!r} does not fit the model")
             loaded[i] = {k: torch.as_tensor(v) for k, v in moments.items()}
-            for k in ("exp_avg", "exp_avg_sq"):
-                if loaded[i][k].shape != self.block(i).shape:
+            for k, value in loaded[i].items():  # the fused kernel wants exactly these shapes and dtypes
+                if value.dtype != torch.float32 or value.shape != (() if k == "step" else self.block(i).shape):
                     raise ValueError(f"optimiser state {k!r} does not fit its parameters")
         for group, stored in zip(self.param_groups, groups):
             group["lr"] = float(stored["lr"])
@@ -386,7 +386,7 @@ class Trainer:
         step = self.step
         noise = _generator(_NOISE_STREAM, self.settings.seed, step)
         # The KL part runs over every hinge, not over the batch: on the second core, beside the kernel
-        # sum and before the next batch is prepared (x1.6 instead of x1.9 per step for 4x the hinges).
+        # sum and before the next batch is prepared (69k hinges: 1000 steps in 10 s instead of 12).
         kl = self._pool.submit(kl_term, self.model, self.constants, self.n) if self._pool is not None else None
         batch = self._next_batch(step)
         nll, kl_value, grad = elbo_gradient(self.model, self.constants, self.n, batch.xy, batch.y, batch.point,

@@ -53,7 +53,8 @@ def walls_task(spec: dict[str, Any]) -> dict[str, Any]:
     result = build([log], Path(spec["out"]), settings)
     seconds = time.monotonic() - started
     loaded = open_model(result.model_path)
-    raster = RasterGrid(tuple(loaded.meta["data_bounds"]), 0.05)
+    meta = loaded.meta  # a typed ModelMeta since the model_file refactor, a dict before (275558b)
+    raster = RasterGrid(tuple(meta["data_bounds"] if isinstance(meta, dict) else meta.data_bounds), 0.05)
     p = np.vstack([tile for _, tile, _ in raster_tiles(loaded.model, raster)])
     known = np.ones(p.shape, dtype=bool)
     occupied_thresh = 0.65

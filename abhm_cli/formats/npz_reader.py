@@ -16,6 +16,7 @@ import json
 import math
 import re
 import struct
+import tokenize
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -180,7 +181,8 @@ def _read_header(fp: IO[bytes], name: str) -> ArrayHeader:
             raise NpzError(f"array {name!r} has an unknown .npy version {version}")
     except NpzError:
         raise
-    except (ValueError, TypeError, SyntaxError, OSError, EOFError, zlib.error) as exc:
+    except (ValueError, TypeError, SyntaxError, tokenize.TokenError, OSError, EOFError, zlib.error) as exc:
+        # tokenize.TokenError: numpy re-tokenises a header it cannot evaluate (a damaged byte can do that)
         raise NpzError(f"array {name!r} has a malformed .npy header ({exc})") from None
     dtype = np.dtype(dtype)
     if dtype.hasobject:
