@@ -39,7 +39,11 @@ from abhm_cli.progress import Progress
 from abhm_cli.scan import Samples
 
 HISTORY_EVERY = 10
-SLACK_FRACTION = 0.25  # of a hinge's radius: how far a drawn position may be from the neighbour lists' one
+# Of a hinge's radius: how far a drawn position may be from where the neighbour lists put it. Wider
+# lists give more candidate pairs (x1.44 from 0.25) but far fewer rebuilds, which grow faster than the
+# hinges (a sort of every (cell, hinge) entry): on Intel 4 instead of 31 a build at 69k grid hinges
+# (x1.43 a step for 4x the hinges against x1.82 at 0.25), the default 17.8k-hinge build as fast.
+SLACK_FRACTION = 0.5
 _EPOCH_STREAM = 0x5EED0001
 _NOISE_STREAM = 0x5EED0002
 _POINTS_STREAM = 0x5EED0003
