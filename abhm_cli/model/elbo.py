@@ -7,8 +7,8 @@ lengthscales drawn by reparameterisation and the weights integrated out by local
 Why by hand, not by autograd: only the hinges a minibatch touches (about a third of them on Intel)
 enter its kernel sum, so their table is drawn and their data gradient computed on those columns
 alone, and the KL gradient over every hinge is a few passes over contiguous rows of ``theta``. With
-autograd, each of a dozen per-parameter ops ran over every hinge forward and backward, and a step
-grew with the hinge count (x2.8 for 4x the hinges, benchmarks/results/scaling_grid_hinges.md).
+autograd, each of a dozen per-parameter ops ran over every hinge forward and backward: 4x the hinges
+cost x2.8 a step then, x1.34 now (benchmarks/results/scaling_grid_hinges.md).
 tests/test_elbo.py checks these gradients against autograd. Torch only, no I/O.
 """
 
