@@ -192,7 +192,7 @@ class ABHM(nn.Module):
 
     @property
     def hinges(self) -> int:
-        return int(self.position_mean.shape[0])
+        return int(self.theta.shape[1])  # one column per hinge
 
     @property
     def kernels_per_hinge(self) -> int:
