@@ -123,7 +123,7 @@ class RosSettings:
 class SampleSettings:
     max_range: float = 40.0          # beams at or beyond this are no-return: free points only
     free_per_metre: float = 0.5      # free samples per metre of beam, drawn uniformly at random
-    hit_margin: float = 0.05         # free samples stop this far before the hit
+    hit_margin: float = 0.0          # free samples stop this far before the hit (README: why 0)
     no_return_free_cap: float = 10.0  # a no-return beam gives free points up to this distance
     min_free_per_beam: int = 1
 
@@ -164,7 +164,7 @@ class TrainSettings:
     batch_size: int = 4096
     learning_rate: float = 0.05
     checkpoint_every: int = 500
-    warmup_fraction: float = 0.2       # first steps fit weights only (kernels fixed), then everything
+    warmup_fraction: float = 0.5       # first steps fit weights only (kernels fixed), then everything (README: why 0.5)
     seed: int = 0
     threads: int = 0                   # torch threads; 0 leaves torch's default
 
@@ -180,7 +180,7 @@ class ObservationSettings:
 class MapSettings:
     """How predict and evaluate publish a map (formats/nav2-map.md): never free where nobody looked."""
 
-    occupied_thresh: float = 0.9        # p >= this: occupied (why not 0.65: abhm_cli/publish.py)
+    occupied_thresh: float = 0.95       # p >= this: occupied (why not 0.65: abhm_cli/publish.py)
     free_thresh: float = 0.25           # p <= this: free (if known)
     min_observed_fraction: float = 0.5  # a cell is known when this share of it was observed (0: test off)
     max_variance: float | None = 0.05   # ... and its predictive variance is at most this (None: test off)

@@ -9,14 +9,16 @@ unknown, everywhere else: a cell no beam observed is neither free nor occupied, 
 observed, holds the hits, and stays occupied, so unknown behind it opens no path.) The published map
 then reads occupied where p >= ``occupied_thresh``, free where p <= ``free_thresh``, unknown otherwise.
 
-Why ``occupied_thresh`` is 0.9 by default, not the 0.65 a grid uses (a trinary YAML still says 0.65,
+Why ``occupied_thresh`` is 0.95 by default, not the 0.65 a grid uses (a trinary YAML still says 0.65,
 as nav2 writes it): the map's p near a surface weighs hits against free samples drawn at
 ``samples.free_per_metre`` (0.5 a metre), where a grid weighs them against every cell a beam crossed;
-at 0.05 m cells a grid's 0.65 corresponds to p of about 0.99, and the band 0.65-0.9 is mostly the
-free side of walls (held-out test points there are free more often than p says: Intel, reliability
-table). Measured, default build: Intel held-out split seed 0, walls against a counting grid of the
-training scans, precision / recall 0.70 / 0.998 at 0.65, 0.85 / 0.97 at 0.9, 0.90 / 0.94 at 0.95;
-simulated rooms, corridors and clutter worlds, recall at least 0.97 at 0.9.
+at 0.05 m cells a grid's 0.65 corresponds to p of about 0.99, and the band 0.65-0.95 is mostly the
+free side of walls. Measured, default build of every Intel scan, known cells, walls against a
+counting grid of the same scans: precision / recall 0.69 / 0.997 at 0.65, 0.83 / 0.987 at 0.9,
+0.89 / 0.966 at 0.95 (benchmarks/results/walls_default.md); held out (split seed 0) 0.889 / 0.956 at
+0.95; simulated rooms, corridors and clutter worlds, recall at least 0.988 at 0.95. A wall's p reaches
+0.95 because the predictive variance is corrected for overlapping kernels (model/abhm.py); with the
+mean-field variance, held-out recall at 0.95 was 0.85-0.94 (split seeds 0-2).
 
 A model without an observation record (schema 1, written before it existed) counts the cells inside
 its hinges' bounds as observed (``observation.BoundsCoverage``), so the variance test does the work
@@ -50,10 +52,11 @@ def frame_warning(frame: str) -> str:
 
 @dataclass(frozen=True)
 class MapRule:
-    occupied_thresh: float = 0.9
-    free_thresh: float = 0.25
-    min_observed_fraction: float = 0.5
-    max_variance: float | None = 0.05
+    # the defaults are MapSettings' (config.py), the one home of every default
+    occupied_thresh: float = MapSettings.occupied_thresh
+    free_thresh: float = MapSettings.free_thresh
+    min_observed_fraction: float = MapSettings.min_observed_fraction
+    max_variance: float | None = MapSettings.max_variance
 
     @classmethod
     def from_settings(cls, settings: MapSettings) -> "MapRule":

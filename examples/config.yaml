@@ -49,7 +49,7 @@ samples:
   # free training samples per metre of beam, drawn uniformly (>= 0 and <= 1000)
   free_per_metre: 0.5
   # free samples stop this far (m) before the hit (>= 0)
-  hit_margin: 0.05
+  hit_margin: 0.0
   # a no-return beam gives free samples (and observes cells) up to this distance (m) (>= 0)
   no_return_free_cap: 10.0
   # free samples per beam at least (>= 0 and <= 1e+06)
@@ -98,7 +98,7 @@ train:
   checkpoint_every: 500
   # share of the steps that fit the weights only, before positions and lengthscales learn (>= 0 and <=
   #   1)
-  warmup_fraction: 0.2
+  warmup_fraction: 0.5
   # seed of samples, split, hinge placement and training (an integer in [0, 2**63 - 1])
   seed: 0
   # torch CPU threads (0: one, with a second core preparing the next batch) (an integer in [0, 1024] (0:
@@ -113,7 +113,7 @@ observation:
   resolution: 0.05
 map:
   # predict / evaluate: p >= this reads occupied (a trinary YAML always says nav2's 0.65) (> 0 and < 1)
-  occupied_thresh: 0.9
+  occupied_thresh: 0.95
   # predict / evaluate: p <= this reads free where known (a trinary YAML always says 0.196) (> 0 and <
   #   1)
   free_thresh: 0.25

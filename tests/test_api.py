@@ -80,7 +80,7 @@ def test_api_errors_are_abhm_errors(fault_model: Path, tmp_path: Path) -> None:
     with pytest.raises(InputError, match="no such file"):
         abhm_cli.load_model(tmp_path / "missing.npz")
     with pytest.raises(UsageError, match="map.free_thresh"):
-        abhm_cli.load_model(fault_model, {"map": {"free_thresh": 0.9}})
+        abhm_cli.load_model(fault_model, {"map": {"free_thresh": 0.96}})
     m = abhm_cli.load_model(fault_model)
     with pytest.raises(UsageError, match="shape"):
         m.predict(np.zeros((3, 3)))

@@ -25,9 +25,9 @@ def logs(tmp_path_factory) -> tuple[Path, Path]:
     return train, other
 
 
-def make(logs: tuple[Path, Path], out: Path, holdout: str) -> Path:
+def make(logs: tuple[Path, Path], out: Path, holdout: str, **flags: object) -> Path:
     settings = resolve_settings(None, {"train.iterations": 30, "train.batch_size": 512, "model.hinge_spacing": 0.8,
-                                       "holdout.spec": holdout}, environ={})
+                                       "holdout.spec": holdout, **flags}, environ={})
     return build([logs[0]], out, settings).model_path
 
 
@@ -86,7 +86,8 @@ def test_held_out_report_has_wall_figures_against_the_training_scans(logs, tmp_p
     from abhm_cli.predict import raster_tiles
     from abhm_cli.raster import RasterGrid
 
-    model = open_model(make(logs, tmp_path / "m", "blocks:0.2:10"))
+    # a 30-step model's walls stay below the default occupied_thresh (0.95): a lower one gives the map walls
+    model = open_model(make(logs, tmp_path / "m", "blocks:0.2:10", **{"map.occupied_thresh": 0.7}))
     report = evaluate(model, [logs[0]], tmp_path / "r", options=EvaluateOptions(baselines=["ogm"])).data
     section = report["map"]
     assert section["resolution"] == 0.05 and section["bounds"] == list(model.meta.raster_bounds)
@@ -117,7 +118,7 @@ def test_held_out_report_has_wall_figures_against_the_training_scans(logs, tmp_p
 def test_ground_truth_report_has_iou_and_doors(logs, tmp_path) -> None:
     from abhm_cli.formats.ground_truth import load_ground_truth
 
-    model = open_model(make(logs, tmp_path / "m", "blocks:0.2:10"))
+    model = open_model(make(logs, tmp_path / "m", "blocks:0.2:10", **{"map.occupied_thresh": 0.7}))  # as above
     truth_path = logs[0].with_name("train_truth.npz")
     truth = load_ground_truth(truth_path)
     report = evaluate(model, [], tmp_path / "r", ground_truth=truth_path,

@@ -121,7 +121,7 @@ def test_tampered_metadata_is_a_corrupt_model(fault_model: Path, tmp_path: Path,
     (("priors", "position_var"), 0.0), (("priors", "lengthscale"), -0.7), (("holdout", "scans"), 3),
     (("settings", "train"), {"learning_rate": "fast"}), (("training", "steps"), -5), (("training", "seconds"), math.nan),
     (("observation", "resolution"), 0), (("observation", "resolution"), "0.05"), (("observation", "runs"), -1),
-    (("observation", "runs"), 10**12), (("observation", "cells"), 7), (("settings", "map"), {"free_thresh": 0.9}),
+    (("observation", "runs"), 10**12), (("observation", "cells"), 7), (("settings", "map"), {"free_thresh": 0.96}),
 ])
 def test_tampered_nested_metadata_is_a_corrupt_model(fault_model: Path, tmp_path: Path, path: tuple[str, str],
                                                      value: Any) -> None:

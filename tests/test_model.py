@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from abhm_cli.config import ModelSettings, PriorSettings
-from abhm_cli.model.abhm import ABHM, model_from_arrays, posterior_arrays
+from abhm_cli.model.abhm import ABHM, model_from_arrays, overlap_corrected, posterior_arrays
 from abhm_cli.model.build import HingePlan, make_model
 from abhm_cli.model.hinges import halton, place_hinges
 from abhm_cli.model.neighbours import HingeIndex
@@ -70,6 +70,7 @@ def test_logit_moments_match_a_dense_computation() -> None:
     model = small_model()
     with torch.no_grad():
         model.weight_mean.normal_()
+        model.weight_rho.add_(torch.rand_like(model.weight_rho) * 4.0)  # stds up to several: the prior term counts
         model.log_gamma_mean.add_(torch.randn_like(model.log_gamma_mean) * 0.3)
     xy = torch.rand(64, 2) * torch.tensor([5.0, 3.0]) + torch.tensor([-2.0, -1.0])
     mean, var = model.logit_moments(xy, model.table().pairs(xy))
@@ -78,9 +79,46 @@ def test_logit_moments_match_a_dense_computation() -> None:
     sq = (xy[:, None, :] - pos[None]) ** 2
     phi = torch.exp(-(sq * gamma[None]).sum(-1)) * (sq < 1.5**2).all(-1)  # square truncation window
     expected_mean = phi @ model.weight_mean.detach()[:, 0] + model.bias_mean.detach()
-    expected_var = (phi**2) @ (model.weight_std().detach()[:, 0] ** 2) + torch.nn.functional.softplus(model.bias_rho.detach()) ** 2
+    mean_field = (phi**2) @ (model.weight_std().detach()[:, 0] ** 2)
+    overlap = (phi.sum(1) ** 2 / (phi**2).sum(1)).nan_to_num(1.0).clamp(min=1.0)  # effective kernels at x
+    prior = model.priors.weight_var * (phi**2).sum(1)                               # the prior's variance at x
+    kernels = 1.0 / (overlap / mean_field - (overlap - 1.0) / prior)
+    expected_var = kernels + torch.nn.functional.softplus(model.bias_rho.detach()) ** 2
     torch.testing.assert_close(mean, expected_mean, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(var, expected_var, rtol=1e-4, atol=1e-6)
+    assert bool((overlap > 2).any())  # the grid's kernels overlap: the correction is exercised
+
+
+def test_grid_moments_match_logit_moments() -> None:
+    model = small_model()
+    with torch.no_grad():
+        model.weight_mean.normal_()
+        model.weight_rho.add_(torch.randn_like(model.weight_rho) * 0.5)
+    xs, ys = torch.linspace(-2.0, 3.0, 23), torch.linspace(-1.0, 2.0, 17)
+    grid_mean, grid_var = model.grid_moments(xs, ys)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    xy = torch.stack([gx.reshape(-1), gy.reshape(-1)], 1)
+    mean, var = model.logit_moments(xy, model.table().pairs(xy))
+    torch.testing.assert_close(grid_mean.reshape(-1), mean, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(grid_var.reshape(-1), var, rtol=1e-4, atol=1e-6)
+
+
+def test_overlapping_kernels_do_not_multiply_the_variance() -> None:
+    """k coincident identical kernels are one feature: the data fix only their weights' sum, and under
+    the mean field their variances add up to k times what that sum's posterior allows. With precision
+    Lambda = a 11^T + I / prior_var over the k weights, the exact variance of f = phi sum w is
+    phi^2 1^T Lambda^-1 1; each mean-field weight has variance 1 / (a + 1 / prior_var). Kernels that do
+    not overlap keep their variance, and so do weights still at their prior."""
+    k, a, prior_var, phi0 = 4, 3.0, 100.0, 0.6
+    exact = phi0**2 * torch.ones(k) @ torch.linalg.inv(a * torch.ones(k, k) + torch.eye(k) / prior_var) @ torch.ones(k)
+    s2 = torch.full((k,), 1.0 / (a + 1.0 / prior_var))
+    phi = torch.tensor([[phi0] * k, [0.8, 0.0, 0.0, 0.0], [0.0] * k])
+    var = overlap_corrected((phi**2) @ s2, phi.sum(1), (phi**2).sum(1), prior_var)
+    torch.testing.assert_close(var[0], exact)
+    torch.testing.assert_close(var[1:], torch.tensor([0.64 * s2[0], 0.0]))
+    at_prior = overlap_corrected(torch.tensor([k * phi0**2 * prior_var]), torch.tensor([k * phi0]),
+                                 torch.tensor([k * phi0**2]), prior_var)
+    torch.testing.assert_close(at_prior, torch.tensor([k * phi0**2 * prior_var]))
 
 
 def test_gauss_hermite_predictive_matches_sampling() -> None:

@@ -44,11 +44,11 @@ def test_descriptions_name_the_tests() -> None:
     text = MapRule().describe(record)
     assert "observed by a training beam" in text["known"] and "variance at most 0.05" in text["known"]
     assert "hinges' bounds" in MapRule().describe(BoundsCoverage((0, 0, 1, 1)))["known"]
-    assert text["rule"].startswith("occupied p >= 0.9; free p <= 0.25")
+    assert text["rule"].startswith("occupied p >= 0.95; free p <= 0.25")
 
 
 @pytest.mark.parametrize("flags,message", [
-    ({"map.free_thresh": 0.95}, "map.free_thresh (0.95) must be below map.occupied_thresh (0.9)"),
+    ({"map.free_thresh": 0.96}, "map.free_thresh (0.96) must be below map.occupied_thresh (0.95)"),
     ({"map.occupied_thresh": 1.0}, "map.occupied_thresh must be > 0 and < 1"),
     ({"map.free_thresh": 0.0}, "map.free_thresh must be > 0 and < 1"),
     ({"map.min_observed_fraction": 1.5}, "map.min_observed_fraction must be >= 0 and <= 1"),

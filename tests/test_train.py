@@ -35,12 +35,15 @@ def wall_samples(seed: int = 0) -> Samples:
     return Samples(hits, free)
 
 
-def trainer(tmp_path, points: LabelledPoints | Samples, iterations: int = 60, **model_kwargs) -> Trainer:
+def trainer(tmp_path, points: LabelledPoints | Samples, iterations: int = 60, warmup: float | None = None,
+            **model_kwargs) -> Trainer:
     samples = points if isinstance(points, Samples) else Samples(points, FreeSegments.empty())
     settings = ModelSettings(hinge_spacing=0.4, **model_kwargs)
     torch.manual_seed(0)
     model = make_model(plan_hinges(samples, (-1.2, -1.2, 1.6, 1.2), settings, 0), settings, samples.occupied_fraction)
     train = TrainSettings(iterations=iterations, batch_size=256, checkpoint_every=25)
+    if warmup is not None:
+        train.warmup_fraction = warmup
     return Trainer(model, samples, train, tmp_path / "checkpoint.npz")
 
 
@@ -108,10 +111,11 @@ def test_same_posterior_with_or_without_the_batch_thread(tmp_path) -> None:
     points = wall_samples()
     for name in "ab":
         (tmp_path / name).mkdir()
-    threaded = trainer(tmp_path / "a", points, iterations=150)
+    # positions move from step 30 (not 75, the default warm-up), long enough for the lists to need rebuilding
+    threaded = trainer(tmp_path / "a", points, iterations=150, warmup=0.2)
     threaded.train(prefetch=True)
     assert threaded.rebuilds >= 1  # the neighbour lists were rebuilt while the next batch was prepared
-    single = trainer(tmp_path / "b", points, iterations=150)
+    single = trainer(tmp_path / "b", points, iterations=150, warmup=0.2)
     single.train(prefetch=False)
     assert torch.equal(threaded.model.theta, single.model.theta)
 

@@ -9,6 +9,18 @@ factor per axis, so a raster is two matrix products, see ``grid_moments``);
 logit f(x) = b + sum_{m,r} w_{m,r} phi_{m,r}(x).  R > 1 is kernel aggregation (section 3.1) with
 fixed lengthscales.
 
+Prediction integrates the weights out at the posterior means of positions and lengthscales: f(x) is
+Gaussian with mean b + sum w_mean phi and, under the mean field, variance sum w_var phi^2. That sum
+over-counts where kernels overlap and the data tie their weights: k identical kernels are one
+feature whose weights' sum the data fix, yet each mean-field weight keeps the variance of its own
+conditional, and the sum of k of them is about k times the true variance of f. The predictive
+variance therefore uses k(x) = (sum phi)^2 / sum phi^2, the effective number of kernels at x, and
+the prior's variance there V0 = weight_var sum phi^2: 1 / V = k / V_mf - (k - 1) / V0
+(``overlap_corrected``: exact for k identical kernels, V0 where the weights are still at the prior,
+V_mf where one kernel reaches). On Intel (held-out split, seeds 0-2, hit_margin 0.05) it took ECE
+from 0.020 / 0.026 / 0.045 to 0.012 / 0.012 / 0.044 (the maps were under-confident above p 0.7);
+benchmarks/results/calibration_frontier.md, README, issue 10.
+
 Every per-hinge variational parameter lives in one (P, M) array ``theta``, one row per parameter
 component and one column per hinge (``ParameterRows`` names the rows), so the work a training step
 does over every hinge (the KL and its gradient, Adam, the divergence checks) is a few passes over
@@ -26,7 +38,7 @@ import torch
 from torch import nn
 from torch.nn.functional import softplus
 
-from abhm_cli.model.kernel_sum import kernel_sum_pairs
+from abhm_cli.model.kernel_sum import kernel_overlap_sums
 from abhm_cli.model.neighbours import HingeIndex
 from abhm_cli.model.priors import Priors
 
@@ -236,7 +248,7 @@ class ABHM(nn.Module):
         return self.position_mean, torch.exp(log_gamma)
 
     def hinge_table(self) -> torch.Tensor:
-        """The hinge table for ``kernel_sum_pairs`` at the posterior means, with a zero padding row.
+        """The hinge table for ``kernel_overlap_sums`` at the posterior means, with a zero padding row.
         (Training draws its own table for the hinges a batch touches: model/elbo.py.)"""
         pos, gamma = self._kernel_params()
         rows = torch.cat([pos, gamma[:, :, 0], gamma[:, :, 1], self.weight_mean, self.weight_std() ** 2,
@@ -247,8 +259,11 @@ class ABHM(nn.Module):
                       pairs: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and variance of the logit at ``xy`` (B, 2) given (point, candidate hinge) ``pairs``
         (``HingeIndex.pairs``), positions and lengthscales at their posterior means, the weights
-        integrated out."""
-        mean, var = kernel_sum_pairs(xy, pairs[0], pairs[1], self.hinge_table(), self.kernels_per_hinge)
+        integrated out (the variance corrected for overlapping kernels: module docstring)."""
+        cols = self.hinge_table().t().contiguous()
+        mean, var, sum_phi, sum_phi2 = kernel_overlap_sums(xy.to(cols.dtype).t().contiguous(), pairs[0], pairs[1],
+                                                           cols, self.kernels_per_hinge)
+        var = overlap_corrected(var, sum_phi, sum_phi2, self.priors.weight_var)
         return mean + self.bias_mean, var + softplus(self.bias_rho) ** 2
 
     @torch.no_grad()
@@ -291,8 +306,9 @@ class ABHM(nn.Module):
         w = self.weight_mean[near].reshape(-1, 1)
         s2 = (self.weight_std()[near] ** 2).reshape(-1, 1)
         mean = ky.T @ (w * kx) + self.bias_mean
-        var = (ky * ky).T @ (s2 * (kx * kx)) + bias_var
-        return mean, var
+        kx2, ky2 = kx * kx, ky * ky
+        var = ky2.T @ (s2 * kx2)
+        return mean, overlap_corrected(var, ky.T @ kx, ky2.T @ kx2, self.priors.weight_var) + bias_var
 
     @torch.no_grad()
     def predict_grid(self, xs: torch.Tensor, ys: torch.Tensor, block: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
@@ -311,6 +327,21 @@ class ABHM(nn.Module):
         if self.learn_lengthscales:
             lg = torch.maximum(lg, self.log_gamma_floor)
         return (1.0 / torch.sqrt(2.0 * torch.exp(lg))).numpy()
+
+
+def overlap_corrected(var: torch.Tensor, sum_phi: torch.Tensor, sum_phi2: torch.Tensor,
+                      prior_var: float) -> torch.Tensor:
+    """The kernels' logit variance at x, from the mean-field one ``var`` = sum w_var phi^2, corrected
+    for overlapping kernels (module docstring): with k = (sum phi)^2 / sum phi^2 the effective number
+    of kernels at x and V0 = prior_var * sum phi^2 the prior's variance there,
+    1 / V = k / var - (k - 1) / V0. Exact for k identical kernels (their weights independent a priori,
+    tied by the data); V = V0 where no data moved the weights, about var / k where the data dominate."""
+    tiny = torch.finfo(var.dtype).tiny
+    overlap = torch.where(sum_phi2 > 0, sum_phi * sum_phi / sum_phi2.clamp(min=tiny), 1.0).clamp(min=1.0)
+    prior = (prior_var * sum_phi2).clamp(min=tiny)
+    mean_field = torch.minimum(var, prior)  # a weight wider than its prior adds no correlation to undo
+    precision = overlap / mean_field.clamp(min=tiny) - (overlap - 1.0) / prior
+    return torch.where(var > 0, 1.0 / precision, var)
 
 
 def gauss_hermite_sigmoid(mean: torch.Tensor, var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -14,7 +14,9 @@ the backward scatters every gradient column with one ``index_add_``. On the CPU 
 order, so results are bit-reproducible without torch's deterministic-algorithm penalty.
 
 Training calls ``kernel_sum_forward`` / ``kernel_sum_backward`` directly on the table of the hinges a
-minibatch touches (model/elbo.py); ``kernel_sum_pairs`` is the same through autograd. Torch only, no I/O.
+minibatch touches (model/elbo.py); ``kernel_sum_pairs`` is the same through autograd. Prediction also
+needs sum_mr phi and sum_mr phi^2 (``ABHM.logit_moments``, the overlap correction), which
+``kernel_overlap_sums`` returns from the same pass. Torch only, no I/O.
 """
 
 from __future__ import annotations
@@ -49,6 +51,22 @@ def kernel_sum_forward(xs: torch.Tensor, point: torch.Tensor, hinge: torch.Tenso
                        kernels: int) -> tuple[torch.Tensor, torch.Tensor, KernelSumSaved]:
     """(mean, var, saved) at the points ``xs`` (2, B) given the hinge table as columns ``cols``
     (C, hinges), both contiguous and of one dtype."""
+    mean, var, saved, _ = _forward(xs, point, hinge, cols, kernels, overlap=False)
+    return mean, var, saved
+
+
+def kernel_overlap_sums(xs: torch.Tensor, point: torch.Tensor, hinge: torch.Tensor, cols: torch.Tensor,
+                        kernels: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(mean, var, sum phi, sum phi^2) at ``xs`` (2, B), as ``kernel_sum_forward`` takes them (no
+    gradient: prediction only)."""
+    mean, var, _, sums = _forward(xs, point, hinge, cols, kernels, overlap=True)
+    assert sums is not None
+    return mean, var, *sums
+
+
+def _forward(xs: torch.Tensor, point: torch.Tensor, hinge: torch.Tensor, cols: torch.Tensor, kernels: int, *,
+             overlap: bool) -> tuple[torch.Tensor, torch.Tensor, KernelSumSaved,
+                                     tuple[torch.Tensor, torch.Tensor] | None]:
     r = kernels
     dtype = cols.dtype
     # Window test on every pair: dx, dy, dx^2, dy^2 as the rows of one array.
@@ -71,7 +89,11 @@ def kernel_sum_forward(xs: torch.Tensor, point: torch.Tensor, hinge: torch.Tenso
     n = xs.shape[1]
     mean = torch.zeros(n, dtype=dtype).index_add_(0, point, _over_kernels(phi * wm))
     var = torch.zeros(n, dtype=dtype).index_add_(0, point, _over_kernels(phi2.mul(wv)))
-    return mean, var, KernelSumSaved(point, hinge, geo, phi, phi2, par)
+    sums = None
+    if overlap:
+        sums = (torch.zeros(n, dtype=dtype).index_add_(0, point, _over_kernels(phi)),
+                torch.zeros(n, dtype=dtype).index_add_(0, point, _over_kernels(phi2)))
+    return mean, var, KernelSumSaved(point, hinge, geo, phi, phi2, par), sums
 
 
 def kernel_sum_backward(saved: KernelSumSaved, grad_mean: torch.Tensor, grad_var: torch.Tensor,
