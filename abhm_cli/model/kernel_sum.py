@@ -51,22 +51,6 @@ def kernel_sum_forward(xs: torch.Tensor, point: torch.Tensor, hinge: torch.Tenso
                        kernels: int) -> tuple[torch.Tensor, torch.Tensor, KernelSumSaved]:
     """(mean, var, saved) at the points ``xs`` (2, B) given the hinge table as columns ``cols``
     (C, hinges), both contiguous and of one dtype."""
-    mean, var, saved, _ = _forward(xs, point, hinge, cols, kernels, overlap=False)
-    return mean, var, saved
-
-
-def kernel_overlap_sums(xs: torch.Tensor, point: torch.Tensor, hinge: torch.Tensor, cols: torch.Tensor,
-                        kernels: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(mean, var, sum phi, sum phi^2) at ``xs`` (2, B), as ``kernel_sum_forward`` takes them (no
-    gradient: prediction only)."""
-    mean, var, _, sums = _forward(xs, point, hinge, cols, kernels, overlap=True)
-    assert sums is not None
-    return mean, var, *sums
-
-
-def _forward(xs: torch.Tensor, point: torch.Tensor, hinge: torch.Tensor, cols: torch.Tensor, kernels: int, *,
-             overlap: bool) -> tuple[torch.Tensor, torch.Tensor, KernelSumSaved,
-                                     tuple[torch.Tensor, torch.Tensor] | None]:
     r = kernels
     dtype = cols.dtype
     # Window test on every pair: dx, dy, dx^2, dy^2 as the rows of one array.
@@ -89,11 +73,18 @@ def _forward(xs: torch.Tensor, point: torch.Tensor, hinge: torch.Tensor, cols: t
     n = xs.shape[1]
     mean = torch.zeros(n, dtype=dtype).index_add_(0, point, _over_kernels(phi * wm))
     var = torch.zeros(n, dtype=dtype).index_add_(0, point, _over_kernels(phi2.mul(wv)))
-    sums = None
-    if overlap:
-        sums = (torch.zeros(n, dtype=dtype).index_add_(0, point, _over_kernels(phi)),
-                torch.zeros(n, dtype=dtype).index_add_(0, point, _over_kernels(phi2)))
-    return mean, var, KernelSumSaved(point, hinge, geo, phi, phi2, par), sums
+    return mean, var, KernelSumSaved(point, hinge, geo, phi, phi2, par)
+
+
+def kernel_overlap_sums(xs: torch.Tensor, point: torch.Tensor, hinge: torch.Tensor, cols: torch.Tensor,
+                        kernels: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(mean, var, sum phi, sum phi^2) at ``xs`` (2, B), as ``kernel_sum_forward`` takes them; the two
+    sums from its pass's kernel values (prediction only)."""
+    mean, var, saved = kernel_sum_forward(xs, point, hinge, cols, kernels)
+    n = xs.shape[1]
+    sum_phi = torch.zeros(n, dtype=cols.dtype).index_add_(0, saved.point, _over_kernels(saved.phi))
+    sum_phi2 = torch.zeros(n, dtype=cols.dtype).index_add_(0, saved.point, _over_kernels(saved.phi2))
+    return mean, var, sum_phi, sum_phi2
 
 
 def kernel_sum_backward(saved: KernelSumSaved, grad_mean: torch.Tensor, grad_var: torch.Tensor,
