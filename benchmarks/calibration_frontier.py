@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import subprocess
-import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -34,8 +32,9 @@ from typing import Any
 
 import torch
 
-from _common import INTEL, QUICK_TRAIN, REPO, fmt, intel_flags, intel_missing, machine, markdown_table, \
+from _common import INTEL, QUICK_TRAIN, fmt, intel_flags, intel_missing, machine, markdown_table, \
     workspace, write_results
+from buildings import simulate
 
 import abhm_cli.model.abhm as abhm_module
 from abhm_cli.config import resolve_settings
@@ -108,9 +107,7 @@ def main() -> int:
         logs = {}
         for world, seed in WORLDS:
             logs[f"{world}{seed}"] = log = work / f"{world}{seed}.csv"
-            subprocess.run([sys.executable, "-m", "abhm_cli", "simulate", "-o", str(log), "--world", world, "--seed",
-                            str(seed), "--scans", "500", "--moving-objects", "0", "--force"], check=True, cwd=REPO,
-                           capture_output=True)
+            simulate(log, world, seed, moving=0, scans=500)
         for i, config in enumerate(CONFIGS):
             quick = QUICK_TRAIN if args.quick else {}
             models = {"intel": build([INTEL], work / f"c{i}_intel", resolve_settings(
