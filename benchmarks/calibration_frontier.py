@@ -17,7 +17,9 @@ benchmarks/buildings.py has them), then scored with the mean-field predictive va
 overlap-corrected one (``model/abhm.py``; the mean field by replacing ``overlap_corrected`` in this
 process), and, for ``free_per_metre`` above the protocol's 0.5, also with the logit moved by
 log(free_per_metre / 0.5): the odds read back at 0.5 free samples a metre, the density the held-out
-test points have. Writes benchmarks/results/calibration_frontier.{json,md}.
+test points have. Then, giving up the ground truth, hit margins alone on Intel's three split seeds
+(corrected variance) against 275558b's ECE on each. Writes
+benchmarks/results/calibration_frontier.{json,md}.
 Needs ../shared/data/intel/intel.gfs.log (development checkouts only); exits 0 with a note if absent.
 """
 
@@ -46,12 +48,15 @@ CONFIGS: list[dict[str, Any]] = [
     {},                                                            # today's defaults (hit_margin 0)
     {"samples.hit_margin": 0.05},                                  # the previous default
     {"samples.hit_margin": 0.1},                                   # the held-out test points' own margin
+    {"samples.hit_margin": 0.15},                                  # the best Intel ECE of a hit margin alone
     {"samples.free_per_metre": 1.0},
     {"samples.free_per_metre": 1.0, "samples.hit_margin": 0.1},
 ]
 WORLDS = [("rooms", 1), ("corridors", 1)]
 PROTOCOL_FREE_PER_METRE = 0.5
 BASELINE_ECE = 0.0064  # 275558b, Intel held-out split seed 0 (make bench)
+BASELINE_ECE_BY_SEED = {0: 0.0064, 1: 0.0098, 2: 0.0451}  # 275558b, split seeds 0-2 (intel_quality.md)
+MARGINS_BY_SEED = (0.0, 0.1, 0.15, 0.2)  # hit margins trained on every split seed, Intel only
 
 
 @contextmanager
@@ -125,6 +130,23 @@ def main() -> int:
                     result = score(models, logs, shift, mode, work / f"c{i}")
                     rows.append({"config": config, "shift": shift, "variance": mode, **result})
                     print(f"{config or 'defaults'} shift {shift:.3f} {mode}: {result}", flush=True)
+        by_seed = []
+        for margin in MARGINS_BY_SEED:
+            for seed in BASELINE_ECE_BY_SEED:
+                quick = QUICK_TRAIN if args.quick else {}
+                flags = intel_flags(**{"samples.hit_margin": margin, **quick, "train.seed": seed})
+                model = build([INTEL], work / f"m{margin:g}_s{seed}", resolve_settings(None, flags, environ={}),
+                              force=True).model_path
+                row = evaluate(open_model(model), [INTEL], work / "seed_report", options=EvaluateOptions(seed=0),
+                               force=True).data["results"][0]
+                by_seed.append({"hit_margin": margin, "split_seed": seed,
+                                **{k: row[k] for k in ("auc", "mnll", "ece")},
+                                **{k: row["map"][k] for k in ("wall_precision", "wall_recall")}})
+                print(f"hit_margin {margin:g} split seed {seed}: {by_seed[-1]}", flush=True)
+    seed_rows = [[fmt(m, 2), *[f"{fmt(r['ece'])} ({fmt(BASELINE_ECE_BY_SEED[r['split_seed']])})"
+                               for r in by_seed if r["hit_margin"] == m]] for m in MARGINS_BY_SEED]
+    met = [m for m in MARGINS_BY_SEED
+           if all(r["ece"] <= BASELINE_ECE_BY_SEED[r["split_seed"]] for r in by_seed if r["hit_margin"] == m)]
     table = []
     for r in rows:
         settings = ", ".join(f"{k.split('.')[-1]} {v:g}" for k, v in r["config"].items()) or "defaults"
@@ -145,9 +167,13 @@ def main() -> int:
         f"Rows with an Intel ECE at or below 275558b's 0.0064: {sum(r['intel']['ece'] <= BASELINE_ECE for r in rows)}; "
         f"with a ground-truth MNLL below the grid's in both worlds: {sum(beats_grid(r) for r in rows)}; with both: "
         f"{sum(r['intel']['ece'] <= BASELINE_ECE and beats_grid(r) for r in rows)} of {len(rows)}.", "",
+        "Hit margins alone on Intel's three split seeds (corrected variance), ECE (275558b's in brackets):", "",
+        *markdown_table(["hit margin m", *[f"split seed {s}" for s in BASELINE_ECE_BY_SEED]], seed_rows), "",
+        f"Hit margins at or below 275558b's ECE on every split seed: {', '.join(f'{m:g}' for m in met) or 'none'}.",
+        "",
         f"Machine: {machine()}",
     ]
-    write_results(args.name, {"machine": machine(), "rows": rows}, lines)
+    write_results(args.name, {"machine": machine(), "rows": rows, "hit_margin_by_seed": by_seed}, lines)
     return 0
 
 
