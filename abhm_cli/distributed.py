@@ -51,6 +51,13 @@ RUN_INFO = ("train_seconds", "peak_rss")
 # Intel tiles (benchmarks/results/tile_prefetch.md) it costs about 10 % more CPU per step (22.8 against
 # 20.8 ms with both workers busy), which is what wall time follows when every core is busy.
 TILE_PREFETCH = False
+# The embedded cluster's workers run without Dask's statistical profiler: it samples every thread's
+# stack every 10 ms for a dashboard the embedded cluster does not serve, 3-4 % of a core per worker
+# on the event loop and a GIL hand-off each time. With it, a tile took 14 % more CPU time with both
+# cores training than with one, and 2 workers built the 100 M-sample warehouse 1.68x faster than 1;
+# without it 1 % and 1.88x (benchmarks/results/scale_tiles.md).
+# A cluster the user runs (``tiles.scheduler``) keeps its own configuration.
+EMBEDDED_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 
 
 def fit_tile(samples: Samples, settings: Settings, seed: int, region: Bounds, occupied_fraction: float,
@@ -187,8 +194,9 @@ def connect(settings: TileSettings) -> Iterator[Engine]:
         workers = len(client.scheduler_info().get("workers", {}))
     else:
         workers = settings.workers or default_workers()
+        # config: each worker's nanny applies it to every worker process it starts, restarts included
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+                               silence_logs=logging.ERROR, config=EMBEDDED_WORKER_CONFIG)
         client = Client(cluster)
     try:
         client.run(warm_worker)

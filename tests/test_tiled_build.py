@@ -433,3 +433,12 @@ def test_resume_keeps_the_settings_of_the_build(built: Path, log: Path) -> None:
     changed = resolve_settings(None, {**FLAGS, "train.iterations": 81})
     with pytest.raises(UsageError, match="train.iterations would change from 80 to 81"):
         build_tiled([log], built, changed, resume=True, progress=False)
+
+
+def test_embedded_workers_run_without_the_dask_profiler(cluster: Engine) -> None:
+    """The embedded cluster serves no dashboard, so its workers do not sample their stacks for one."""
+    import dask
+
+    enabled = cluster.client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
+    assert len(enabled) == 2 and not any(enabled.values())
+    assert dask.config.get("distributed.worker.profile.enabled")  # the client's own configuration is untouched
