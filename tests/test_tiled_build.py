@@ -439,6 +439,10 @@ def test_embedded_workers_run_without_the_dask_profiler(cluster: Engine) -> None
     """The embedded cluster serves no dashboard, so its workers do not sample their stacks for one."""
     import dask
 
-    enabled = cluster.client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
-    assert len(enabled) == 2 and not any(enabled.values())
+    def profiling() -> list[bool]:
+        return list(cluster.client.run(lambda: dask.config.get("distributed.worker.profile.enabled")).values())
+
+    assert profiling() == [False, False]
+    cluster.client.restart()  # the nannies start new worker processes
+    assert profiling() == [False, False]
     assert dask.config.get("distributed.worker.profile.enabled")  # the client's own configuration is untouched
