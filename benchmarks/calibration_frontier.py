@@ -107,6 +107,7 @@ def main() -> int:
     args = parser.parse_args()
     if intel_missing():
         return 0
+    quick = QUICK_TRAIN if args.quick else {}
     rows = []
     with workspace() as work:
         logs = {}
@@ -114,7 +115,6 @@ def main() -> int:
             logs[f"{world}{seed}"] = log = work / f"{world}{seed}.csv"
             simulate(log, world, seed, moving=0, scans=500)
         for i, config in enumerate(CONFIGS):
-            quick = QUICK_TRAIN if args.quick else {}
             models = {"intel": build([INTEL], work / f"c{i}_intel", resolve_settings(
                 None, intel_flags(**config, **quick, **{"train.seed": 0}), environ={}), force=True).model_path}
             for name, log in logs.items():
@@ -133,7 +133,6 @@ def main() -> int:
         by_seed = []
         for margin in MARGINS_BY_SEED:
             for seed in BASELINE_ECE_BY_SEED:
-                quick = QUICK_TRAIN if args.quick else {}
                 flags = intel_flags(**{"samples.hit_margin": margin, **quick, "train.seed": seed})
                 model = build([INTEL], work / f"m{margin:g}_s{seed}", resolve_settings(None, flags, environ={}),
                               force=True).model_path

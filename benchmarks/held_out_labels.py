@@ -42,7 +42,7 @@ from abhm_cli.evaluate import TEST_FREE_MARGIN, TEST_MAX_RANGE, EvaluateOptions,
 from abhm_cli.formats.ground_truth import GroundTruth, load_ground_truth
 from abhm_cli.inputs import describe_inputs, iter_scans
 from abhm_cli.metrics import expected_calibration_error, mnll
-from abhm_cli.model_file import open_model
+from abhm_cli.model_file import LoadedModel, open_model
 from abhm_cli.pipeline import build, truth_path_for
 from abhm_cli.predict import predict_points
 from abhm_cli.samples import evaluation_points
@@ -92,9 +92,8 @@ def cells(truth: GroundTruth, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rows, cols
 
 
-def held_out_points(model: Path, log: Path) -> tuple[np.ndarray, np.ndarray]:
+def held_out_points(loaded: LoadedModel, log: Path) -> tuple[np.ndarray, np.ndarray]:
     """The held-out test points ``evaluate`` scores on the model's own log."""
-    loaded = open_model(model)
     held = set(loaded.held_out_scans.tolist())
     scans = (s for s in iter_scans(describe_inputs([log]), loaded.settings) if s.index in held)
     points = evaluation_points(scans, 0, TEST_MAX_RANGE, TEST_FREE_MARGIN)
@@ -108,7 +107,7 @@ def run_world(log: Path, out: Path, quick: bool) -> dict[str, Any]:
     truth = load_ground_truth(truth_path_for(log))
     band_of = np.select([truth.occupied, touching(truth.occupied)], [0, 1], 2)
 
-    held_xy, held_y = held_out_points(model, log)
+    held_xy, held_y = held_out_points(loaded, log)
     truth_xy, truth_labels = truth.sample_points(TRUTH_POINTS, 0, observed_only=True)
     truth_y = truth_labels.astype(np.int64)
     sets = [(held_xy, *cells(truth, held_xy)), (truth_xy, *cells(truth, truth_xy))]

@@ -35,15 +35,13 @@ def wall_samples(seed: int = 0) -> Samples:
     return Samples(hits, free)
 
 
-def trainer(tmp_path, points: LabelledPoints | Samples, iterations: int = 60, warmup: float | None = None,
-            **model_kwargs) -> Trainer:
+def trainer(tmp_path, points: LabelledPoints | Samples, iterations: int = 60,
+            warmup: float = TrainSettings.warmup_fraction, **model_kwargs) -> Trainer:
     samples = points if isinstance(points, Samples) else Samples(points, FreeSegments.empty())
     settings = ModelSettings(hinge_spacing=0.4, **model_kwargs)
     torch.manual_seed(0)
     model = make_model(plan_hinges(samples, (-1.2, -1.2, 1.6, 1.2), settings, 0), settings, samples.occupied_fraction)
-    train = TrainSettings(iterations=iterations, batch_size=256, checkpoint_every=25)
-    if warmup is not None:
-        train.warmup_fraction = warmup
+    train = TrainSettings(iterations=iterations, batch_size=256, checkpoint_every=25, warmup_fraction=warmup)
     return Trainer(model, samples, train, tmp_path / "checkpoint.npz")
 
 
