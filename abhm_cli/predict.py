@@ -31,7 +31,7 @@ from abhm_cli.formats.csv_points import read_query_points, write_predictions
 from abhm_cli.formats.nav2 import NAV2_UNKNOWN, Nav2ImageWriter, nav2_image_path, write_nav2_yaml, yaml_thresholds
 from abhm_cli.formats.png import PngWriter
 from abhm_cli.limits import format_bytes, require_memory
-from abhm_cli.model.abhm import ABHM
+from abhm_cli.model.abhm import ABHM, GridKernels
 from abhm_cli.model.neighbours import HingeIndex
 from abhm_cli.model_file import LoadedModel
 from abhm_cli.observation import Coverage
@@ -40,6 +40,8 @@ from abhm_cli.raster import RasterGrid
 from abhm_cli.render import NAN_RGB, UNKNOWN_GREY
 
 TILE_CELLS = 1 << 18
+BLOCK_ROWS = 128      # the raster's blocks (raster_block): a tile is a whole number of block rows
+BLOCK_COLUMNS = 256
 MAX_CELLS = 2_000_000_000
 
 
@@ -99,19 +101,44 @@ def published_tiles(model: ABHM, grid: RasterGrid, rule: MapRule, observation: C
         yield rows, rule.publish(p, v, observed), v
 
 
+def tile_rows(width: int) -> int:
+    """Rows per tile: about TILE_CELLS cells, a whole number of block rows (at least one)."""
+    return max(1, TILE_CELLS // max(1, width) // BLOCK_ROWS) * BLOCK_ROWS
+
+
 def raster_tiles(model: ABHM, grid: RasterGrid, *,
                  top_down: bool = False) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
     """(rows, occupancy, variance) tiles of about TILE_CELLS cells, lowest rows first (``top_down``:
-    highest first; each tile's own rows stay lowest y first). The raster is a grid, so each tile is
-    computed by ``ABHM.predict_grid`` (separable features, matrix products)."""
+    highest first; each tile's own rows stay lowest y first). Each tile is assembled from the raster's
+    blocks (``raster_block``), so a cell's value does not depend on the tile size."""
     h, w = grid.shape
-    rows_per_tile = max(1, TILE_CELLS // w)
+    rows_per_tile = tile_rows(w)
     xs, ys = (torch.as_tensor(a, dtype=torch.float32) for a in grid.axis_centres())
+    kernels = model.grid_kernels()
     starts = list(range(0, h, rows_per_tile))
     for r0 in reversed(starts) if top_down else starts:
         rows = slice(r0, min(h, r0 + rows_per_tile))
-        p, v = model.predict_grid(xs, ys[rows])
-        yield rows, p.numpy().astype(np.float32, copy=False), v.numpy().astype(np.float32, copy=False)
+        p = np.empty((rows.stop - rows.start, w), dtype=np.float32)
+        v = np.empty_like(p)
+        for b0 in range(rows.start, rows.stop, BLOCK_ROWS):
+            b1 = min(h, b0 + BLOCK_ROWS)
+            for c0 in range(0, w, BLOCK_COLUMNS):
+                c1 = min(w, c0 + BLOCK_COLUMNS)
+                pb, vb = raster_block(model, xs[c0:c1], ys[b0:b1], kernels)
+                p[b0 - rows.start : b1 - rows.start, c0:c1] = pb
+                v[b0 - rows.start : b1 - rows.start, c0:c1] = vb
+        yield rows, p, v
+
+
+def raster_block(model: ABHM, xs: torch.Tensor, ys: torch.Tensor,
+                 kernels: GridKernels | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One block of the raster by ``ABHM.predict_grid`` (separable features, matrix products over the
+    hinges near the block). A matrix product's rounding depends on its shape and on which hinges it
+    sums, so the raster is always cut into the same blocks, aligned to its first cell: every cell is
+    computed by the same products whatever the tile size (bit for bit on one machine; another CPU's
+    BLAS kernels may round differently)."""
+    p, v = model.predict_grid(xs, ys, BLOCK_COLUMNS, kernels)
+    return p.numpy().astype(np.float32, copy=False), v.numpy().astype(np.float32, copy=False)
 
 
 @dataclass
@@ -192,7 +219,7 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
     if h * w > MAX_CELLS:
         raise UsageError("--resolution", f"a raster of {w} x {h} cells is more than {MAX_CELLS:,}; use a coarser "
                                          f"--resolution or smaller --bounds")
-    rows_per_tile = max(1, TILE_CELLS // w)
+    rows_per_tile = min(h, tile_rows(w))
     require_memory(rows_per_tile * w * BYTES_PER_TILE_CELL, f"predicting a raster {w} cells wide (tiles of "
                    f"{rows_per_tile} x {w} cells)", "use smaller --bounds or a coarser --resolution",
                    path="--resolution")

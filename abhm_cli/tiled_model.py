@@ -24,7 +24,7 @@ import torch
 
 from abhm_cli.errors import InputError
 from abhm_cli.formats.tiled_model_npz import TiledModelFile
-from abhm_cli.model.abhm import ABHM, model_from_arrays
+from abhm_cli.model.abhm import ABHM, GridKernels, model_from_arrays
 from abhm_cli.model.neighbours import HingeIndex
 from abhm_cli.model.priors import Priors
 from abhm_cli.tiles import TileGrid, TileIndex, parse_tile_key
@@ -46,6 +46,14 @@ class _Tile:
     def __init__(self, model: ABHM) -> None:
         self.model = model
         self._table: HingeIndex | None = None
+        self._kernels: GridKernels | None = None
+
+    @property
+    def kernels(self) -> GridKernels:
+        """The tile's kernels for rasters, made on the first raster block."""
+        if self._kernels is None:
+            self._kernels = self.model.grid_kernels()
+        return self._kernels
 
     @property
     def table(self) -> HingeIndex:
@@ -136,8 +144,13 @@ class TiledModel:
                 weight[sel] += w
         return self._finish(p, second, weight)
 
+    def grid_kernels(self) -> None:
+        """Tiles keep their own (``_Tile.kernels``); ``predict_grid`` takes this and ignores it."""
+        return None
+
     @torch.no_grad()
-    def predict_grid(self, xs: torch.Tensor, ys: torch.Tensor, block: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict_grid(self, xs: torch.Tensor, ys: torch.Tensor, block: int = 256,
+                     kernels: None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``predict`` at every (y, x) of the grid ``ys`` x ``xs``, (len(ys), len(xs)) arrays: each
         tile computes only the part of the grid inside its support."""
         gx, gy = xs.detach().to(torch.float64).numpy(), ys.detach().to(torch.float64).numpy()
@@ -152,7 +165,8 @@ class TiledModel:
                 if not cols.size or not rows.size:
                     continue
                 tile = self.tile(index)
-                pt, vt = tile.model.predict_grid(xs[torch.as_tensor(cols)], ys[torch.as_tensor(rows)], block)
+                pt, vt = tile.model.predict_grid(xs[torch.as_tensor(cols)], ys[torch.as_tensor(rows)], block,
+                                                 tile.kernels)
                 pt64, vt64 = pt.numpy().astype(np.float64), vt.numpy().astype(np.float64)
                 w = (self.grid.axis_weight(gy[rows], index[1], 1)[:, None]
                      * self.grid.axis_weight(gx[cols], index[0], 0)[None, :])

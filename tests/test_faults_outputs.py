@@ -107,24 +107,28 @@ def test_predict_with_force_keeps_the_old_set_when_it_fails(fault_model: Path, t
     assert {name: (tmp_path / name).read_bytes() for name in PREDICT_FILES} == before
 
 
-def test_predict_streams_the_same_rasters_as_a_whole_array(fault_model: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("tile_cells", [1000, 30_000, 100_000])
+def test_predict_streams_the_same_rasters_as_a_whole_array(fault_model: Path, tmp_path: Path, tile_cells: int,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bit for bit whatever the tile size: users hash maps to compare them."""
     from PIL import Image
 
     from abhm_cli import predict
     from abhm_cli.model_file import open_model
 
     loaded = open_model(fault_model)
-    grid = predict.RasterGrid((0.0, 0.0, 5.0, 4.0), 0.05)
-    monkey_tile = predict.TILE_CELLS
-    try:
-        predict.TILE_CELLS = 1000  # many tiles, uneven last one
+    grid = predict.RasterGrid((0.0, 0.0, 5.0, 4.0), 0.015)  # 334 x 267 cells: uneven blocks both ways
+    whole = list(predict.raster_tiles(loaded.model, grid))
+    assert len(whole) == 1
+    p = whole[0][1]
+    with monkeypatch.context() as patch:
+        patch.setattr(predict, "TILE_CELLS", tile_cells)  # many tiles, an uneven last one
+        assert len(list(predict.raster_tiles(loaded.model, grid))) > 1
         predict.predict_raster(loaded.model, tmp_path / "m", grid)
-    finally:
-        predict.TILE_CELLS = monkey_tile
     occupancy = np.load(tmp_path / "m_occupancy.npy")
     variance = np.load(tmp_path / "m_variance.npy")
-    p = np.concatenate([t[1] for t in predict.raster_tiles(loaded.model, grid)])
     assert np.array_equal(occupancy, p)
+    assert np.array_equal(variance, whole[0][2])
     assert np.array_equal(np.asarray(Image.open(tmp_path / "m.png")), np.asarray(render.grey_image(p)))
     assert np.array_equal(np.asarray(Image.open(tmp_path / "m_colour.png")), np.asarray(render.colour_image(p)))
     vmax = float(np.nanpercentile(variance, 99))

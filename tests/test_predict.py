@@ -31,6 +31,7 @@ def test_grid_geometry() -> None:
 
 def test_raster_tiles_equal_point_queries(model: ABHM, monkeypatch) -> None:
     monkeypatch.setattr(predict, "TILE_CELLS", 37)  # force many small tiles
+    monkeypatch.setattr(predict, "BLOCK_ROWS", 2)
     grid = predict.RasterGrid((0.0, 0.0, 4.0, 3.0), 0.2)
     tiles = list(predict.raster_tiles(model, grid))
     assert len(tiles) > 3

@@ -230,6 +230,19 @@ def test_blending_is_exact_inside_and_seamless_across_borders(built: Path) -> No
     model.close()
 
 
+def test_a_tiled_raster_does_not_depend_on_the_tile_size(built: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from abhm_cli import predict
+
+    model = TiledModel(built / "model.npz", cache_tiles=2)
+    raster = RasterGrid(tuple(model.meta["data_bounds"]), 0.03)
+    whole = [np.vstack([t[i] for t in predict.raster_tiles(model, raster)]) for i in (1, 2)]
+    monkeypatch.setattr(predict, "TILE_CELLS", 5000)
+    assert len(list(predict.raster_tiles(model, raster))) > 2
+    tiled = [np.vstack([t[i] for t in predict.raster_tiles(model, raster)]) for i in (1, 2)]
+    assert np.array_equal(whole[0], tiled[0]) and np.array_equal(whole[1], tiled[1])
+    model.close()
+
+
 def test_lazy_tiles_bound_memory(built: Path) -> None:
     model = TiledModel(built / "model.npz", cache_tiles=1)
     xmin, ymin, xmax, ymax = model.meta["data_bounds"]

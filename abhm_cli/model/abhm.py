@@ -279,23 +279,26 @@ class ABHM(nn.Module):
             return torch.zeros(0), torch.zeros(0)
         return torch.cat(probs), torch.cat(variances)
 
+    def grid_kernels(self) -> GridKernels:
+        return GridKernels(self)
+
     @torch.no_grad()
-    def grid_moments(self, xs: torch.Tensor, ys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def grid_moments(self, xs: torch.Tensor, ys: torch.Tensor,
+                     kernels: GridKernels | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Logit mean and variance (posterior means of positions and lengthscales) at every (y, x)
         of the grid ``ys`` x ``xs``, as (len(ys), len(xs)) arrays; equal to ``logit_moments`` there.
+        ``kernels``: ``grid_kernels()`` made once for many calls (a raster's blocks).
 
         Features are separable, phi(x, y) = kx(x) ky(y) with the truncation per axis, so the sums over
         hinges are matrix products Ky^T diag(w) Kx over the hinges near the block only.
         """
-        pos, gamma = self._kernel_params()
-        r = self.hinge_radius
-        near = ((pos[:, 0] > xs.min() - r) & (pos[:, 0] < xs.max() + r)
-                & (pos[:, 1] > ys.min() - r) & (pos[:, 1] < ys.max() + r)).nonzero().squeeze(1)
+        k = kernels if kernels is not None else GridKernels(self)
+        near = k.near(xs, ys)
         bias_var = softplus(self.bias_rho) ** 2
         if near.numel() == 0:
             shape = (ys.shape[0], xs.shape[0])
             return torch.full(shape, float(self.bias_mean)), torch.full(shape, float(bias_var))
-        p, g, r2 = pos[near], gamma[near], (r[near] ** 2)[:, None]           # (m, 2), (m, R, 2), (m, 1)
+        p, g, r2 = k.positions[near], k.gamma[near], (k.radius[near] ** 2)[:, None]   # (m, 2), (m, R, 2), (m, 1)
 
         def factor(coords: torch.Tensor, axis: int) -> torch.Tensor:      # (m * R, len(coords))
             d2 = (coords[None, :] - p[:, axis : axis + 1]) ** 2
@@ -303,20 +306,22 @@ class ABHM(nn.Module):
             return (torch.exp(-g[:, :, axis, None] * d2[:, None, :]) * inside[:, None, :]).reshape(-1, coords.shape[0])
 
         kx, ky = factor(xs, 0), factor(ys, 1)
-        w = self.weight_mean[near].reshape(-1, 1)
-        s2 = (self.weight_std()[near] ** 2).reshape(-1, 1)
+        w = k.weight_mean[near].reshape(-1, 1)
+        s2 = k.weight_var[near].reshape(-1, 1)
         mean = ky.T @ (w * kx) + self.bias_mean
         kx2, ky2 = kx * kx, ky * ky
         var = ky2.T @ (s2 * kx2)
         return mean, overlap_corrected(var, ky.T @ kx, ky2.T @ kx2, self.priors.weight_var) + bias_var
 
     @torch.no_grad()
-    def predict_grid(self, xs: torch.Tensor, ys: torch.Tensor, block: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict_grid(self, xs: torch.Tensor, ys: torch.Tensor, block: int = 256,
+                     kernels: GridKernels | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``predict`` at every (y, x) of the grid ``ys`` x ``xs``, computed in blocks of columns so
         that only the hinges near each block enter its matrix products."""
+        k = kernels if kernels is not None else GridKernels(self)
         probs, variances = [], []
         for start in range(0, xs.shape[0], block):
-            p, v = gauss_hermite_sigmoid(*self.grid_moments(xs[start : start + block], ys))
+            p, v = gauss_hermite_sigmoid(*self.grid_moments(xs[start : start + block], ys, k))
             probs.append(p)
             variances.append(v)
         return torch.cat(probs, dim=1), torch.cat(variances, dim=1)
@@ -327,6 +332,31 @@ class ABHM(nn.Module):
         if self.learn_lengthscales:
             lg = torch.maximum(lg, self.log_gamma_floor)
         return (1.0 / torch.sqrt(2.0 * torch.exp(lg))).numpy()
+
+
+class GridKernels:
+    """What ``ABHM.grid_moments`` needs of every hinge (posterior means, lengthscales capped), made
+    once for all the blocks of a raster, with the hinges sorted by x so that the ones near a block
+    are found by bisection instead of a pass over all of them."""
+
+    def __init__(self, model: ABHM) -> None:
+        with torch.no_grad():
+            pos, gamma = model._kernel_params()
+            order = torch.argsort(pos[:, 0], stable=True)
+            self.positions, self.gamma, self.radius = pos[order], gamma[order], model.hinge_radius[order]
+            self.weight_mean = model.weight_mean[order]
+            self.weight_var = model.weight_std()[order] ** 2
+        self.x = self.positions[:, 0].contiguous()
+        self.max_radius = float(self.radius.max()) if len(order) else 0.0
+
+    def near(self, xs: torch.Tensor, ys: torch.Tensor) -> torch.Tensor:
+        """Indices (in this object's order) of the hinges whose window meets the block ``ys`` x ``xs``."""
+        x0, x1, y0, y1 = xs.min(), xs.max(), ys.min(), ys.max()
+        lo = int(torch.searchsorted(self.x, (x0 - self.max_radius).reshape(1)))
+        hi = int(torch.searchsorted(self.x, (x1 + self.max_radius).reshape(1), right=True))
+        p, r = self.positions[lo:hi], self.radius[lo:hi]
+        inside = (p[:, 0] > x0 - r) & (p[:, 0] < x1 + r) & (p[:, 1] > y0 - r) & (p[:, 1] < y1 + r)
+        return inside.nonzero().squeeze(1) + lo
 
 
 def overlap_corrected(var: torch.Tensor, sum_phi: torch.Tensor, sum_phi2: torch.Tensor,
