@@ -10,7 +10,8 @@ Everything here gives what the command line writes: ``Model.predict`` is ``abhm 
 ``abhm predict`` over the same bounds and resolution, ``Model.write`` all of predict's files and
 ``build`` is ``abhm build``. Settings are explicit: the ABHM_* environment is not read here.
 Errors are ``abhm_cli.errors.AbhmError`` subclasses (``InputError`` for a bad file,
-``UsageError`` for a bad setting, ``TrainingInterrupted`` after Ctrl-C in ``build``).
+``UsageError`` for a bad setting, ``TrainingInterrupted`` after Ctrl-C, SIGTERM or SIGHUP in
+``build``, whose handlers it holds while it runs).
 """
 
 from __future__ import annotations

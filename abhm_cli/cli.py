@@ -1,6 +1,7 @@
 """The ``abhm`` command line: parse options, call the pipeline, map errors to exit codes.
 
-Exit codes: 0 ok, 1 other failure, 2 usage error, 3 bad input, 130 interrupted (checkpoint written).
+Exit codes: 0 ok, 1 other failure, 2 usage error, 3 bad input; interrupted (checkpoint written):
+130 by Ctrl-C, 143 by SIGTERM, 129 by SIGHUP (128 + the signal, abhm_cli.interrupts).
 
 Over 400 lines: one click command per abhm command (build, samples, predict, evaluate, simulate,
 inspect, config), each declaring its options, calling one library function and printing what it
@@ -32,14 +33,27 @@ from abhm_cli.errors import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, AbhmErr
                              UsageError)
 
 
+def _say(message: str) -> None:
+    """A message on stderr; a terminal that is gone (SIGHUP: writes fail with EIO) changes nothing."""
+    try:
+        click.echo(message, err=True)
+    except (OSError, ValueError):
+        pass
+
+
 def _fail(message: str, code: int) -> None:
-    click.echo(f"Error: {message}", err=True)
+    _say(f"Error: {message}")
     sys.exit(code)
 
 
 def _interrupted() -> None:
-    interrupts.exiting()  # a second Ctrl-C while we leave changes nothing
-    _fail("interrupted", EXIT_INTERRUPTED)
+    interrupts.exiting()  # a second signal while we leave changes nothing
+    _fail("interrupted", interrupts.exit_code())
+
+
+def _exit_code(exc: AbhmError) -> int:
+    """An interrupted command exits with the code of the signal that stopped it (130, 143, 129)."""
+    return interrupts.exit_code() if exc.exit_code == EXIT_INTERRUPTED else exc.exit_code
 
 
 def handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
@@ -51,10 +65,10 @@ def handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
             return command(*args, **kwargs)
         except TrainingInterrupted as exc:
             interrupts.exiting()
-            click.echo(exc.line(), err=True)
-            sys.exit(exc.exit_code)
+            _say(exc.line())
+            sys.exit(_exit_code(exc))
         except AbhmError as exc:
-            _fail(exc.line(), exc.exit_code)
+            _fail(exc.line(), _exit_code(exc))
         except KeyboardInterrupt:
             _interrupted()
         except click.ClickException as exc:  # e.g. click.BadParameter raised inside a command: usage
@@ -80,8 +94,8 @@ def handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
 
 
 class AbhmGroup(click.Group):
-    """The command group: the SIGINT policy of abhm_cli.interrupts for the whole run, and a Ctrl-C
-    outside a command's own handling (while click parses) still exits 130, never by the signal."""
+    """The command group: the signal policy of abhm_cli.interrupts for the whole run, and a signal
+    outside a command's own handling (while click parses) still exits 130 / 143 / 129, never by it."""
 
     def main(self, *args: Any, **kwargs: Any) -> Any:
         with interrupts.installed():
@@ -98,7 +112,7 @@ class AbhmGroup(click.Group):
 
 
 def _info(message: str) -> None:
-    click.echo(message, err=True)
+    _say(message)
 
 
 def _warn(message: str) -> None:
@@ -448,11 +462,13 @@ def config_command(defaults: bool, config: Path | None) -> None:
 
 
 def run() -> None:
-    """The console entry point (``abhm``, ``python -m abhm_cli``): the SIGINT policy holds for the
-    whole process, so a Ctrl-C at any moment after start-up ends it with exit 130 or lets it
-    finish, never by the signal. The command's exit code is final: the process then leaves with
-    ``os._exit``, so no late Ctrl-C during interpreter shutdown (which hands SIGINT back to the
-    default action) can turn it into death by the signal. Every output is committed by then."""
+    """The command line, as the entry point (``abhm``, ``python -m abhm_cli``: abhm_cli.__main__)
+    runs it once the signal policy is installed: it holds for the whole process, so a Ctrl-C,
+    SIGTERM or SIGHUP at any moment after start-up ends it with exit 130, 143 or 129 or lets it
+    finish, never by the signal. The command's exit code is final: the
+    process then leaves with ``os._exit``, so no late signal during interpreter shutdown (which
+    hands the signals back to their default action) can turn it into death by the signal. Every
+    output is committed by then."""
     interrupts.install_for_process()
     code: int = 0
     try:
@@ -463,8 +479,8 @@ def run() -> None:
             click.echo(exc.code, err=True)
     except KeyboardInterrupt:
         interrupts.ignore_from_now()
-        click.echo("Error: interrupted", err=True)
-        code = EXIT_INTERRUPTED
+        _say("Error: interrupted")
+        code = interrupts.exit_code()
     finally:
         interrupts.ignore_from_now()
     for stream in (sys.stdout, sys.stderr):

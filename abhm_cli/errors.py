@@ -6,7 +6,8 @@ Exit codes (documented in the README):
     2  usage error (bad option, an existing output without --force)
     3  bad input (missing or unreadable file, unknown format, malformed content, no usable scans,
        a corrupt model)
-    130 interrupted (Ctrl-C)
+    130 interrupted (Ctrl-C); 143 stopped by SIGTERM, 129 by SIGHUP (128 + the signal, as a shell
+        reports it; abhm_cli.interrupts): an ``exit_code`` of 130 stands for all three
 """
 
 from __future__ import annotations
@@ -81,7 +82,8 @@ EXIT_INTERRUPTED = 130
 
 
 class TrainingInterrupted(AbhmError):
-    """Ctrl-C during training: a checkpoint was written at ``step``; ``--resume`` continues."""
+    """Ctrl-C, SIGTERM or SIGHUP during training: a checkpoint was written at ``step``; ``--resume``
+    continues."""
 
     exit_code = EXIT_INTERRUPTED
 

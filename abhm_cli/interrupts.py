@@ -1,13 +1,21 @@
-"""Ctrl-C (SIGINT): one policy for the whole process, so that no interrupt ends abhm by the signal.
+"""Ctrl-C (SIGINT), SIGTERM and SIGHUP: one policy for the whole process, so that no interrupt ends
+abhm by the signal. Batch schedulers, containers and service managers stop a job with SIGTERM (Slurm
+preemption, ``docker stop``, Kubernetes, systemd) and a closed terminal sends SIGHUP: both are
+handled exactly as a Ctrl-C is.
 
-- By default the first SIGINT raises ``KeyboardInterrupt``: the command removes what it staged and
-  exits 130. Later SIGINTs are ignored while it does so, so two quick Ctrl-Cs still exit 130.
-- ``deferred()``: a SIGINT inside the block is held until the block ends (committing a set of
+- By default the first signal raises ``KeyboardInterrupt``: the command removes what it staged and
+  exits with 128 + the signal's number, as a shell reports a process the signal ended (130 SIGINT,
+  143 SIGTERM, 129 SIGHUP; ``exit_code``). Later signals are ignored while it does so, so two quick
+  Ctrl-Cs still exit 130.
+- ``deferred()``: a signal inside the block is held until the block ends (committing a set of
   outputs, writing a checkpoint), then handled as above.
-- ``soft(callback)``: training. The first SIGINT calls ``callback`` (finish the step, checkpoint,
-  exit 130); a second one raises ``KeyboardInterrupt`` at once (the last checkpoint stays).
+- ``soft(callback)``: training. The first signal calls ``callback`` (finish the step, checkpoint,
+  exit); a second one raises ``KeyboardInterrupt`` at once (the last checkpoint stays).
 
-Signals are delivered to the main thread only; off it these contexts do nothing.
+A signal that is ignored when abhm starts (``nohup``, the background jobs of a script) stays
+ignored. Signals are delivered to the main thread only; off it these contexts do nothing. The
+entry point installs the policy before its other imports, so this module imports only a few
+standard modules.
 """
 
 from __future__ import annotations
@@ -16,13 +24,15 @@ import contextlib
 import signal
 import threading
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+EXIT_SIGNAL_BASE = 128
 
 
-@dataclass
 class _Soft:
-    callback: Callable[[], None]
-    fired: bool = False
+    def __init__(self, callback: Callable[[], None]) -> None:
+        self.callback = callback
+        self.fired = False
 
 
 class _State:
@@ -31,6 +41,7 @@ class _State:
         self.pending = False
         self.deferred = 0
         self.soft: list[_Soft] = []
+        self.received: int | None = None   # the signal that stopped the command (its exit code)
 
 
 _state = _State()
@@ -48,12 +59,22 @@ def install_for_process() -> None:
     handed back to Python's default, which would end the process by the signal)."""
     if _main_thread():
         _process.whole = True
-        signal.signal(signal.SIGINT, _handler)
+        for signum in SIGNALS:
+            if signal.getsignal(signum) is not signal.SIG_IGN:
+                signal.signal(signum, _handler)
 
 
-def _dispatch() -> None:
+def exit_code() -> int:
+    """The exit code of a command the policy stopped: 128 + the signal received (130 when the
+    interrupt came some other way, e.g. a KeyboardInterrupt raised in a test)."""
+    return EXIT_SIGNAL_BASE + (_state.received or signal.SIGINT)
+
+
+def _dispatch(signum: int = signal.SIGINT) -> None:
     if _state.exiting:
         return
+    if _state.received is None:
+        _state.received = signum
     if _state.deferred:
         _state.pending = True
         return
@@ -66,7 +87,7 @@ def _dispatch() -> None:
 
 
 def _handler(signum: int, frame: object) -> None:
-    _dispatch()
+    _dispatch(signum)
 
 
 def _main_thread() -> bool:
@@ -75,23 +96,29 @@ def _main_thread() -> bool:
 
 @contextlib.contextmanager
 def _installed() -> Iterator[None]:
-    """Our handler for the duration of the block (unless it is installed already)."""
-    if not _main_thread() or signal.getsignal(signal.SIGINT) is _handler:
+    """Our handler for the duration of the block (unless it is installed already, or the signal
+    is ignored)."""
+    if not _main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, _handler)
+    previous = {}
+    for signum in SIGNALS:
+        current = signal.getsignal(signum)
+        if current is not _handler and current is not signal.SIG_IGN:
+            previous[signum] = signal.signal(signum, _handler)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 @contextlib.contextmanager
 def installed() -> Iterator[None]:
     """The policy for a whole command (cli.py). In the console process (``install_for_process``)
-    it stays after the block, ignoring SIGINT: the process is exiting, and a late Ctrl-C must not
+    it stays after the block, ignoring the signals: the process is exiting, and a late one must not
     turn its exit code into death by the signal. Called in-process (tests, other programs), the
-    previous handler and a fresh state come back for the next command."""
+    previous handlers and a fresh state come back for the next command."""
     global _state
     if not _main_thread():
         yield
@@ -100,7 +127,7 @@ def installed() -> Iterator[None]:
         try:
             yield
         finally:
-            _state.exiting = True  # the command is over: a late Ctrl-C changes nothing
+            _state.exiting = True  # the command is over: a late signal changes nothing
         return
     try:
         with _installed():
@@ -113,17 +140,18 @@ def ignore_from_now() -> None:
     """SIG_IGN at the C level: unlike a Python handler it survives interpreter shutdown."""
     _state.exiting = True
     if _main_thread():
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for signum in SIGNALS:
+            signal.signal(signum, signal.SIG_IGN)
 
 
 def exiting() -> None:
-    """Ignore further SIGINTs: the process is on its way out."""
+    """Ignore further signals: the process is on its way out."""
     _state.exiting = True
 
 
 @contextlib.contextmanager
 def deferred() -> Iterator[None]:
-    """Hold SIGINTs until the block ends; then the held one is handled (KeyboardInterrupt)."""
+    """Hold signals until the block ends; then the held one is handled (KeyboardInterrupt)."""
     if not _main_thread():
         yield
         return
@@ -135,12 +163,12 @@ def deferred() -> Iterator[None]:
             _state.deferred -= 1
         if not _state.deferred and _state.pending:
             _state.pending = False
-            _dispatch()
+            _dispatch(_state.received or signal.SIGINT)
 
 
 @contextlib.contextmanager
 def soft(callback: Callable[[], None]) -> Iterator[None]:
-    """The first SIGINT in the block calls ``callback``; the next raises KeyboardInterrupt."""
+    """The first signal in the block calls ``callback``; the next raises KeyboardInterrupt."""
     if not _main_thread():
         yield
         return

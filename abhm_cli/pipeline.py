@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, TextIO, TypeVar
 import numpy as np
 import torch
 
-from abhm_cli import __version__, charts, render
+from abhm_cli import __version__, charts, interrupts, render
 from abhm_cli.atomic import (OutputSet, atomic_open, check_writable, is_temporary, make_directories,
                              remove_directories, remove_stale_temporaries)
 from abhm_cli.config import Settings, changed_settings, dump_yaml, load_yaml, parse_holdout
@@ -102,6 +102,9 @@ def resume_settings(out_dir: Path, given: Settings, resumable: tuple[str, ...] =
     build started."""
     config = out_dir / CONFIG_FILE
     if not config.exists():
+        if not any((out_dir / name).exists() for name in (STATE_FILE, CHECKPOINT_FILE, OLD_CHECKPOINT_FILE)):
+            raise UsageError(out_dir, "no build to resume (none was started here, or it was stopped before it "
+                                      "wrote anything); run the build without --resume")
         raise UsageError(config, "missing: --resume continues with the stored settings and cannot without "
                                  "them; start over with --force")
     stored = Settings.from_dict(load_yaml(config), source=str(config))
@@ -157,8 +160,10 @@ def locked_build(out_dir: Path, settings: Settings, *, force: bool, resume: bool
     if resume and force:
         raise UsageError(out_dir, "--resume and --force exclude each other (continue, or start over)")
     settings.validate()
-    created = make_build_directory(out_dir)
+    created: list[Path] = []
     try:
+        with interrupts.deferred():  # a signal now still removes the directories this call made
+            created.extend(make_build_directory(out_dir))
         with directory_lock(out_dir):
             for name in own:
                 remove_stale_temporaries(out_dir / name)

@@ -1,4 +1,8 @@
-"""A one-line progress bar on stderr, drawn only when stderr is a terminal."""
+"""A one-line progress bar on stderr, drawn only when stderr is a terminal.
+
+A stream that cannot be written any more (a closed terminal: writes fail with EIO after SIGHUP, a
+closed pipe) stops the drawing, never the command: an interrupt must still end with its checkpoint.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,21 @@ from typing import TextIO
 ESTIMATE_AFTER = 20  # steps timed before the one-line estimate of the whole run (when no bar is drawn)
 
 
-class _Line:
+class _Stream:
+    """What every drawer shares: its stream, whether it draws, and a write that cannot fail."""
+
+    stream: TextIO
+    enabled: bool
+
+    def _write(self, text: str) -> None:
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except (OSError, ValueError):
+            self.enabled = False
+
+
+class _Line(_Stream):
     """A count towards ``total`` drawn on one line of ``stream`` (stderr), by default only when it is
     a terminal."""
 
@@ -43,10 +61,9 @@ class Progress(_Line):
             if not self._estimated and done >= ESTIMATE_AFTER and self.total > step:
                 self._estimated = True
                 each = (time.monotonic() - self.start) / done
-                self.stream.write(f"{self.label}: {self.total} steps of {points_per_step} points, about "
-                                  f"{each * (self.total - self.start_step):.0f} s ({1000 * each:.1f} ms a step, "
-                                  f"timed over the first {done})\n")
-                self.stream.flush()
+                self._write(f"{self.label}: {self.total} steps of {points_per_step} points, about "
+                            f"{each * (self.total - self.start_step):.0f} s ({1000 * each:.1f} ms a step, "
+                            f"timed over the first {done})\n")
             return
         now = time.monotonic()
         if not force and now - self._last_draw < 0.2:
@@ -60,22 +77,20 @@ class Progress(_Line):
         filled = int(width * step / max(self.total, 1))
         bar = "#" * filled + "-" * (width - filled)
         eta_text = "--:--" if eta != eta else f"{int(eta // 60):02d}:{int(eta % 60):02d}"
-        self.stream.write(
+        self._write(
             f"\r{self.label} [{bar}] {step}/{self.total} ELBO/pt {elbo:.4f} {rate / 1e3:.0f}k pts/s ETA {eta_text} "
         )
-        self.stream.flush()
 
     def close(self) -> None:
         if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
+            self._write("\n")
 
     def ticker(self, label: str, unit: str = "") -> "Ticker":
         """A counter for another stage of the same command, on the same stream, drawn when this is."""
         return Ticker(label, unit, self.stream, self.enabled)
 
 
-class Ticker:
+class Ticker(_Stream):
     """A one-line counter on stderr for stages other than training (reading the logs, predict's
     tiles, evaluate's methods): ``label done/total unit note`` with a bar when the total is known,
     else ``label done unit (rate/s)``. Drawn at most five times a second, only on a terminal."""
@@ -103,14 +118,12 @@ class Ticker:
         else:
             rate = done / max(now - self.start, 1e-9)
             text = f"{self.label} {done:,}{unit} ({rate:,.0f}/s)"
-        self.stream.write(f"\r{text}{' ' + note if note else ''}\033[K")
-        self.stream.flush()
+        self._write(f"\r{text}{' ' + note if note else ''}\033[K")
         self._drawn = True
 
     def close(self) -> None:
         if self.enabled and self._drawn:
-            self.stream.write("\n")
-            self.stream.flush()
+            self._write("\n")
             self._drawn = False
 
 
@@ -134,10 +147,8 @@ class CountProgress(_Line):
     def update(self, done: int) -> None:
         self.done = done
         if self.enabled:
-            self.stream.write("\r" + self.text(done) + " ")
-            self.stream.flush()
+            self._write("\r" + self.text(done) + " ")
 
     def close(self) -> None:
         if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
+            self._write("\n")
