@@ -16,6 +16,7 @@ import functools
 import json
 import math
 import os
+import resource
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -56,12 +57,19 @@ def _exit_code(exc: AbhmError) -> int:
     return interrupts.exit_code() if exc.exit_code == EXIT_INTERRUPTED else exc.exit_code
 
 
-def handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
-    """One place that turns exceptions into a one-line message and a documented exit code."""
+def handle_errors(command: Callable[..., Any] | None = None, *,
+                  loads_torch: bool = True) -> Any:
+    """One place that turns exceptions into a one-line message and a documented exit code.
+    ``loads_torch``: the command loads torch, so an address-space limit it cannot load under is
+    refused first (``_require_address_space``)."""
+    if command is None:
+        return functools.partial(handle_errors, loads_torch=loads_torch)
 
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
+            if loads_torch:
+                _require_address_space()
             return command(*args, **kwargs)
         except TrainingInterrupted as exc:
             interrupts.exiting()
@@ -73,24 +81,97 @@ def handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
             _interrupted()
         except click.ClickException as exc:  # e.g. click.BadParameter raised inside a command: usage
             _fail(exc.format_message(), exc.exit_code if exc.exit_code != 1 else EXIT_USAGE)
-        except MemoryError:
-            _fail("out of memory (set ABHM_MEMORY_LIMIT to what this machine can spare, or reduce the "
-                  "problem: coarser resolution, smaller bounds)", EXIT_FAILURE)
-        except OSError as exc:
-            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-                what = "the disk is full (no space left on device)"
-            elif isinstance(exc, PermissionError):
-                what = "permission denied"
-            else:
-                what = exc.strerror or str(exc)
-            _fail(f"{where}{what}", EXIT_FAILURE)
         except Exception as exc:  # the last line of defence against tracebacks (re-raised with ABHM_DEBUG)
-            if os.environ.get("ABHM_DEBUG"):
-                raise
-            _fail(f"internal error: {exc.__class__.__name__}: {exc} (set ABHM_DEBUG=1 for a traceback)", EXIT_FAILURE)
+            message = _failure(exc)
+            if message is None:
+                if os.environ.get("ABHM_DEBUG"):
+                    raise
+                message = f"internal error: {exc.__class__.__name__}: {exc} (set ABHM_DEBUG=1 for a traceback)"
+            _fail(message, EXIT_FAILURE)
 
     return wrapper
+
+
+def _failure(exc: Exception) -> str | None:
+    """The message of an exception that is not abhm's own but has a known cause (exit code 1)."""
+    unloadable = _load_failure(exc)
+    if unloadable is not None:
+        return unloadable
+    # torch's allocator reports a failed allocation as a RuntimeError.
+    if isinstance(exc, MemoryError) or (isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc)):
+        return ("out of memory (set ABHM_MEMORY_LIMIT to what this machine can spare, or reduce the problem: "
+                f"coarser resolution, smaller bounds){_limit_note()}")
+    if isinstance(exc, OSError):
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            what = "the disk is full (no space left on device)"
+        elif isinstance(exc, PermissionError):
+            what = "permission denied"
+        else:
+            what = exc.strerror or str(exc)
+        return f"{where}{what}"
+    return None
+
+
+# -- torch under a limit on the address space (ulimit -v, RLIMIT_AS) ----------------------------------
+# Loading torch maps about 600 MB of libraries (measured: torch, numpy and Pillow load under a limit of
+# 645 MB, not under 635 MB; a small build needs about 800 MB). Below that the loader fails in ways
+# Python cannot always catch (glibc or OpenBLAS abort the process when thread-local data cannot be
+# mapped), so a command that loads torch first checks the limit, and a library that still cannot be
+# mapped above it gives the same one line (exit 1).
+MIN_ADDRESS_SPACE = 640 << 20
+_NO_MEMORY = ("failed to map segment", "cannot allocate memory", "cannot map zero-fill pages")
+
+
+def _address_space_limit() -> int | None:
+    """The soft ``RLIMIT_AS`` in bytes, None when unlimited."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    return None if soft == resource.RLIM_INFINITY else soft
+
+
+def _megabytes(count: int) -> str:
+    return f"{count / (1 << 20):.0f} MB"
+
+
+def _limit_note() -> str:
+    limit = _address_space_limit()
+    return "" if limit is None else f"; the address-space limit (ulimit -v) is {_megabytes(limit)}"
+
+
+def _too_low(limit: int | None) -> str:
+    if limit is None:
+        return "not enough memory to map it"
+    return (f"the address-space limit (ulimit -v) of {_megabytes(limit)} is too low: torch needs at least "
+            f"{_megabytes(MIN_ADDRESS_SPACE)}, a small map about 1 GB; raise it (ulimit -v unlimited)")
+
+
+def _require_address_space() -> None:
+    limit = _address_space_limit()
+    if limit is not None and limit < MIN_ADDRESS_SPACE:
+        _fail(f"cannot load torch: {_too_low(limit)}", EXIT_FAILURE)
+
+
+def _during_import(exc: BaseException) -> bool:
+    tb = exc.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _load_failure(exc: BaseException) -> str | None:
+    """The message of a library that could not be loaded for lack of memory (an ImportError or a
+    loader's OSError saying so, a MemoryError while importing), else None."""
+    text = str(exc)
+    if isinstance(exc, MemoryError):
+        lacking = _during_import(exc)
+    else:
+        lacking = any(what in text.lower() for what in _NO_MEMORY) and (
+            isinstance(exc, ImportError) or (isinstance(exc, OSError) and _during_import(exc)))
+    if not lacking:
+        return None
+    return f"cannot load a native library{f' ({text})' if text else ''}: {_too_low(_address_space_limit())}"
 
 
 class AbhmGroup(click.Group):
@@ -433,7 +514,7 @@ def simulate(out: Path, log_format: str | None, message: str, world: str, width:
 @click.option("--config", type=click.Path(path_type=Path), help=CONFIG_HELP)
 @tile_options  # hook: tiles (issue 11)
 @ros_options
-@handle_errors
+@handle_errors(loads_torch=False)
 def inspect(logs: tuple[Path, ...], as_json: bool, strict: bool, config: Path | None, **ros: Any) -> None:
     """What is in LOGS for mapping: topics, scan geometry, frames, the poses build would use, warnings."""
     from abhm_cli import inspection
@@ -452,7 +533,7 @@ def inspect(logs: tuple[Path, ...], as_json: bool, strict: bool, config: Path | 
 @click.option("--defaults", is_flag=True, help="Every setting with its built-in default (no --config, no ABHM_*).")
 @click.option("--config", type=click.Path(path_type=Path),
               help="YAML settings file to resolve over the defaults (and under the ABHM_* environment).")
-@handle_errors
+@handle_errors(loads_torch=False)
 def config_command(defaults: bool, config: Path | None) -> None:
     """Print every setting with its meaning and range, as a YAML file --config accepts: the defaults,
     or the effective settings (defaults < --config FILE < ABHM_* environment)."""
