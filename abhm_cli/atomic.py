@@ -13,6 +13,11 @@ Every output abhm writes goes through ``atomic_path`` / ``atomic_open`` / ``atom
   Ctrl-C deferred while they run, and undone if one fails; on an exception nothing is renamed and
   every temporary is removed. ``predict``, ``evaluate``, ``simulate`` and the end of ``build`` write
   their files so.
+- ``claimed(paths, ...)``: a command's outputs locked against other abhm writers (abhm_cli.locking)
+  from the check that they may be written until after their commit.
+- Only regular files are ever replaced or removed: a symbolic link, FIFO, device or socket at an
+  output's name is refused (exit 2), even with --force, and files are opened without following
+  symbolic links.
 
 Over 400 lines: one protocol (locked temporaries, their stale-temporary sweep, backups of replaced
 files, the staged renames of an output set and their undo) whose parts only make sense together: the
@@ -27,6 +32,7 @@ import os
 import re
 import secrets
 import shutil
+import stat
 import string
 import tempfile
 import threading
@@ -36,6 +42,7 @@ from typing import IO
 
 from abhm_cli import interrupts
 from abhm_cli.errors import OutputError, OutputExistsError, UsageError
+from abhm_cli.locking import output_lock
 
 _RANDOM = "[a-z0-9_]{8}"
 
@@ -57,6 +64,50 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def _mode(path: Path) -> int | None:
+    """``lstat``'s mode of ``path`` (the link itself for a symbolic link), None if nothing is there."""
+    try:
+        return os.lstat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+
+
+def _special(mode: int) -> str | None:
+    """What a file of this mode is, if abhm must never replace it (not a regular file or directory)."""
+    for test, kind in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return None if stat.S_ISREG(mode) or stat.S_ISDIR(mode) else "not a regular file"
+
+
+def _special_error(path: Path, kind: str) -> UsageError:
+    return UsageError(path, f"is {kind}, not a regular file; abhm never writes over one, even with --force "
+                            "(choose another -o)")
+
+
+def refuse_special(path: str | Path) -> None:
+    """UsageError when ``path`` is a symbolic link, FIFO, device or socket: abhm replaces only files."""
+    mode = _mode(Path(path))
+    kind = None if mode is None else _special(mode)
+    if kind is not None:
+        raise _special_error(Path(path), kind)
+
+
+def no_follow(path: str, flags: int) -> int:
+    """An ``opener`` for ``open``: never through a symbolic link."""
+    return os.open(path, flags | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
+
+
+def remove_regular_file(path: Path) -> None:
+    """Unlink ``path`` if it is a regular file; anything else at that name is left alone."""
+    mode = _mode(path)
+    if mode is not None and stat.S_ISREG(mode):
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
 
 
 def _lock(fd: int) -> bool:
@@ -114,8 +165,11 @@ def remove_stale_temporaries(target: str | Path) -> int:
         return 0
     for name in names:
         path = parent / name
+        mode = _mode(path)
+        if mode is None or _special(mode) is not None:
+            continue  # named like a temporary but not one of ours: left alone
         try:
-            fd = os.open(path, os.O_RDONLY | (os.O_DIRECTORY if path.is_dir() else 0))
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | (os.O_DIRECTORY if stat.S_ISDIR(mode) else 0))
         except OSError:
             continue
         try:
@@ -128,10 +182,36 @@ def remove_stale_temporaries(target: str | Path) -> int:
 
 
 def check_writable(path: str | Path, force: bool) -> None:
-    """Refuse to overwrite an existing output unless ``force``; clear stale temporaries of it."""
+    """Refuse to overwrite an existing output unless ``force``, and anything but a regular file or
+    directory even then; clear stale temporaries of it."""
+    refuse_special(path)
     remove_stale_temporaries(path)
-    if Path(path).exists() and not force:
+    if _mode(Path(path)) is not None and not force:
         raise OutputExistsError(path)
+
+
+@contextlib.contextmanager
+def claimed(paths: Iterable[str | Path], force: bool, what: str, label: str | Path | None = None) -> Iterator[None]:
+    """The outputs ``paths`` of one ``what`` command, claimed for the block: refused if one is not a
+    file abhm may replace, each locked against other abhm writers (a second writer of any of them
+    is refused, exit 2, naming ``label`` or the output, and the holder), then checked
+    (``check_writable``) under the locks, so that the check and the commit inside the block are one
+    step. The lock files go with the block; so do directories made for them, if left empty."""
+    targets = list(dict.fromkeys(Path(p) for p in paths))
+    for target in targets:
+        refuse_special(target)
+    created: list[Path] = []
+    try:
+        with contextlib.ExitStack() as locks:
+            for target in targets:
+                with interrupts.deferred():  # a signal now still removes what this call made
+                    created.extend(make_directories(target.parent))
+                locks.enter_context(output_lock(target, what, Path(label) if label is not None else None))
+            for target in targets:
+                check_writable(target, force)
+            yield
+    finally:
+        remove_directories(created)
 
 
 # -- staged outputs ------------------------------------------------------------------------------
@@ -231,9 +311,14 @@ class _Staged:
 
     def _replace(self, source: Path | None, target: Path) -> None:
         """``source`` onto ``target`` (None: remove ``target``), undoable; a backup is registered
-        only once the change is made, so a failed change never undoes anything."""
-        if target.is_dir() and not target.is_symlink():
+        only once the change is made, so a failed change never undoes anything. Only a regular
+        file (or nothing) is ever replaced."""
+        mode = _mode(target)
+        if mode is not None and stat.S_ISDIR(mode):
             raise UsageError(target, "is a directory; abhm writes a file here")
+        kind = None if mode is None else _special(mode)
+        if kind is not None:
+            raise _special_error(target, kind)
         backup = _Backup(target)
         try:
             if source is None:
@@ -249,16 +334,21 @@ class _Staged:
         if not self.directory:
             self._replace(self.source, self.target)
             return
-        if not self.target.exists():
+        mode = _mode(self.target)
+        if mode is None:
             self._replace(self.source, self.target)  # undo removes the directory this commit made
             return
-        if not self.target.is_dir():
+        if not stat.S_ISDIR(mode):
+            kind = _special(mode)
+            if kind is not None:
+                raise _special_error(self.target, kind)
             raise UsageError(self.target, "exists and is not a directory; abhm writes a directory here")
         # Replace only what abhm writes: the new files, and the old ones ``owned`` names.
         new = sorted(p.name for p in self.source.iterdir())
         stale = [n for n in (self.owned(self.target) if self.owned else []) if n not in new]
         for name in stale:
-            if (self.target / name).is_file():
+            stale_mode = _mode(self.target / name)
+            if stale_mode is not None and stat.S_ISREG(stale_mode):
                 self._replace(None, self.target / name)
         for name in sorted(new, key=lambda n: n == "metadata.yaml"):  # the index last
             self._replace(self.source / name, self.target / name)
@@ -445,5 +535,5 @@ def named_handle(handle: IO, name: Path) -> IO:
 def atomic_open(path: str | Path, mode: str = "w", **kwargs: object) -> Iterator[IO]:
     """Open a temporary file for writing; it replaces ``path`` only when the block succeeds."""
     with atomic_path(path) as tmp:
-        with _Named(open(tmp, mode, **kwargs), tmp) as handle:  # type: ignore[call-overload]
+        with _Named(open(tmp, mode, opener=no_follow, **kwargs), tmp) as handle:  # type: ignore[call-overload]
             yield handle  # type: ignore[misc]

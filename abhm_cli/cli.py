@@ -364,7 +364,7 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
     """
     from abhm_cli import model_file
     from abhm_cli import predict as prediction
-    from abhm_cli.atomic import check_writable
+    from abhm_cli.atomic import claimed
     from abhm_cli.publish import MapRule
 
     # Options first, before any input is read.
@@ -377,18 +377,20 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
         raise UsageError("-o", "'-' (stdout) needs --points: a raster is several files; give a prefix")
     if as_json and is_stdio(out):
         raise UsageError("--json", "and -o - would both write to stdout; write the CSV to a file")
-    if points_file is not None and not is_stdio(out):
-        check_writable(out, force)
-    if points_file is not None and not is_stdio(points_file) and not points_file.exists():
-        raise InputError(points_file, "no such file")  # before the model is loaded
-    loaded = model_file.open_model(model_path)
-    settings = loaded.map_settings(config, flags, labels=FLAG_NAMES)
-    rule = MapRule.from_settings(settings.map)
-    for warning in model_file.map_warnings(loaded, rule):
-        _warn(warning)
+    # A CSV is claimed (checked, and locked against other writers) before the model is loaded; a
+    # raster's files by predict_raster.
+    with claimed([out] if points_file is not None and not is_stdio(out) else [], force, "predict"):
+        if points_file is not None and not is_stdio(points_file) and not points_file.exists():
+            raise InputError(points_file, "no such file")  # before the model is loaded
+        loaded = model_file.open_model(model_path)
+        settings = loaded.map_settings(config, flags, labels=FLAG_NAMES)
+        rule = MapRule.from_settings(settings.map)
+        for warning in model_file.map_warnings(loaded, rule):
+            _warn(warning)
+        if points_file is not None:
+            answered = prediction.predict_query_points(loaded, sys.stdin if is_stdio(points_file) else points_file,
+                                                       sys.stdout if is_stdio(out) else out, rule)
     if points_file is not None:
-        answered = prediction.predict_query_points(loaded, sys.stdin if is_stdio(points_file) else points_file,
-                                                   sys.stdout if is_stdio(out) else out, rule)
         _info(f"{answered.points} points, {answered.known} known, {answered.points - answered.known} unknown")
         if as_json:
             _json_out(answered.summary(str(out)))

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from abhm_cli import map_evaluation, metrics, reports
-from abhm_cli.atomic import check_writable
+from abhm_cli.atomic import claimed
 from abhm_cli.baselines.registry import (BASELINES, TrainingData, baselines_description, check_memory,
                                          check_options)
 from abhm_cli.config import MAX_SEED, Settings, changed_settings, resolve_settings
@@ -203,8 +203,12 @@ def _evaluate(loaded: LoadedModel, logs: list[Path], out_dir: Path, ground_truth
     options.validate()
     check_memory(options, loaded)
     files = reports.report_paths(out_dir)
-    for path in files:
-        check_writable(path, force)
+    with claimed(files, force, "evaluate", label=out_dir):
+        return _scored(loaded, logs, files, ground_truth, options, stage)
+
+
+def _scored(loaded: LoadedModel, logs: list[Path], files: list[Path], ground_truth: Path | None,
+            options: EvaluateOptions, stage: Callable[[str], None]) -> Report:
     stage("test points")
     test_set = _test_set(loaded, logs, ground_truth, options)
     protocol, test, training, held = test_set.protocol, test_set.points, test_set.training, test_set.held

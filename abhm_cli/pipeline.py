@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from abhm_cli import __version__, charts, interrupts, render
-from abhm_cli.atomic import (OutputSet, atomic_open, check_writable, is_temporary, make_directories,
-                             remove_directories, remove_stale_temporaries)
+from abhm_cli.atomic import (OutputSet, atomic_open, check_writable, claimed, is_temporary, make_directories,
+                             remove_directories, remove_regular_file)
 from abhm_cli.config import Settings, changed_settings, dump_yaml, load_yaml, parse_holdout
 from abhm_cli.errors import InputError, OutputError, TrainingInterrupted, UsageError
 from abhm_cli.formats.csv_points import write_points
@@ -35,7 +35,7 @@ from abhm_cli.samples import SampleStats, holdout_blocks
 from abhm_cli.scan import Samples
 from abhm_cli.inputs import (InputFile, ReadScope, check_coordinates, describe_inputs, load_samples, scope_of,
                              sha256_of)
-from abhm_cli.locking import LOCK_FILE, directory_lock
+from abhm_cli.locking import directory_lock, is_lock_file
 from abhm_cli.trajectory import PoseRecord
 from abhm_cli.train import Trainer, TrainingDiverged, TrainResult, history_array, likely_setting
 
@@ -166,7 +166,7 @@ def locked_build(out_dir: Path, settings: Settings, *, force: bool, resume: bool
             created.extend(make_build_directory(out_dir))
         with directory_lock(out_dir):
             for name in own:
-                remove_stale_temporaries(out_dir / name)
+                check_writable(out_dir / name, force=True)  # a special file is refused; stale temporaries go
             return body()
     except BaseException:
         remove_directories(created)
@@ -174,7 +174,7 @@ def locked_build(out_dir: Path, settings: Settings, *, force: bool, resume: bool
 
 
 def own_files(out_dir: Path) -> list[Path]:
-    return [p for p in out_dir.iterdir() if p.name != LOCK_FILE and not is_temporary(p.name)]
+    return [p for p in out_dir.iterdir() if not is_lock_file(p.name) and not is_temporary(p.name)]
 
 
 def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool, resume: bool,
@@ -214,7 +214,7 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
     try:
         if not resume:
             for name in (*BUILD_FILES, OLD_CHECKPOINT_FILE):  # only abhm's own files, never the rest
-                (out_dir / name).unlink(missing_ok=True)
+                remove_regular_file(out_dir / name)
             with atomic_open(out_dir / CONFIG_FILE) as handle:
                 handle.write(dump_yaml(settings))
             written = True
@@ -248,7 +248,7 @@ def _remove_build_files(out_dir: Path, written: bool) -> None:
     """What a fresh build that failed leaves: nothing of its own."""
     if written:
         for name in BUILD_FILES:
-            (out_dir / name).unlink(missing_ok=True)
+            remove_regular_file(out_dir / name)
 
 
 def _train_and_save(out_dir: Path, inputs: list[InputFile], settings: Settings, samples: Samples, train: Samples,
@@ -354,11 +354,10 @@ def write_samples(paths: list[Path], out: Path | TextIO, settings: Settings, *, 
                   progress: Progress | None = None) -> SampleStats:
     """The labelled samples of ``paths`` as a CSV file, or to an open text stream (``-o -``)."""
     settings.validate()  # every setting is checked before any input is read
-    if isinstance(out, Path):
-        check_writable(out, force)
-    stats = SampleStats()
-    samples = load_samples(describe_inputs(paths), settings, stats, progress=progress)
-    write_points(out, samples.materialise(settings.train.seed))
+    with claimed([out] if isinstance(out, Path) else [], force, "samples"):
+        stats = SampleStats()
+        samples = load_samples(describe_inputs(paths), settings, stats, progress=progress)
+        write_points(out, samples.materialise(settings.train.seed))
     return stats
 
 
@@ -394,12 +393,10 @@ def simulate_log(out: Path, settings: "SimulationSettings", *, log_format: str |
     if out.exists() and out.is_dir() != directory:
         what = "a directory; a {} log is a file" if out.is_dir() else "a file; a {} log is a directory"
         raise UsageError(out, f"exists and is {what.format(fmt)} (--force replaces only abhm's own outputs)")
-    for path in (out, truth_file, truth_image):
-        check_writable(path, force)
-    sim = SimulationStream(settings)  # hook: tiles (issue 11)
     # One set: the log and its ground truth appear together or not at all. Over an existing
     # rosbag2 directory only the bag's own files are replaced (abhm_cli.ros.write).
-    with OutputSet():
+    with claimed((out, truth_file, truth_image), force, "simulate", label=out), OutputSet():
+        sim = SimulationStream(settings)  # hook: tiles (issue 11)
         if fmt == "carmen":
             write_carmen(out, iter(sim), kind="ROBOTLASER1")
         elif fmt == "csv":

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from abhm_cli import render
-from abhm_cli.atomic import OutputSet, atomic_open, atomic_path, check_writable, named_handle
+from abhm_cli.atomic import OutputSet, atomic_open, atomic_path, claimed, named_handle, no_follow
 from abhm_cli.errors import UsageError
 from abhm_cli.formats.csv_points import read_query_points, write_predictions
 from abhm_cli.formats.nav2 import NAV2_UNKNOWN, Nav2ImageWriter, nav2_image_path, write_nav2_yaml, yaml_thresholds
@@ -195,7 +195,7 @@ class NpyWriter:
 @contextlib.contextmanager
 def _staged(path: Path) -> Iterator[tuple[Path, BinaryIO]]:
     """A staged output and its open (binary) temporary: its errors name the temporary."""
-    with atomic_path(path) as tmp, named_handle(open(tmp, "wb"), tmp) as handle:
+    with atomic_path(path) as tmp, named_handle(open(tmp, "wb", opener=no_follow), tmp) as handle:
         yield tmp, cast(BinaryIO, handle)
 
 
@@ -226,9 +226,16 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
     paths = output_paths(prefix, nav2_mode)
     nav2_image_path(paths["nav2_yaml"], nav2_mode, grid.resolution, grid.origin, rule.occupied_thresh,
                     rule.free_thresh)  # the map's parameters first
-    for path in paths.values():
-        check_writable(path, force)
-    _require_disk(paths["occupancy_npy"].parent, h * w * DISK_BYTES_PER_CELL, f"two float32 rasters of {w} x {h} cells")
+    with claimed(paths.values(), force, "predict", label=prefix):
+        _require_disk(paths["occupancy_npy"].parent, h * w * DISK_BYTES_PER_CELL,
+                      f"two float32 rasters of {w} x {h} cells")
+        return _write_raster(model, paths, grid, nav2_mode, rule, observation, frame_id, on_tile, rows_per_tile)
+
+
+def _write_raster(model: ABHM, paths: dict[str, Path], grid: RasterGrid, nav2_mode: str, rule: MapRule,
+                  observation: Coverage | None, frame_id: str | None, on_tile: Callable[[int, int], None] | None,
+                  rows_per_tile: int) -> PredictOutputs:
+    h, w = grid.shape
     sample = (max(1, h // 512), max(1, w // 512))     # for the variance colour scale
     step = max(1, max(h, w) // 800)                    # background of the hinge image
     variance_sample: list[np.ndarray] = []
