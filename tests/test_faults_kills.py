@@ -17,6 +17,7 @@ import pytest
 
 from abhm_cli.atomic import is_temporary
 from abhm_cli.formats.model_npz import load_model
+from abhm_cli.locking import is_lock_file
 from tests.faults import child, error_line, invoke, listing
 
 pytestmark = pytest.mark.slow
@@ -28,8 +29,8 @@ PREDICT_FILES = ["map.png", "map_colour.png", "map_hinges.png", "map_nav2.pgm", 
 
 
 def ours(directory: Path) -> list[str]:
-    """What abhm left that is not a temporary (those a later run clears)."""
-    return [name for name in listing(directory) if not is_temporary(name) and name != ".abhm.lock"]
+    """What abhm left that is not a temporary or a lock file (those a later run clears)."""
+    return [name for name in listing(directory) if not is_temporary(name) and not is_lock_file(name)]
 
 
 def posterior(path: Path) -> dict[str, np.ndarray]:

@@ -119,6 +119,18 @@ def test_points_and_samples_hold_their_csv(fault_model: Path, fault_world: Path,
     assert listing(tmp_path) == ["out.csv", "points.csv"]
 
 
+def test_the_locks_of_a_killed_writer_are_taken_over(fault_model: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    first = child("predict", fault_model, "-o", out / "map", "--resolution", "0.004")
+    wait_for_lock(out, first)
+    first.kill()
+    first.communicate(timeout=60)
+    assert locks(out)  # the kernel dropped the flocks; the files stay
+    result = invoke("predict", fault_model, "-o", out / "map", "--resolution", "0.1")
+    assert result.exit_code == 0, result.output
+    assert listing(out) == PREDICT_FILES  # and the killed run's lock files and temporaries are gone
+
+
 def test_the_output_locks_go_with_a_failed_run(fault_model: Path, tmp_path: Path) -> None:
     out = tmp_path / "new" / "report"
     result = invoke("evaluate", fault_model, tmp_path / "missing.log", "-o", out)
