@@ -1,6 +1,7 @@
 """The ``abhm`` command line: parse options, call the pipeline, map errors to exit codes.
 
-Exit codes: 0 ok, 1 other failure, 2 usage error, 3 bad input, 130 interrupted (checkpoint written).
+Exit codes: 0 ok, 1 other failure, 2 usage error, 3 bad input; interrupted (checkpoint written):
+130 by Ctrl-C, 143 by SIGTERM, 129 by SIGHUP (128 + the signal, abhm_cli.interrupts).
 
 Over 400 lines: one click command per abhm command (build, samples, predict, evaluate, simulate,
 inspect, config), each declaring its options, calling one library function and printing what it
@@ -15,6 +16,7 @@ import functools
 import json
 import math
 import os
+import resource
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -32,56 +34,149 @@ from abhm_cli.errors import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, AbhmErr
                              UsageError)
 
 
+def _say(message: str) -> None:
+    """A message on stderr; a terminal that is gone (SIGHUP: writes fail with EIO) changes nothing."""
+    try:
+        click.echo(message, err=True)
+    except (OSError, ValueError):
+        pass
+
+
 def _fail(message: str, code: int) -> None:
-    click.echo(f"Error: {message}", err=True)
+    _say(f"Error: {message}")
     sys.exit(code)
 
 
 def _interrupted() -> None:
-    interrupts.exiting()  # a second Ctrl-C while we leave changes nothing
-    _fail("interrupted", EXIT_INTERRUPTED)
+    interrupts.exiting()  # a second signal while we leave changes nothing
+    _fail("interrupted", interrupts.exit_code())
 
 
-def handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
-    """One place that turns exceptions into a one-line message and a documented exit code."""
+def _exit_code(exc: AbhmError) -> int:
+    """An interrupted command exits with the code of the signal that stopped it (130, 143, 129)."""
+    return interrupts.exit_code() if exc.exit_code == EXIT_INTERRUPTED else exc.exit_code
+
+
+def handle_errors(command: Callable[..., Any] | None = None, *,
+                  loads_torch: bool = True) -> Any:
+    """One place that turns exceptions into a one-line message and a documented exit code.
+    ``loads_torch``: the command loads torch, so an address-space limit it cannot load under is
+    refused first (``_require_address_space``)."""
+    if command is None:
+        return functools.partial(handle_errors, loads_torch=loads_torch)
 
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
+            if loads_torch:
+                _require_address_space()
             return command(*args, **kwargs)
         except TrainingInterrupted as exc:
             interrupts.exiting()
-            click.echo(exc.line(), err=True)
-            sys.exit(exc.exit_code)
+            _say(exc.line())
+            sys.exit(_exit_code(exc))
         except AbhmError as exc:
-            _fail(exc.line(), exc.exit_code)
+            _fail(exc.line(), _exit_code(exc))
         except KeyboardInterrupt:
             _interrupted()
         except click.ClickException as exc:  # e.g. click.BadParameter raised inside a command: usage
             _fail(exc.format_message(), exc.exit_code if exc.exit_code != 1 else EXIT_USAGE)
-        except MemoryError:
-            _fail("out of memory (set ABHM_MEMORY_LIMIT to what this machine can spare, or reduce the "
-                  "problem: coarser resolution, smaller bounds)", EXIT_FAILURE)
-        except OSError as exc:
-            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-                what = "the disk is full (no space left on device)"
-            elif isinstance(exc, PermissionError):
-                what = "permission denied"
-            else:
-                what = exc.strerror or str(exc)
-            _fail(f"{where}{what}", EXIT_FAILURE)
         except Exception as exc:  # the last line of defence against tracebacks (re-raised with ABHM_DEBUG)
-            if os.environ.get("ABHM_DEBUG"):
-                raise
-            _fail(f"internal error: {exc.__class__.__name__}: {exc} (set ABHM_DEBUG=1 for a traceback)", EXIT_FAILURE)
+            message = _failure(exc)
+            if message is None:
+                if os.environ.get("ABHM_DEBUG"):
+                    raise
+                message = f"internal error: {exc.__class__.__name__}: {exc} (set ABHM_DEBUG=1 for a traceback)"
+            _fail(message, EXIT_FAILURE)
 
     return wrapper
 
 
+def _failure(exc: Exception) -> str | None:
+    """The message of an exception that is not abhm's own but has a known cause (exit code 1)."""
+    unloadable = _load_failure(exc)
+    if unloadable is not None:
+        return unloadable
+    # torch's allocator reports a failed allocation as a RuntimeError.
+    if isinstance(exc, MemoryError) or (isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc)):
+        return ("out of memory (set ABHM_MEMORY_LIMIT to what this machine can spare, or reduce the problem: "
+                f"coarser resolution, smaller bounds){_limit_note()}")
+    if isinstance(exc, OSError):
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            what = "the disk is full (no space left on device)"
+        elif isinstance(exc, PermissionError):
+            what = "permission denied"
+        else:
+            what = exc.strerror or str(exc)
+        return f"{where}{what}"
+    return None
+
+
+# -- torch under a limit on the address space (ulimit -v, RLIMIT_AS) ----------------------------------
+# Loading torch maps about 600 MB of libraries (measured: torch, numpy and Pillow load under a limit of
+# 645 MB, not under 635 MB; a small build needs about 800 MB). Below that the loader fails in ways
+# Python cannot always catch (glibc or OpenBLAS abort the process when thread-local data cannot be
+# mapped), so a command that loads torch first checks the limit, and a library that still cannot be
+# mapped above it gives the same one line (exit 1).
+MIN_ADDRESS_SPACE = 640 << 20
+_NO_MEMORY = ("failed to map segment", "cannot allocate memory", "cannot map zero-fill pages")
+
+
+def _address_space_limit() -> int | None:
+    """The soft ``RLIMIT_AS`` in bytes, None when unlimited."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    return None if soft == resource.RLIM_INFINITY else soft
+
+
+def _megabytes(count: int) -> str:
+    return f"{count / (1 << 20):.0f} MB"
+
+
+def _limit_note() -> str:
+    limit = _address_space_limit()
+    return "" if limit is None else f"; the address-space limit (ulimit -v) is {_megabytes(limit)}"
+
+
+def _too_low(limit: int | None) -> str:
+    if limit is None:
+        return "not enough memory to map it"
+    return (f"the address-space limit (ulimit -v) of {_megabytes(limit)} is too low: torch needs at least "
+            f"{_megabytes(MIN_ADDRESS_SPACE)}, a small map about 1 GB; raise it (ulimit -v unlimited)")
+
+
+def _require_address_space() -> None:
+    limit = _address_space_limit()
+    if limit is not None and limit < MIN_ADDRESS_SPACE:
+        _fail(f"cannot load torch: {_too_low(limit)}", EXIT_FAILURE)
+
+
+def _during_import(exc: BaseException) -> bool:
+    tb = exc.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _load_failure(exc: BaseException) -> str | None:
+    """The message of a library that could not be loaded for lack of memory (an ImportError or a
+    loader's OSError saying so, a MemoryError while importing), else None."""
+    text = str(exc)
+    if isinstance(exc, MemoryError):
+        lacking = _during_import(exc)
+    else:
+        lacking = any(what in text.lower() for what in _NO_MEMORY) and (
+            isinstance(exc, ImportError) or (isinstance(exc, OSError) and _during_import(exc)))
+    if not lacking:
+        return None
+    return f"cannot load a native library{f' ({text})' if text else ''}: {_too_low(_address_space_limit())}"
+
+
 class AbhmGroup(click.Group):
-    """The command group: the SIGINT policy of abhm_cli.interrupts for the whole run, and a Ctrl-C
-    outside a command's own handling (while click parses) still exits 130, never by the signal."""
+    """The command group: the signal policy of abhm_cli.interrupts for the whole run, and a signal
+    outside a command's own handling (while click parses) still exits 130 / 143 / 129, never by it."""
 
     def main(self, *args: Any, **kwargs: Any) -> Any:
         with interrupts.installed():
@@ -98,7 +193,7 @@ class AbhmGroup(click.Group):
 
 
 def _info(message: str) -> None:
-    click.echo(message, err=True)
+    _say(message)
 
 
 def _warn(message: str) -> None:
@@ -269,7 +364,7 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
     """
     from abhm_cli import model_file
     from abhm_cli import predict as prediction
-    from abhm_cli.atomic import check_writable
+    from abhm_cli.atomic import claimed
     from abhm_cli.publish import MapRule
 
     # Options first, before any input is read.
@@ -282,18 +377,20 @@ def predict(model_path: Path, out: Path, resolution: float, bounds: str | None, 
         raise UsageError("-o", "'-' (stdout) needs --points: a raster is several files; give a prefix")
     if as_json and is_stdio(out):
         raise UsageError("--json", "and -o - would both write to stdout; write the CSV to a file")
-    if points_file is not None and not is_stdio(out):
-        check_writable(out, force)
-    if points_file is not None and not is_stdio(points_file) and not points_file.exists():
-        raise InputError(points_file, "no such file")  # before the model is loaded
-    loaded = model_file.open_model(model_path)
-    settings = loaded.map_settings(config, flags, labels=FLAG_NAMES)
-    rule = MapRule.from_settings(settings.map)
-    for warning in model_file.map_warnings(loaded, rule):
-        _warn(warning)
+    # A CSV is claimed (checked, and locked against other writers) before the model is loaded; a
+    # raster's files by predict_raster.
+    with claimed([out] if points_file is not None and not is_stdio(out) else [], force, "predict"):
+        if points_file is not None and not is_stdio(points_file) and not points_file.exists():
+            raise InputError(points_file, "no such file")  # before the model is loaded
+        loaded = model_file.open_model(model_path)
+        settings = loaded.map_settings(config, flags, labels=FLAG_NAMES)
+        rule = MapRule.from_settings(settings.map)
+        for warning in model_file.map_warnings(loaded, rule):
+            _warn(warning)
+        if points_file is not None:
+            answered = prediction.predict_query_points(loaded, sys.stdin if is_stdio(points_file) else points_file,
+                                                       sys.stdout if is_stdio(out) else out, rule)
     if points_file is not None:
-        answered = prediction.predict_query_points(loaded, sys.stdin if is_stdio(points_file) else points_file,
-                                                   sys.stdout if is_stdio(out) else out, rule)
         _info(f"{answered.points} points, {answered.known} known, {answered.points - answered.known} unknown")
         if as_json:
             _json_out(answered.summary(str(out)))
@@ -419,7 +516,7 @@ def simulate(out: Path, log_format: str | None, message: str, world: str, width:
 @click.option("--config", type=click.Path(path_type=Path), help=CONFIG_HELP)
 @tile_options  # hook: tiles (issue 11)
 @ros_options
-@handle_errors
+@handle_errors(loads_torch=False)
 def inspect(logs: tuple[Path, ...], as_json: bool, strict: bool, config: Path | None, **ros: Any) -> None:
     """What is in LOGS for mapping: topics, scan geometry, frames, the poses build would use, warnings."""
     from abhm_cli import inspection
@@ -438,7 +535,7 @@ def inspect(logs: tuple[Path, ...], as_json: bool, strict: bool, config: Path | 
 @click.option("--defaults", is_flag=True, help="Every setting with its built-in default (no --config, no ABHM_*).")
 @click.option("--config", type=click.Path(path_type=Path),
               help="YAML settings file to resolve over the defaults (and under the ABHM_* environment).")
-@handle_errors
+@handle_errors(loads_torch=False)
 def config_command(defaults: bool, config: Path | None) -> None:
     """Print every setting with its meaning and range, as a YAML file --config accepts: the defaults,
     or the effective settings (defaults < --config FILE < ABHM_* environment)."""
@@ -448,11 +545,13 @@ def config_command(defaults: bool, config: Path | None) -> None:
 
 
 def run() -> None:
-    """The console entry point (``abhm``, ``python -m abhm_cli``): the SIGINT policy holds for the
-    whole process, so a Ctrl-C at any moment after start-up ends it with exit 130 or lets it
-    finish, never by the signal. The command's exit code is final: the process then leaves with
-    ``os._exit``, so no late Ctrl-C during interpreter shutdown (which hands SIGINT back to the
-    default action) can turn it into death by the signal. Every output is committed by then."""
+    """The command line, as the entry point (``abhm``, ``python -m abhm_cli``: abhm_cli.__main__)
+    runs it once the signal policy is installed: it holds for the whole process, so a Ctrl-C,
+    SIGTERM or SIGHUP at any moment after start-up ends it with exit 130, 143 or 129 or lets it
+    finish, never by the signal. The command's exit code is final: the
+    process then leaves with ``os._exit``, so no late signal during interpreter shutdown (which
+    hands the signals back to their default action) can turn it into death by the signal. Every
+    output is committed by then."""
     interrupts.install_for_process()
     code: int = 0
     try:
@@ -463,8 +562,8 @@ def run() -> None:
             click.echo(exc.code, err=True)
     except KeyboardInterrupt:
         interrupts.ignore_from_now()
-        click.echo("Error: interrupted", err=True)
-        code = EXIT_INTERRUPTED
+        _say("Error: interrupted")
+        code = interrupts.exit_code()
     finally:
         interrupts.ignore_from_now()
     for stream in (sys.stdout, sys.stderr):
