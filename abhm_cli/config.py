@@ -231,11 +231,14 @@ class Settings:
         spacing = self.model.hinge_spacing
         lengthscale = self.model.priors.lengthscale if self.model.priors.lengthscale is not None \
             else LENGTHSCALE_PER_SPACING * spacing
-        radius = self.model.cutoff * max([lengthscale, *self.model.aggregation_lengthscales])
+        # the kernel radius, as model/build.py makes it: aggregated kernels are cut at their largest lengthscale
+        aggregated = self.model.aggregation_lengthscales
+        radius = self.model.cutoff * (max(aggregated) if aggregated else lengthscale)
         if radius < spacing / 2:
             raise UsageError(source, f"model.cutoff x lengthscale (the kernel radius, {radius:.3g} m) must reach half "
                                      f"the hinge spacing ({spacing / 2:g} m), or the map has holes between hinges: "
-                                     f"raise model.cutoff or model.priors.lengthscale")
+                                     "raise model.cutoff or " + ("model.aggregation_lengthscales" if aggregated
+                                                                 else "model.priors.lengthscale"))
         parse_holdout(self.holdout.spec, source)
         self.ros.validate(source)
         self.input.validate(source, label)
@@ -255,12 +258,28 @@ class Settings:
 # The prior lengthscale's default is this many hinge spacings (model/priors.py uses the same value).
 LENGTHSCALE_PER_SPACING = 0.7
 MAX_SEED = 2**63 - 1
+# The ranges below are what training can use, each derived from a limit it meets (README, Reliability):
+# Lengths (m): no sample lies more than 100 km from the origin (inputs.MAX_COORDINATE), so no length
+# past that measures anything in a map; and float32 coordinates, the map's, keep 8 mm steps at 100 km
+# (1 mm at 8 km): a kernel, a cell or a spacing below a millimetre cannot be placed.
+MIN_LENGTH = 1e-3
+MAX_LENGTH = 1e5
+MAX_COUNT = 2**63 - 1           # counts are int64 in numpy / torch
+MAX_ITERATIONS = 10**8          # the loss history keeps a row every 10 steps, at most 10^7 (model-npz.md)
+MAX_KERNELS = 32                # kernels aggregated per hinge: each multiplies a step's work (the paper uses 3)
+MAX_LEARNING_RATE = 1.0         # Adam moves a parameter by about this a step: a weight, a log gamma, a spacing
+MIN_LEARNING_RATE = 1e-12       # a step this small moves no float32 parameter (and its decay stays > 0)
+MAX_WEIGHT_MEAN = 1e3           # a logit past +-17 is already 0 or 1 in float32; training stops weights at 10^6
+MIN_WEIGHT_VAR, MAX_WEIGHT_VAR = 1e-6, 1e12  # weight std from 1e-3 to 10^6, where training stops them
+MIN_GAMMA_SHAPE, MAX_GAMMA_SHAPE = 1e-3, 1e6  # its Gamma rate stays a normal float32; 1e6 pins the lengthscale
+MIN_RESOLUTION = MIN_LENGTH     # observation record: 2^30 cells of a millimetre reach past 100 km
 
 
 @dataclass(frozen=True)
 class Rule:
     """The range of one setting: ``low <= v`` (``low < v`` with ``open_low``), ``v <= high``, or one
-    of ``choices``; None is allowed only where ``optional``; lists are checked element by element."""
+    of ``choices``; None is allowed only where ``optional``, 0 besides the range where ``or_zero``;
+    lists are checked element by element, and hold at most ``max_items``."""
 
     low: float | None = None
     high: float | None = None
@@ -271,12 +290,16 @@ class Rule:
     text: str = ""   # how the range reads in a message, when not "> low and <= high"
     words: tuple[str, ...] = ()   # a text setting: these words, or a number in the range (tiles.size "auto")
     pattern: str = ""             # a text setting: must match this regular expression (tiles.scheduler)
+    or_zero: bool = False         # 0 is allowed too (model.surface_spacing: 0 for none)
+    max_items: int | None = None  # a list setting: at most this many items
 
     def check(self, dotted: str, value: Any, source: str | None) -> None:
         if value is None:
             if not self.optional:
                 raise UsageError(source, f"{dotted} must be set")
             return
+        if isinstance(value, list) and self.max_items is not None and len(value) > self.max_items:
+            raise UsageError(source, f"{dotted} must hold at most {self.max_items} values, not {len(value)}")
         for item in value if isinstance(value, list) else [value]:
             given = item
             if self.choices:
@@ -294,10 +317,12 @@ class Rule:
                     raise UsageError(source, f"{dotted} must be {self.describe()}, not {given!r}")
             if isinstance(item, float) and not math.isfinite(item):
                 raise UsageError(source, f"{dotted} must be a finite number, not {item!r}")
+            if self.or_zero and item == 0:
+                continue
             too_low = self.low is not None and (item <= self.low if self.open_low else item < self.low)
             too_high = self.high is not None and (item >= self.high if self.open_high else item > self.high)
             if too_low or too_high:
-                raise UsageError(source, f"{dotted} must be {self.describe()}, not {given!r}")
+                raise UsageError(source, f"{dotted} must be {self.describe()}, not {_brief(given)}")
 
     def describe(self) -> str:
         if self.text:
@@ -305,38 +330,54 @@ class Rule:
         low = "" if self.low is None else f"{'>' if self.open_low else '>='} {self.low:g}"
         high = "" if self.high is None else f"{'<' if self.open_high else '<='} {self.high:g}"
         numbers = " and ".join(p for p in (low, high) if p)
+        if self.or_zero:
+            numbers = f"0 or {numbers}"
+        if self.max_items is not None:
+            numbers = f"at most {self.max_items} values, each {numbers}"
         return " or ".join([f"a number {numbers}", *(repr(w) for w in self.words)]) if self.words else numbers
 
 
-POSITIVE = Rule(low=0, open_low=True)
-NOT_NEGATIVE = Rule(low=0)
+def _brief(value: Any) -> str:
+    """A value as a message shows it: an integer of hundreds of digits is not written out."""
+    text = repr(value)
+    return text if len(text) <= 24 else f"{value:.4g}" if isinstance(value, (int, float)) else text[:21] + "..."
+
+
+LENGTH = Rule(low=0, open_low=True, high=MAX_LENGTH)          # (0, 100 km]
+DISTANCE = Rule(low=0, high=MAX_LENGTH)                       # [0, 100 km]
+SPACING = Rule(low=MIN_LENGTH, high=MAX_LENGTH)               # [1 mm, 100 km]
+COUNT = Rule(low=1, high=MAX_COUNT, text="an integer in [1, 2**63 - 1]")
 RULES: dict[str, Rule] = {
     "input.flaser_angles": Rule(choices=("auto", "ramos-ott", "inclusive")),
     "input.flaser_fov_deg": Rule(low=0, open_low=True, high=360),
-    "samples.max_range": POSITIVE,
+    "ros.cloud_z_min": Rule(low=-MAX_LENGTH, high=MAX_LENGTH),
+    "ros.cloud_z_max": Rule(low=-MAX_LENGTH, high=MAX_LENGTH),
+    "samples.max_range": LENGTH,
     "samples.free_per_metre": Rule(low=0, high=1000),  # a free point every millimetre at most
-    "samples.hit_margin": NOT_NEGATIVE,
-    "samples.no_return_free_cap": NOT_NEGATIVE,
+    "samples.hit_margin": DISTANCE,
+    "samples.no_return_free_cap": DISTANCE,
     "samples.min_free_per_beam": Rule(low=0, high=1_000_000),
-    "model.hinge_spacing": POSITIVE,
+    "model.hinge_spacing": SPACING,
     "model.placement": Rule(choices=PLACEMENTS),
-    "model.surface_spacing": NOT_NEGATIVE,
-    "model.surface_min_scans": Rule(low=1),
-    "model.aggregation_lengthscales": POSITIVE,
+    "model.surface_spacing": Rule(low=MIN_LENGTH, high=MAX_LENGTH, or_zero=True),
+    "model.surface_min_scans": COUNT,
+    "model.aggregation_lengthscales": Rule(low=MIN_LENGTH, high=MAX_LENGTH, max_items=MAX_KERNELS),
     "model.cutoff": Rule(low=0, open_low=True, high=10),  # exp(-50): nothing is left beyond 10 lengthscales
-    "model.bounds_margin": NOT_NEGATIVE,
-    "model.priors.weight_var": POSITIVE,
-    "model.priors.lengthscale": Rule(low=0, open_low=True, optional=True),
-    "model.priors.gamma_shape": POSITIVE,
-    "model.priors.position_var": Rule(low=0, open_low=True, optional=True),
-    "train.iterations": Rule(low=0, optional=True),
-    "train.batch_size": Rule(low=1),
-    "train.learning_rate": POSITIVE,
-    "train.checkpoint_every": Rule(low=1),
+    "model.bounds_margin": DISTANCE,
+    "model.priors.weight_mean": Rule(low=-MAX_WEIGHT_MEAN, high=MAX_WEIGHT_MEAN),
+    "model.priors.weight_var": Rule(low=MIN_WEIGHT_VAR, high=MAX_WEIGHT_VAR),
+    "model.priors.lengthscale": Rule(low=MIN_LENGTH, high=MAX_LENGTH, optional=True),
+    "model.priors.gamma_shape": Rule(low=MIN_GAMMA_SHAPE, high=MAX_GAMMA_SHAPE),
+    # a position std from a millimetre to 100 km
+    "model.priors.position_var": Rule(low=MIN_LENGTH**2, high=MAX_LENGTH**2, optional=True),
+    "train.iterations": Rule(low=0, high=MAX_ITERATIONS, optional=True),
+    "train.batch_size": COUNT,
+    "train.learning_rate": Rule(low=MIN_LEARNING_RATE, high=MAX_LEARNING_RATE),
+    "train.checkpoint_every": COUNT,
     "train.warmup_fraction": Rule(low=0, high=1),
     "train.seed": Rule(low=0, high=MAX_SEED, text="an integer in [0, 2**63 - 1]"),
     "train.threads": Rule(low=0, high=1024, text="an integer in [0, 1024] (0: torch's default)"),
-    "observation.resolution": Rule(low=0, open_low=True, high=10),
+    "observation.resolution": Rule(low=MIN_RESOLUTION, high=10),
     "map.occupied_thresh": Rule(low=0, high=1, open_low=True, open_high=True),
     "map.free_thresh": Rule(low=0, high=1, open_low=True, open_high=True),
     "map.min_observed_fraction": Rule(low=0, high=1),
@@ -360,7 +401,9 @@ HELP: dict[str, str] = {
     "samples.hit_margin": "free samples stop this far (m) before the hit",
     "samples.no_return_free_cap": "a no-return beam gives free samples (and observes cells) up to this distance (m)",
     "samples.min_free_per_beam": "free samples per beam at least",
-    "model.hinge_spacing": "metres between hinges at initialisation",
+    "model.hinge_spacing": "metres between hinges at initialisation (lengths: at least a millimetre, which float32 "
+                           "coordinates still resolve, and at most 100 km, the farthest a sample may lie from the "
+                           "origin)",
     "model.placement": "initial hinge placement: data puts hinges only where the samples are (open-space cells "
                        "the beams reached, surface hinges at the hits); the others fill the bounding box",
     "model.surface_spacing": "data placement: one surface hinge per cell of this size (m) holding hits (0: none)",
@@ -368,21 +411,26 @@ HELP: dict[str, str] = {
     "model.learn_positions": "learn the hinge positions (false: the stationary variant)",
     "model.learn_lengthscales": "learn the lengthscales (false: fixed at the prior mode)",
     "model.aggregation_lengthscales": "kernel aggregation: fixed lengthscales (m) on every hinge; empty: one learned "
-                                      "kernel per hinge (ABHM)",
+                                      "kernel per hinge (ABHM); each kernel multiplies the work of a step",
     "model.cutoff": "kernels are truncated beyond cutoff x the largest lengthscale on either axis",
     "model.bounds_margin": "metres added around the samples' extent when placing hinges",
-    "model.priors.weight_mean": "prior mean of every weight",
-    "model.priors.weight_var": "prior variance of every weight",
+    "model.priors.weight_mean": "prior mean of every weight (a logit beyond +-17 is already 0 or 1 in float32)",
+    "model.priors.weight_var": "prior variance of every weight (a std of 1e-3 to 10^6, the weight at which training "
+                                "stops as diverged)",
     "model.priors.lengthscale": "prior mode of the lengthscale (m; null: 0.7 x the hinge spacing)",
-    "model.priors.gamma_shape": "shape alpha of the Gamma prior on gamma = 1/(2 l^2)",
+    "model.priors.gamma_shape": "shape alpha of the Gamma prior on gamma = 1/(2 l^2) (its rate stays a normal float32; "
+                                 "10^6 pins the lengthscale to 0.1 %)",
     "model.priors.position_var": "variance of the hinge position prior (m^2; null: the hinge spacing squared)",
-    "train.iterations": "SVI steps (null: at least 1000 and 10 passes over the training samples)",
+    "train.iterations": "SVI steps (null: at least 1000 and 10 passes over the training samples; at most 10^8, the "
+                        "loss history a model file holds)",
     "train.batch_size": "training points per step",
-    "train.learning_rate": "Adam's learning rate at the start (it decays to a tenth over the run)",
+    "train.learning_rate": "Adam's learning rate at the start (it decays to a tenth over the run); about what a step "
+                           "moves a weight, a log lengthscale or a position (in hinge spacings) by",
     "train.checkpoint_every": "steps between checkpoints",
     "train.warmup_fraction": "share of the steps that fit the weights only, before positions and lengthscales learn",
     "train.seed": "seed of samples, split, hinge placement and training",
-    "train.threads": "torch CPU threads (0: one, with a second core preparing the next batch)",
+    "train.threads": "torch CPU threads (0: one, with a second core preparing the next batch; more than the CPUs "
+                     "this process may use run as many as it may)",
     "holdout.spec": "none, or blocks:PCT:LEN: hold out PCT of the scans as random blocks of LEN consecutive scans",
     "tiles.size": "build: square tiles of this many metres, each its own ABHM on a Dask cluster, or auto (from a "
                   "memory estimate); null: one model over all the data",
@@ -394,7 +442,8 @@ HELP: dict[str, str] = {
                             "(or turned)",
     "keyframes.min_rotation_deg": "... or turned this many degrees (0 and 0: every scan is kept)",
     "observation.resolution": "build: cell side (m) of the record of the cells the training beams observed, "
-                              "stored in the model and read at any output resolution",
+                              "stored in the model and read at any output resolution (2^30 cells of at least a "
+                              "millimetre reach the 100 km samples may lie from the origin)",
     "map.occupied_thresh": "predict / evaluate: p >= this reads occupied (a trinary YAML always says nav2's 0.65)",
     "map.free_thresh": "predict / evaluate: p <= this reads free where known (a trinary YAML always says 0.196)",
     "map.min_observed_fraction": "predict / evaluate: a cell is known when at least this share of its area was "
@@ -573,7 +622,14 @@ def _merge(target: Any, data: Mapping[str, Any], source: str, prefix: str, store
         if dataclasses.is_dataclass(current):
             _merge(current, value, source, prefix=f"{where}.", stored=stored)
         else:
-            setattr(target, key, _coerce(value, _field_type(target, key), f"{source}: {where}"))
+            try:
+                setattr(target, key, _coerce(value, _field_type(target, key), f"{source}: {where}"))
+            except UsageError as exc:
+                rule = RULES.get(where)
+                if rule is None:
+                    raise
+                allowed = f"one of {', '.join(rule.choices)}" if rule.choices else rule.describe()
+                raise UsageError(exc.path, f"{exc.message}; it must be {allowed}") from None
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:

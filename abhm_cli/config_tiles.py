@@ -51,14 +51,16 @@ class KeyframeSettings:
 
 
 # The ranges of these settings, as keyword arguments of ``config.Rule`` (config.py builds the rules).
+# Lengths stop at 100 km, the farthest a sample lies from the origin (config.MAX_LENGTH): a tile of
+# 200 km holds all of any map; a timeout of a day is longer than any start-up.
 TILE_RULES: dict[str, dict[str, Any]] = {
-    "tiles.size": {"low": 0, "open_low": True, "optional": True, "words": (AUTO,)},
-    "tiles.margin": {"low": 0, "open_low": True, "optional": True},
+    "tiles.size": {"low": 0, "open_low": True, "high": 2e5, "optional": True, "words": (AUTO,)},
+    "tiles.margin": {"low": 0, "open_low": True, "high": 1e5, "optional": True},
     "tiles.scheduler": {"optional": True, "pattern": r"(tcp|tls|inproc|ucx|ws|wss)://\S+",
                         "text": "a scheduler address like tcp://HOST:PORT"},
     "tiles.workers": {"low": 0, "high": 4096, "text": "an integer in [0, 4096] (0: one per core)"},
-    "tiles.connect_timeout": {"low": 0, "open_low": True},
-    "keyframes.min_travel": {"low": 0},
+    "tiles.connect_timeout": {"low": 0, "open_low": True, "high": 86400},
+    "keyframes.min_travel": {"low": 0, "high": 1e5},
     "keyframes.min_rotation_deg": {"low": 0, "high": 180},
 }
 

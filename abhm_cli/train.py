@@ -410,8 +410,9 @@ class Trainer:
         thread alone, 14.2 with two); results are the same either way.
         ``prefetch``: whether to use that second thread (None: when there are two cores or more; a tiled
         build's workers, one core each, do not: abhm_cli/distributed.py)."""
-        cores = os.cpu_count() or 1
-        threads = self.settings.threads or (1 if cores > 1 else 0)
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        # more threads than the CPUs this process may use (a batch scheduler's allotment) only contend
+        threads = min(self.settings.threads, cores) if self.settings.threads else (1 if cores > 1 else 0)
         previous = torch.get_num_threads()
         if threads:
             torch.set_num_threads(threads)

@@ -37,79 +37,90 @@ ros:
   typestore: ros2_humble
   # ROS: per-beam poses from time_increment.
   deskew: false
-  # PointCloud2: lowest height kept in the 2D slice (m).
+  # PointCloud2: lowest height kept in the 2D slice (m). (>= -100000 and <= 100000)
   cloud_z_min: -0.1
-  # PointCloud2: highest height kept (m).
+  # PointCloud2: highest height kept (m). (>= -100000 and <= 100000)
   cloud_z_max: 0.1
   # PointCloud2: frame the height band is applied in.
   cloud_frame: null
 samples:
-  # beams at or beyond this (m) are no-returns: free points only, no endpoint (> 0)
+  # beams at or beyond this (m) are no-returns: free points only, no endpoint (> 0 and <= 100000)
   max_range: 40.0
   # free training samples per metre of beam, drawn uniformly (>= 0 and <= 1000)
   free_per_metre: 0.5
-  # free samples stop this far (m) before the hit (>= 0)
+  # free samples stop this far (m) before the hit (>= 0 and <= 100000)
   hit_margin: 0.0
-  # a no-return beam gives free samples (and observes cells) up to this distance (m) (>= 0)
+  # a no-return beam gives free samples (and observes cells) up to this distance (m) (>= 0 and <=
+  #   100000)
   no_return_free_cap: 10.0
   # free samples per beam at least (>= 0 and <= 1e+06)
   min_free_per_beam: 1
 model:
-  # metres between hinges at initialisation (> 0)
+  # metres between hinges at initialisation (lengths: at least a millimetre, which float32 coordinates
+  #   still resolve, and at most 100 km, the farthest a sample may lie from the origin) (>= 0.001 and <=
+  #   100000)
   hinge_spacing: 0.35
   # initial hinge placement: data puts hinges only where the samples are (open-space cells the beams
   #   reached, surface hinges at the hits); the others fill the bounding box (one of data, grid, mc,
   #   halton, ghalton, sobol)
   placement: data
-  # data placement: one surface hinge per cell of this size (m) holding hits (0: none) (>= 0)
+  # data placement: one surface hinge per cell of this size (m) holding hits (0: none) (0 or >= 0.001
+  #   and <= 100000)
   surface_spacing: 0.1
-  # data placement: ... of at least this many scans (>= 1)
+  # data placement: ... of at least this many scans (an integer in [1, 2**63 - 1])
   surface_min_scans: 1
   # learn the hinge positions (false: the stationary variant)
   learn_positions: true
   # learn the lengthscales (false: fixed at the prior mode)
   learn_lengthscales: true
   # kernel aggregation: fixed lengthscales (m) on every hinge; empty: one learned kernel per hinge
-  #   (ABHM) (> 0)
+  #   (ABHM); each kernel multiplies the work of a step (at most 32 values, each >= 0.001 and <= 100000)
   aggregation_lengthscales: []
   # kernels are truncated beyond cutoff x the largest lengthscale on either axis (> 0 and <= 10)
   cutoff: 3.0
-  # metres added around the samples' extent when placing hinges (>= 0)
+  # metres added around the samples' extent when placing hinges (>= 0 and <= 100000)
   bounds_margin: 1.0
   priors:
-    # prior mean of every weight
+    # prior mean of every weight (a logit beyond +-17 is already 0 or 1 in float32) (>= -1000 and <=
+    #   1000)
     weight_mean: 0.0
-    # prior variance of every weight (> 0)
+    # prior variance of every weight (a std of 1e-3 to 10^6, the weight at which training stops as
+    #   diverged) (>= 1e-06 and <= 1e+12)
     weight_var: 100.0
-    # prior mode of the lengthscale (m; null: 0.7 x the hinge spacing) (> 0)
+    # prior mode of the lengthscale (m; null: 0.7 x the hinge spacing) (>= 0.001 and <= 100000)
     lengthscale: null
-    # shape alpha of the Gamma prior on gamma = 1/(2 l^2) (> 0)
+    # shape alpha of the Gamma prior on gamma = 1/(2 l^2) (its rate stays a normal float32; 10^6 pins
+    #   the lengthscale to 0.1 %) (>= 0.001 and <= 1e+06)
     gamma_shape: 2.0
-    # variance of the hinge position prior (m^2; null: the hinge spacing squared) (> 0)
+    # variance of the hinge position prior (m^2; null: the hinge spacing squared) (>= 1e-06 and <=
+    #   1e+10)
     position_var: null
 train:
-  # SVI steps (null: at least 1000 and 10 passes over the training samples) (>= 0)
+  # SVI steps (null: at least 1000 and 10 passes over the training samples; at most 10^8, the loss
+  #   history a model file holds) (>= 0 and <= 1e+08)
   iterations: null
-  # training points per step (>= 1)
+  # training points per step (an integer in [1, 2**63 - 1])
   batch_size: 4096
-  # Adam's learning rate at the start (it decays to a tenth over the run) (> 0)
+  # Adam's learning rate at the start (it decays to a tenth over the run); about what a step moves a
+  #   weight, a log lengthscale or a position (in hinge spacings) by (> 0 and <= 1)
   learning_rate: 0.05
-  # steps between checkpoints (>= 1)
+  # steps between checkpoints (an integer in [1, 2**63 - 1])
   checkpoint_every: 500
   # share of the steps that fit the weights only, before positions and lengthscales learn (>= 0 and <=
   #   1)
   warmup_fraction: 0.5
   # seed of samples, split, hinge placement and training (an integer in [0, 2**63 - 1])
   seed: 0
-  # torch CPU threads (0: one, with a second core preparing the next batch) (an integer in [0, 1024] (0:
-  #   torch's default))
+  # torch CPU threads (0: one, with a second core preparing the next batch; more than the CPUs this
+  #   process may use run as many as it may) (an integer in [0, 1024] (0: torch's default))
   threads: 0
 holdout:
   # none, or blocks:PCT:LEN: hold out PCT of the scans as random blocks of LEN consecutive scans
   spec: none
 observation:
   # build: cell side (m) of the record of the cells the training beams observed, stored in the model and
-  #   read at any output resolution (> 0 and <= 10)
+  #   read at any output resolution (2^30 cells of at least a millimetre reach the 100 km samples may
+  #   lie from the origin) (>= 0.001 and <= 10)
   resolution: 0.05
 map:
   # predict / evaluate: p >= this reads occupied (a trinary YAML always says nav2's 0.65) (> 0 and < 1)
@@ -125,9 +136,10 @@ map:
   max_variance: 0.05
 tiles:
   # build: square tiles of this many metres, each its own ABHM on a Dask cluster, or auto (from a memory
-  #   estimate); null: one model over all the data (a number > 0 or 'auto')
+  #   estimate); null: one model over all the data (a number > 0 and <= 200000 or 'auto')
   size: null
-  # build: metres of data around each tile (null: twice the kernel radius; at least the radius) (> 0)
+  # build: metres of data around each tile (null: twice the kernel radius; at least the radius) (> 0 and
+  #   <= 100000)
   margin: null
   # build: tcp://HOST:PORT of a running Dask scheduler (null: an embedded LocalCluster) (a scheduler
   #   address like tcp://HOST:PORT)
@@ -135,10 +147,11 @@ tiles:
   # build: worker processes of the embedded cluster (0: one per core) (an integer in [0, 4096] (0: one
   #   per core))
   workers: 0
-  # build: seconds to reach the scheduler (and a worker) before giving up (> 0)
+  # build: seconds to reach the scheduler (and a worker) before giving up (> 0 and <= 86400)
   connect_timeout: 10.0
 keyframes:
-  # keep a scan only when the laser moved this many metres since the last kept one (or turned) (>= 0)
+  # keep a scan only when the laser moved this many metres since the last kept one (or turned) (>= 0 and
+  #   <= 100000)
   min_travel: 0.0
   # ... or turned this many degrees (0 and 0: every scan is kept) (>= 0 and <= 180)
   min_rotation_deg: 0.0

@@ -52,13 +52,15 @@ def test_a_bounding_box_placement_that_would_not_fit_is_refused_before_allocatin
 
 
 def test_a_tiny_hinge_spacing_is_refused_with_what_to_change(fault_world: Path, tmp_path: Path) -> None:
-    # 0.1 mm cells over a scanned building: billions of swept cells, refused from the estimate
-    result = invoke("build", fault_world, "-o", tmp_path / "m", *FAULT_FAST, "--hinge-spacing", "0.0001",
-                    env={"ABHM_MEMORY_LIMIT": "512M"})
+    # 1 mm cells (the finest spacing) over a box of 240 m^2: millions of swept cells, refused from the estimate
+    config = tmp_path / "c.yaml"
+    config.write_text("model:\n  bounds_margin: 5\n")
+    result = invoke("build", fault_world, "-o", tmp_path / "m", *FAULT_FAST, "--hinge-spacing", "0.001",
+                    "--config", config, env={"ABHM_MEMORY_LIMIT": "64M"})
     assert result.exit_code == 2, result.output
     line = error_line(result)
-    assert line.startswith("Error: finding the cells the beams swept at model.hinge_spacing 0.0001 m")
-    assert "coarser model.hinge_spacing" in line and listing(tmp_path) == []
+    assert line.startswith("Error: finding the cells the beams swept at model.hinge_spacing 0.001 m")
+    assert "coarser model.hinge_spacing" in line and listing(tmp_path) == ["c.yaml"]
 
 
 def test_free_samples_beyond_one_a_millimetre_are_a_usage_error(tmp_path: Path) -> None:

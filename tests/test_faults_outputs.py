@@ -189,9 +189,11 @@ def test_force_replaces_only_abhms_files_and_a_failure_leaves_the_rest(fault_wor
     out = tmp_path / "out"
     assert invoke("build", fault_world, "-o", out, *FAULT_FAST).exit_code == 0
     (out / "notes.txt").write_text("mine")
-    config = tmp_path / "c.yaml"
-    config.write_text("train:\n  learning_rate: 1.0e+30\n")
-    result = invoke("build", fault_world, "-o", out, *FAULT_FAST, "--force", "--config", config)
+    from tests.test_faults_settings import diverging_at
+
+    with monkeypatch.context() as patch:
+        diverging_at(patch, 7)
+        result = invoke("build", fault_world, "-o", out, *FAULT_FAST, "--force")
     assert result.exit_code == 1 and "diverged" in error_line(result)
     assert listing(out) == ["notes.txt"]
     assert invoke("build", fault_world, "-o", out, *FAULT_FAST, "--force").exit_code == 0

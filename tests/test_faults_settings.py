@@ -1,26 +1,29 @@
 """Fault injection: settings and options. Every bad value is refused with exit 2 and one line naming
 the setting, before any input is read (the inputs here do not even exist: reading one would be
-exit 3), and nothing is left on disk. Also: usage errors raised inside commands, unknown ``ABHM_*``
-variables, and training that diverges."""
+exit 3), and nothing is left on disk. Every extreme finite value (1e308, 1e-300, huge integers and
+lists, the ends of each range) of every setting either builds or is refused with exit 2 naming the
+setting, never exit 1. Also: usage errors raised inside commands, unknown ``ABHM_*`` variables, and
+training that diverges."""
 
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from abhm_cli.config import RULES, Rule
+from abhm_cli.config import RULES, Rule, Settings, default_of, setting_names
 from tests.conftest import FAULT_FAST
 from tests.faults import error_line, invoke, listing
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 INT_SETTINGS = {"samples.min_free_per_beam", "model.surface_min_scans", "train.iterations", "train.batch_size",
-                "train.checkpoint_every", "train.seed", "train.threads"}
-# Numbers without a range rule: only finiteness applies.
-FREE_NUMBERS = ("model.priors.weight_mean", "ros.cloud_z_min", "ros.cloud_z_max")
+                "train.checkpoint_every", "train.seed", "train.threads", "tiles.workers"}
+# Numbers without a range rule: only finiteness applies (none: every number has a range).
+FREE_NUMBERS: tuple[str, ...] = ()
 
 
 def bad_values(dotted: str, rule: Rule) -> st.SearchStrategy:
@@ -36,6 +39,8 @@ def bad_values(dotted: str, rule: Rule) -> st.SearchStrategy:
         options.append(st.sampled_from([1.5, -0.5]))
         return st.one_of(options)
     options.append(st.sampled_from([math.nan, math.inf, -math.inf]))
+    if rule.max_items is not None:  # a list too long, of valid values
+        options.append(st.just([rule.high if rule.high is not None else 1.0] * (rule.max_items + 1)))
     if rule.low is not None:
         below = st.floats(max_value=rule.low, allow_nan=False, allow_infinity=False)
         options.append(below if rule.open_low else below.filter(lambda v: v < rule.low))
@@ -50,7 +55,7 @@ def nested(dotted: str, value: object) -> dict:
     *heads, last = dotted.split(".")
     for head in heads:
         node = node.setdefault(head, {})
-    node[last] = [value] if dotted == "model.aggregation_lengthscales" else value
+    node[last] = [value] if dotted == "model.aggregation_lengthscales" and not isinstance(value, list) else value
     return out
 
 
@@ -74,6 +79,106 @@ def test_every_bad_setting_is_exit_2_before_reading_inputs(tmp_path: Path, case:
     line = error_line(result)
     assert line.startswith("Error: ") and dotted.split(".")[-1] in line, (dotted, value, line)
     assert not out.exists()
+
+
+def test_every_number_has_a_range() -> None:
+    import typing
+
+    def numeric(dotted: str) -> bool:
+        *sections, name = dotted.split(".")
+        obj: object = Settings()
+        for section in sections:
+            obj = getattr(obj, section)
+        hint = typing.get_type_hints(type(obj))[name]
+        args = set(typing.get_args(hint)) | {hint}
+        return bool(args & {int, float, list[float]})
+
+    assert [d for d in setting_names() if numeric(d) and d not in RULES] == []
+
+
+# Extreme finite values: the largest and smallest doubles, integers past int64, long lists.
+EXTREMES: list[object] = [1e308, -1e308, 1e-300, -1e-300, 1e15, 1e-15, 10**30, 2**63, -(2**63) - 1]
+# Settings whose range ends are work the user asks for (10^8 steps; a tiled build on a Dask cluster):
+# their out-of-range extremes are generated, not the ends.
+SLOW_ENDS = {"train.iterations", "tiles.size"}
+
+
+def range_ends(dotted: str) -> list[object]:
+    """The ends of a setting's range, each just inside it."""
+    rule = RULES.get(dotted)
+    if rule is None or rule.choices or dotted in SLOW_ENDS:
+        return []
+    ends: list[object] = []
+    for bound, open_end, toward in ((rule.low, rule.open_low, math.inf), (rule.high, rule.open_high, -math.inf)):
+        if bound is None:
+            continue
+        value = math.nextafter(bound, toward) if open_end else bound
+        ends.append(int(value) if dotted in INT_SETTINGS else value)
+    if rule.max_items is not None and rule.high is not None:
+        ends.append([rule.high] * rule.max_items)
+    return ends
+
+
+def _outside(rule: Rule, dotted: str, value: object) -> bool:
+    """Whether a numeric value lies outside the rule's range (a value of the wrong type is not)."""
+    from abhm_cli.errors import UsageError
+
+    items = value if isinstance(value, list) else [value]
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items):
+        return False
+    if dotted in INT_SETTINGS and not all(float(v).is_integer() for v in items):
+        return False
+    try:
+        rule.check(dotted, value, None)
+    except UsageError:
+        return True
+    return False
+
+
+def fast_flags_without(dotted: str) -> list[str]:
+    """FAULT_FAST without the flag of ``dotted`` (a flag wins over the YAML file)."""
+    pairs = zip(FAULT_FAST[::2], FAULT_FAST[1::2])
+    return [part for flag, value in pairs if flag[2:].replace("-", "_") not in dotted for part in (flag, value)]
+
+
+@st.composite
+def extreme_setting(draw: st.DrawFn) -> tuple[str, object]:
+    dotted = draw(st.sampled_from(setting_names()))
+    values = EXTREMES + range_ends(dotted)
+    if isinstance(default_of(dotted), list):
+        values = [[v] for v in EXTREMES] + [[0.5] * 1000, [1e-300] * 30] + range_ends(dotted)
+    return dotted, draw(st.sampled_from(values))
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(extreme_setting())
+def test_extreme_values_of_every_setting_build_or_are_refused_naming_it(fault_world: Path, tmp_path: Path,
+                                                                        case: tuple[str, object]) -> None:
+    dotted, value = case
+    config = tmp_path / "extreme.yaml"
+    config.write_text(yaml.safe_dump(nested(dotted, value)))
+    out = tmp_path / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    flags = fast_flags_without(dotted)
+    result = invoke("build", fault_world, "-o", out, "--config", config, *flags, env={"ABHM_MEMORY_LIMIT": "512M"})
+    line = error_line(result) if result.exit_code else ""
+    if dotted in ("input.start", "input.end") and result.exit_code == 3:  # a window that holds no scan of the log
+        assert "no usable scans" in line and "window" in line, line
+        return
+    if dotted == "input.poses" and result.exit_code == 3:  # names a trajectory file: there is none
+        assert line == f"Error: {value}: no such file", line
+        return
+    assert result.exit_code in (0, 2), (dotted, value, result.output)
+    if result.exit_code == 2:
+        rule = RULES.get(dotted)
+        name = dotted.split(".")[-1]
+        assert line.startswith("Error: ") and (dotted in line or name in line or dotted.split(".")[0] in line), \
+            (dotted, value, line)
+        if rule is not None and not rule.choices and _outside(rule, dotted, value):
+            assert rule.describe() in line, (dotted, value, line)   # the range it must be in
+        assert not out.exists()
+    else:
+        assert (out / "model.npz").exists()
 
 
 @pytest.mark.parametrize("flags,named", [
@@ -198,19 +303,37 @@ def test_unknown_environment_variables_are_warned_naming_the_nearest(tmp_path: P
     ]
 
 
-@pytest.mark.parametrize("config,named", [
-    ("train:\n  learning_rate: 1.0e+30\n", "train.learning_rate"),
-    ("train:\n  learning_rate: 50\n", "train.learning_rate"),
+def diverging_at(monkeypatch: pytest.MonkeyPatch, step: int) -> None:
+    """Make training run away at ``step``: a weight becomes NaN, as an overflowing update makes it
+    (no learning rate in train.learning_rate's range diverges on the test world)."""
+    from abhm_cli.train import Trainer
+
+    original = Trainer.run_step
+
+    def run_step(self: Trainer) -> dict[str, float]:
+        record = original(self)
+        if self.step == step:
+            self.model.theta.data[0, 0] = math.nan
+        return record
+
+    monkeypatch.setattr(Trainer, "run_step", run_step)
+
+
+@pytest.mark.parametrize("rate,advice", [
+    ("0.05", "lower train.learning_rate (now 0.05), or check model.priors (weight_var, lengthscale, gamma_shape, "
+             "position_var)"),
+    ("0.9", "train.learning_rate 0.9 is far above the default 0.05: lower it"),
 ])
 def test_divergence_stops_training_names_the_setting_and_writes_no_model(
-        fault_world: Path, tmp_path: Path, config: str, named: str) -> None:
+        fault_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rate: str, advice: str) -> None:
     path = tmp_path / "c.yaml"
-    path.write_text(config)
+    path.write_text(f"train:\n  learning_rate: {rate}\n")
     out = tmp_path / "out"
+    diverging_at(monkeypatch, 7)
     result = invoke("build", fault_world, "-o", out, *FAULT_FAST, "--iterations", "200", "--config", path)
     assert result.exit_code == 1, result.output
-    line = error_line(result)
-    assert line.startswith("Error: training diverged at step ") and named in line and "No model was written" in line
+    assert error_line(result) == (f"Error: training diverged at step 8: weight_mean holds non-finite values; {advice}. "
+                                  "No model was written.")
     assert not out.exists()  # the failed build leaves nothing: the same command works once fixed
 
 

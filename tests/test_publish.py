@@ -53,7 +53,7 @@ def test_descriptions_name_the_tests() -> None:
     ({"map.free_thresh": 0.0}, "map.free_thresh must be > 0 and < 1"),
     ({"map.min_observed_fraction": 1.5}, "map.min_observed_fraction must be >= 0 and <= 1"),
     ({"map.max_variance": 0.3}, "map.max_variance must be > 0 and <= 0.25"),
-    ({"observation.resolution": 0.0}, "observation.resolution must be > 0"),
+    ({"observation.resolution": 0.0}, "observation.resolution must be >= 0.001 and <= 10"),
     ({"input.frame_id": "my frame"}, "input.frame_id must be a frame name without spaces"),
 ])
 def test_map_settings_are_validated(flags: dict, message: str) -> None:

@@ -147,8 +147,8 @@ def test_tile_and_keyframe_settings_are_validated() -> None:
     assert settings.tiles.enabled and settings.tiles.size_metres() == 15.0
     assert resolve_settings(None, {"tiles.size": "auto"}).tiles.size_metres() is None
     assert not Settings().tiles.enabled
-    for flags, message in (({"tiles.size": "-3"}, "tiles.size must be a number > 0 or 'auto', not '-3'"),
-                           ({"tiles.size": "big"}, "tiles.size must be a number > 0 or 'auto'"),
+    for flags, message in (({"tiles.size": "-3"}, "tiles.size must be a number > 0 and <= 200000 or 'auto', not '-3'"),
+                           ({"tiles.size": "big"}, "tiles.size must be a number > 0 and <= 200000 or 'auto'"),
                            ({"tiles.scheduler": "127.0.0.1:8786"}, "a scheduler address like tcp://HOST:PORT"),
                            ({"tiles.workers": -1}, "tiles.workers must be an integer in [0, 4096]"),
                            ({"tiles.connect_timeout": 0}, "tiles.connect_timeout must be > 0"),
