@@ -1,16 +1,19 @@
 """Memory budget: estimate before allocating, refuse what would not fit with a message saying what to change.
 
 The budget is the memory this process may use: the smaller of the memory the kernel reports as
-available (``MemAvailable``), the cgroup limit of a container (``memory.max``) and the user's
-``ABHM_MEMORY_LIMIT`` (bytes, or with a K / M / G / T suffix, e.g. ``4G``). Nothing here depends on
-the machine happening to have enough RAM: callers estimate the bytes a step will hold and call
-``require_memory`` before allocating.
+available (``MemAvailable``), the cgroup limit of a container (``memory.max``), what the process's
+resource limits leave (``ulimit -v``, RLIMIT_AS, less the address space already mapped; RLIMIT_DATA,
+less the data already allocated: what a batch scheduler sets) and the user's ``ABHM_MEMORY_LIMIT``
+(bytes, or with a K / M / G / T suffix, e.g. ``4G``). Nothing here depends on the machine happening
+to have enough RAM: callers estimate the bytes a step will hold and call ``require_memory`` before
+allocating.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import resource
 from pathlib import Path
 
 from abhm_cli.errors import AbhmError, UsageError
@@ -58,6 +61,32 @@ def _cgroup_limit() -> int | None:
     return None
 
 
+def _status_bytes(field: str) -> int | None:
+    """A size this process has, from /proc/self/status (``VmSize``, ``VmData``), in bytes."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(f"{field}:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _rlimits_left() -> list[tuple[int, str]]:
+    """What the soft RLIMIT_AS and RLIMIT_DATA leave this process: the limit less what is already
+    mapped (VmSize) or allocated (VmData); none where no limit is set."""
+    left = []
+    limits = ((resource.RLIMIT_AS, "VmSize", "ulimit -v"), (resource.RLIMIT_DATA, "VmData", "ulimit -d"))
+    for limit, used, name in limits:
+        try:
+            soft = resource.getrlimit(limit)[0]
+        except (ValueError, OSError):
+            continue
+        if soft != resource.RLIM_INFINITY and soft >= 0:
+            left.append((max(0, soft - (_status_bytes(used) or 0)), name))
+    return left
+
+
 def _physical() -> int | None:
     try:
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
@@ -65,27 +94,33 @@ def _physical() -> int | None:
         return None
 
 
-def memory_budget() -> int:
-    """Bytes this process may allocate now (see the module docstring)."""
-    candidates = [v for v in (_meminfo_available(), _cgroup_limit()) if v]
+def _budget() -> tuple[int, str]:
+    """The budget and what sets it (see the module docstring)."""
+    candidates = [(v, "free RAM") for v in (_meminfo_available(),) if v]
+    candidates += [(v, "the container's memory limit") for v in (_cgroup_limit(),) if v]
     if not candidates:
         physical = _physical()
-        candidates = [physical // 2] if physical else [4 << 30]
-    budget = min(candidates)
+        candidates = [(physical // 2 if physical else 4 << 30, "half the RAM")]
+    candidates += _rlimits_left()
     override = os.environ.get(MEMORY_LIMIT_ENV)
     if override:
         try:
-            budget = min(budget, parse_bytes(override))
+            candidates.append((parse_bytes(override), MEMORY_LIMIT_ENV))
         except ValueError as exc:
             raise UsageError(MEMORY_LIMIT_ENV, str(exc)) from None
-    return budget
+    return min(candidates, key=lambda c: c[0])
+
+
+def memory_budget() -> int:
+    """Bytes this process may allocate now (see the module docstring)."""
+    return _budget()[0]
 
 
 def require_memory(need: float, what: str, advice: str, *, path: str | Path | None = None,
                    error: type[AbhmError] = UsageError) -> None:
     """Raise ``error`` (a one-line message naming ``what``, the memory it needs, the budget and
     ``advice``) when ``need`` bytes exceed the budget."""
-    budget = memory_budget()
+    budget, source = _budget()
     if need > budget:
         raise error(path, f"{what} would need {format_bytes(need)}, more than the {format_bytes(budget)} "
-                          f"available ({MEMORY_LIMIT_ENV} or free RAM); {advice}")
+                          f"available ({source}); {advice}")

@@ -19,7 +19,6 @@ Numpy only, no I/O; the model file stores ``runs`` as ``observed_runs`` (formats
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -42,6 +41,11 @@ _LOW = np.int64(0xFFFFFFFF)
 CHUNK_ENTRIES = 1 << 20   # cell entries per vectorised traversal step
 MERGE_BYTES_PER_CELL = 24  # a merge holds the keys, their concatenation and unique's sorted copy
 BITMAP_CELLS = 1 << 26     # a box of at most this many cells (64 MB) is marked in a bitmap, not sorted
+# ``fractions``: (run, raster row) pieces spread at once (about 120 bytes each), and the float64 sums
+# it holds per raster cell of the rows asked for
+FRACTION_PIECES = 1 << 18
+FRACTION_BYTES = 120 * FRACTION_PIECES
+FRACTION_BYTES_PER_CELL = 40
 
 
 def _keys(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -309,33 +313,6 @@ class ObservationRecord:
                 "area_m2": round(self.area, 3), "rule": RULE}
 
     # -- queries -------------------------------------------------------------------------------
-    @functools.cached_property
-    def _lookup(self) -> tuple[int, int, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Run starts as int64 keys on a compact row-major index (row - first row) * stride +
-        (column - col0), with the runs' starts, lengths and the observed length before each run."""
-        runs = self.runs.astype(np.int64)
-        first_row, last_row = int(runs[:, 0].min()), int(runs[:, 0].max())
-        col0 = int(runs[:, 1].min()) - 1
-        stride = int(runs[:, 2].max()) - col0 + 1
-        keys = (runs[:, 0] - first_row) * stride + (runs[:, 1] - col0)
-        lengths = runs[:, 2] - runs[:, 1]
-        before = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        return first_row, last_row, col0, stride, keys, runs[:, 1], lengths, before
-
-    def _covered_before(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """G(row, u): the observed length (in cells) of every run in rows below ``row``, plus that of
-        row ``row`` left of the column coordinate ``u`` (a float). Differences within a row are the
-        observed length between two column coordinates, exactly."""
-        first_row, last_row, col0, stride, keys, starts, lengths, before = self._lookup
-        rows = rows.astype(np.int64)
-        rel_row = np.clip(rows - first_row, -1, last_row - first_row + 1)
-        rel_col = np.clip(np.floor(u) - col0, 0, stride - 1).astype(np.int64)
-        idx = np.searchsorted(keys, rel_row * stride + rel_col, side="right") - 1
-        safe = np.maximum(idx, 0)
-        same_row = self.runs[safe, 0].astype(np.int64) == rows
-        partial = np.clip(u - starts[safe], 0.0, lengths[safe])
-        return np.where(idx >= 0, before[safe] + np.where(same_row, partial, lengths[safe]), 0.0)
-
     def contains(self, xy: np.ndarray) -> np.ndarray:
         """(N,) bool: whether the cell holding each point is observed."""
         pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
@@ -356,9 +333,11 @@ class ObservationRecord:
 
     def fractions(self, grid: RasterGrid, rows: slice | None = None) -> np.ndarray:
         """(n_rows, W) float32: the share of each raster cell's area that is observed, for the raster
-        rows ``rows`` (all by default; row 0 is the lowest y, as every raster here). Exact: the
-        record's rows overlapping a raster row are weighted by their share of its height, and each
-        one's observed length between the raster's column edges comes from its runs."""
+        rows ``rows`` (all by default; row 0 is the lowest y, as every raster here). Exact, from the
+        runs: each run is a rectangle, cut by the raster rows it overlaps into (run, raster row) pieces
+        whose area is spread over the raster columns (partial cells at its two ends, the whole ones
+        between as a difference array). The work follows the runs and the raster's cells, never the
+        ratio of the two resolutions, and a raster row's value does not depend on ``rows``."""
         h, w = grid.shape
         r0, r1, _ = (rows or slice(0, h)).indices(h)
         out = np.zeros((max(0, r1 - r0), w), dtype=np.float32)
@@ -366,22 +345,68 @@ class ObservationRecord:
             return out
         res, cell = grid.resolution, self.resolution
         xmin, ymin = grid.origin
-        edges_u = (xmin + np.arange(w + 1) * res) / cell
-        span = int(math.ceil(res / cell)) + 1              # record rows a raster row can overlap
-        block = max(1, CHUNK_ENTRIES // (span * (w + 1)))  # raster rows per vectorised step
-        for b0 in range(r0, r1, block):
-            b1 = min(r1, b0 + block)
-            index = np.arange(b0, b1)
-            y_lo = (ymin + index * res) / cell
-            y_hi = (ymin + (index + 1) * res) / cell
-            ks = np.floor(y_lo)[:, None] + np.arange(span)[None, :]                      # (n, span)
-            weight = np.clip(np.minimum(y_hi[:, None], ks + 1) - np.maximum(y_lo[:, None], ks), 0.0, None)
-            rows_k, which = np.unique(ks, return_inverse=True)    # each record row's lengths once
-            g = self._covered_before(np.repeat(rows_k, w + 1), np.tile(edges_u, rows_k.size))
-            length = np.diff(g.reshape(rows_k.size, w + 1), axis=1)                     # (unique rows, W)
-            covered = np.einsum("ns,nsw->nw", weight, length[which.reshape(ks.shape)])   # in record cells^2
-            out[b0 - r0:b1 - r0] = np.clip(covered * (cell / res) ** 2, 0.0, 1.0)
+        # the runs in the record rows that the raster rows r0..r1 overlap (one more each side, which
+        # rounding may place in them: the same runs reach a raster row whatever rows are asked for),
+        # and within its columns
+        first = math.floor((ymin + r0 * res) / cell) - 1
+        last = math.floor((ymin + r1 * res) / cell) + 1
+        band = slice(*(int(i) for i in np.searchsorted(self.runs[:, 0], [first, last + 1])))
+        runs = self.runs[band].astype(np.int64)
+        a = (runs[:, 1] * cell - xmin) / res            # the run's column span in raster cells
+        b = (runs[:, 2] * cell - xmin) / res
+        keep = (b > 0) & (a < w)
+        runs, a, b = runs[keep], np.clip(a[keep], 0, w), np.clip(b[keep], 0, w)
+        if runs.shape[0] == 0:
+            return out
+        # raster rows each run overlaps, within r0..r1
+        lo = np.clip(np.floor((runs[:, 0] * cell - ymin) / res), r0, r1 - 1).astype(np.int64)
+        hi = np.clip(np.floor(((runs[:, 0] + 1) * cell - ymin) / res), r0, r1 - 1).astype(np.int64)
+        per_row = np.zeros(r1 - r0 + 1, dtype=np.int64)
+        np.add.at(per_row, lo - r0, 1)
+        np.add.at(per_row, hi - r0 + 1, -1)
+        ends = np.cumsum(np.cumsum(per_row[:-1]))   # pieces in the raster rows r0..r0 + i, inclusive
+        # blocks of whole raster rows of at most FRACTION_PIECES pieces (a row with more is alone, its
+        # runs in fixed chunks): every row's sums run over the same pieces in the same order. lo and
+        # hi grow with the run (the runs are sorted by row), so a block's runs are one slice.
+        block_start = r0
+        while block_start < r1:
+            before = int(ends[block_start - r0 - 1]) if block_start > r0 else 0
+            stop = max(block_start + 1, r0 + int(np.searchsorted(ends, before + FRACTION_PIECES, side="right")))
+            mine = slice(int(np.searchsorted(hi, block_start)), int(np.searchsorted(lo, stop)))
+            alone = stop - block_start == 1
+            accumulated = np.zeros((stop - block_start, w), dtype=np.float64)
+            for c0 in range(mine.start, mine.stop, FRACTION_PIECES) if alone else [mine.start]:
+                part = slice(c0, min(mine.stop, c0 + FRACTION_PIECES)) if alone else mine
+                accumulated += self._spread(runs[part], a[part], b[part], lo[part], hi[part], block_start, stop,
+                                            w, grid)
+            out[block_start - r0:stop - r0] = np.clip(accumulated, 0.0, 1.0)
+            block_start = stop
         return out
+
+    def _spread(self, runs: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                r0: int, r1: int, w: int, grid: RasterGrid) -> np.ndarray:
+        """(r1 - r0, W) float64: the observed share of each raster cell of rows r0..r1 from these runs
+        (columns ``a`` to ``b`` in raster cells, raster rows ``lo`` to ``hi``)."""
+        res, cell = grid.resolution, self.resolution
+        ymin = grid.origin[1]
+        lo, hi = np.maximum(lo, r0), np.minimum(hi, r1 - 1)
+        count = np.maximum(hi - lo + 1, 0)
+        piece = np.repeat(np.arange(runs.shape[0]), count)
+        row = np.repeat(lo, count) + (np.arange(piece.size) - np.repeat(np.cumsum(count) - count, count))
+        # the share of the raster row's height the record row covers
+        y0 = (runs[piece, 0] * cell - ymin) / res
+        height = np.clip(np.minimum(y0 + cell / res, row + 1) - np.maximum(y0, row), 0.0, 1.0)
+        left, right = a[piece], b[piece]
+        j0, j1 = np.floor(left).astype(np.int64), np.floor(right).astype(np.int64)   # j1 may be W
+        same = j0 == j1
+        flat = (row - r0) * (w + 1)
+        size = (r1 - r0) * (w + 1)
+        partial = np.bincount(flat + j0, np.where(same, right - left, j0 + 1 - left) * height, size)
+        partial += np.bincount(flat + j1, np.where(same, 0.0, right - j1) * height, size)
+        whole = np.bincount(flat + np.minimum(j0 + 1, w), np.where(same, 0.0, height), size)
+        whole -= np.bincount(flat + j1, np.where(same, 0.0, height), size)
+        shares = partial.reshape(-1, w + 1) + np.cumsum(whole.reshape(-1, w + 1), axis=1)
+        return shares[:, :w]
 
 
 @dataclass(frozen=True)

@@ -31,10 +31,10 @@ from abhm_cli.formats.csv_points import read_query_points, write_predictions
 from abhm_cli.formats.nav2 import NAV2_UNKNOWN, Nav2ImageWriter, nav2_image_path, write_nav2_yaml, yaml_thresholds
 from abhm_cli.formats.png import PngWriter
 from abhm_cli.limits import format_bytes, require_memory
-from abhm_cli.model.abhm import ABHM, GridKernels
+from abhm_cli.model.abhm import ABHM, GRID_KERNEL_ROWS, GridKernels
 from abhm_cli.model.neighbours import HingeIndex
 from abhm_cli.model_file import LoadedModel
-from abhm_cli.observation import Coverage
+from abhm_cli.observation import FRACTION_BYTES, FRACTION_BYTES_PER_CELL, Coverage
 from abhm_cli.publish import MapRule
 from abhm_cli.raster import RasterGrid
 from abhm_cli.render import NAN_RGB, UNKNOWN_GREY
@@ -201,8 +201,13 @@ def _staged(path: Path) -> Iterator[tuple[Path, BinaryIO]]:
 
 # Peak bytes per cell of a tile in flight: the model's grid evaluation (24 Gauss-Hermite nodes in
 # float32 over a column block), float64 copies and the pixels of every output; measured peak of
-# about 60 B per tile cell (benchmarks/results/predict_memory.md), with a margin.
-BYTES_PER_TILE_CELL = 128
+# about 60 B per tile cell (benchmarks/results/predict_memory.md), with a margin; and the observed
+# share of each cell (observation.FRACTION_BYTES_PER_CELL).
+BYTES_PER_TILE_CELL = 128 + FRACTION_BYTES_PER_CELL
+# Bytes of one group of hinges near a block (ABHM.grid_moments): a factor row per kernel over the
+# block's columns and rows, their squares and products (float32), whatever the hinges' density,
+# radius or kernel count; and the (run, row) pieces of the observed shares (observation.fractions).
+BLOCK_BYTES = GRID_KERNEL_ROWS * (BLOCK_COLUMNS + BLOCK_ROWS) * 4 * 6 + FRACTION_BYTES
 # Bytes a predict writes per cell (two float32 rasters; the images compress to far less).
 DISK_BYTES_PER_CELL = 8
 
@@ -220,8 +225,8 @@ def predict_raster(model: ABHM, prefix: Path, grid: RasterGrid, *, nav2_mode: st
         raise UsageError("--resolution", f"a raster of {w} x {h} cells is more than {MAX_CELLS:,}; use a coarser "
                                          f"--resolution or smaller --bounds")
     rows_per_tile = min(h, tile_rows(w))
-    require_memory(rows_per_tile * w * BYTES_PER_TILE_CELL, f"predicting a raster {w} cells wide (tiles of "
-                   f"{rows_per_tile} x {w} cells)", "use smaller --bounds or a coarser --resolution",
+    require_memory(rows_per_tile * w * BYTES_PER_TILE_CELL + BLOCK_BYTES, f"predicting a raster {w} cells wide "
+                   f"(tiles of {rows_per_tile} x {w} cells)", "use smaller --bounds or a coarser --resolution",
                    path="--resolution")
     paths = output_paths(prefix, nav2_mode)
     nav2_image_path(paths["nav2_yaml"], nav2_mode, grid.resolution, grid.origin, rule.occupied_thresh,

@@ -176,11 +176,29 @@ def require_training_memory(model: ABHM, samples: Samples) -> None:
     points = len(samples.points)
     need = BYTES_PER_SAMPLE * len(samples) + BYTES_PER_POINT * points + BYTES_PER_SEGMENT * len(samples.free)
     require_memory(need, f"training on {len(samples):,} samples", "use fewer free samples (samples.free_per_metre, "
-                   "samples.no_return_free_cap) or shorter logs (--start / --end)")
+                   "samples.min_free_per_beam, samples.no_return_free_cap) or shorter logs (--start / --end)")
     reach = model.hinge_radius * (1 + SLACK_FRACTION)
     entries = index_entries(model.position_mean.detach(), reach)
     require_memory(entries * BYTES_PER_ENTRY, f"the neighbour lists of {model.hinges:,} hinges ({entries:,} entries)",
                    "use a coarser model.hinge_spacing or a smaller model.cutoff")
+
+
+# Bytes a (point, candidate hinge) pair of a step holds: its indices, offsets and window test, the
+# prepared next batch's pairs; and per kernel of the hinge, its parameters, features and gradient
+# terms (measured: 58-62 bytes a pair and kernel at 8 and 32 aggregated kernels).
+BYTES_PER_PAIR = 144
+BYTES_PER_PAIR_KERNEL = 64
+
+
+def require_step_memory(model: ABHM, batch: int, table: HingeIndex) -> None:
+    """Refuse a training step that would not fit in memory: every point of a minibatch pairs with at
+    most ``table.width`` candidate hinges (the widest cell list of each level), each of R kernels."""
+    r = model.kernels_per_hinge
+    need = batch * table.width * (BYTES_PER_PAIR + BYTES_PER_PAIR_KERNEL * r)
+    kernels = f" x {r} kernels" if r > 1 else ""
+    require_memory(need, f"a training step ({batch:,} points x up to {table.width:,} candidate hinges{kernels})",
+                   "use a smaller train.batch_size or model.cutoff" + (", fewer or shorter "
+                   "model.aggregation_lengthscales" if r > 1 else ", or a shorter model.priors.lengthscale"))
 
 
 class _Batch(NamedTuple):
@@ -230,6 +248,7 @@ class Trainer:
         self.table_slack = self._slack()
         self._set_limits()
         self.table = self._build_lists(self.table_offsets)
+        require_step_memory(model, self.batch, self.table)
         self.rebuilds = 0
         self._pool: ThreadPoolExecutor | None = None
         self._ahead: Future[_Batch] | None = None

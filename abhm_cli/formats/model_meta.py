@@ -12,6 +12,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from abhm_cli.config import MAX_ITERATIONS, MAX_LENGTH
 from abhm_cli.model.priors import Priors
 
 SCHEMA_VERSION = 2
@@ -209,7 +210,7 @@ def check_meta(meta: Any) -> None:
     from abhm_cli.errors import AbhmError
 
     try:
-        Settings.from_dict(meta["settings"], source="settings")
+        settings = Settings.from_dict(meta["settings"], source="settings")
     except AbhmError as exc:
         raise ValueError(f"stored {exc.line()}") from None
     priors = meta["priors"]
@@ -268,3 +269,70 @@ def check_meta(meta: Any) -> None:
             raise ValueError(f"training.{key} must be an integer >= 0, not {_brief(training[key])}")
     if training.get("seconds") is not None and not (_finite(training["seconds"]) and training["seconds"] >= 0):
         raise ValueError(f"training.seconds must be a number >= 0, not {_brief(training['seconds'])}")
+    _check_against_settings(meta, settings)
+
+
+# Coordinates as the samples may reach them (inputs.MAX_COORDINATE), with float32 rounding.
+_REACH = MAX_LENGTH * (1 + 1e-6)
+
+
+def _close(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
+
+
+def _check_against_settings(meta: dict[str, Any], settings: Any) -> None:
+    """What the stored settings fix of the metadata: the priors, the kernel radius, the model's shape,
+    the steps, the observation grid, and the extent of the data (no sample lies more than 100 km from
+    the origin, the hinges are placed over it with ``model.bounds_margin``). Everything that sizes a
+    read or a raster is bounded here by the settings, which are validated (``config.RULES``)."""
+    from abhm_cli.model.priors import derive_priors
+
+    model_settings = settings.model
+    spacing = meta.get("priors_spacing", model_settings.hinge_spacing)
+    if not _close(spacing, model_settings.hinge_spacing):
+        raise ValueError(f"priors_spacing {spacing!r} is not the stored model.hinge_spacing "
+                         f"{model_settings.hinge_spacing!r}")
+    derived = derive_priors(model_settings.priors, model_settings.hinge_spacing).to_dict()
+    for key in PRIOR_KEYS:
+        if not _close(meta["priors"][key], derived[key]):
+            raise ValueError(f"priors.{key} {meta['priors'][key]!r} is not the {derived[key]!r} the stored settings "
+                             "give")
+    aggregated = model_settings.aggregation_lengthscales
+    shape = {"kernels_per_hinge": max(1, len(aggregated)), "aggregated": bool(aggregated),
+             "learn_positions": model_settings.learn_positions,
+             "learn_lengthscales": model_settings.learn_lengthscales and not aggregated}
+    for key, value in shape.items():
+        if meta["model"][key] != value:
+            raise ValueError(f"model.{key} {_brief(meta['model'][key])} is not the {value!r} the stored settings give")
+    # the largest radius a hinge can have: open-space hinges, surface ones (their spacing scales it), aggregated
+    scale = max(1.0, model_settings.surface_spacing / model_settings.hinge_spacing)
+    largest = model_settings.cutoff * max([derived["lengthscale"] * scale, *aggregated])
+    if meta["radius"] > largest * (1 + 1e-6):
+        raise ValueError(f"radius {meta['radius']!r} is more than the {largest:.6g} m the stored settings give "
+                         f"(model.cutoff x the largest lengthscale)")
+    steps = meta["training"].get("steps")
+    iterations = settings.train.iterations
+    if steps is not None and steps > (iterations if iterations is not None else MAX_ITERATIONS):
+        raise ValueError(f"training.steps {steps} is more than the stored train.iterations "
+                         f"{iterations if iterations is not None else MAX_ITERATIONS}")
+    observation = meta.get("observation")
+    if isinstance(observation, dict) and observation["resolution"] != settings.observation.resolution:
+        raise ValueError(f"observation.resolution {observation['resolution']!r} is not the stored "
+                         f"observation.resolution {settings.observation.resolution!r}")
+    margin = model_settings.bounds_margin
+    if "data_bounds" in meta:
+        data = meta["data_bounds"]
+        if any(abs(v) > _REACH for v in data):
+            raise ValueError(f"data_bounds {data} reach more than {MAX_LENGTH:g} m from the origin, where no "
+                             f"sample lies")
+        bounds = meta["bounds"]
+        tolerance = 1e-6 * (max(abs(v) for v in [*data, *bounds]) + margin) + 1e-6
+        inside = all(bounds[i] <= data[i] + tolerance and data[i + 2] <= bounds[i + 2] + tolerance for i in (0, 1))
+        near = all(bounds[i] >= data[i] - margin - tolerance and bounds[i + 2] <= data[i + 2] + margin + tolerance
+                   for i in (0, 1))
+        if not (inside and near):
+            raise ValueError(f"bounds {bounds} are not data_bounds {data} widened by the stored "
+                             f"model.bounds_margin {margin:g} m")
+    elif any(abs(v) > _REACH + margin for v in meta["bounds"]):
+        raise ValueError(f"bounds {meta['bounds']} reach more than {MAX_LENGTH:g} m (+ model.bounds_margin) from "
+                         f"the origin, where no sample lies")

@@ -72,7 +72,9 @@ def _read(npz: NpzReader, path: Path) -> tuple[dict[str, np.ndarray], ModelMeta]
     if raw["schema_version"] > SCHEMA_VERSION:
         raise InputError(path, f"model schema {raw['schema_version']} is newer than this abhm reads ({SCHEMA_VERSION})")
     meta = ModelMeta.from_dict(raw)
-    return read_arrays(npz, meta, path), meta
+    arrays = read_arrays(npz, meta, path)
+    check_extent(arrays, meta)
+    return arrays, meta
 
 
 def read_arrays(npz: NpzReader, meta: ModelMeta, path: Path, prefix: str = "") -> dict[str, np.ndarray]:
@@ -155,6 +157,24 @@ def check_model(arrays: dict[str, np.ndarray], meta: ModelMeta) -> None:
     """Raise ValueError naming what makes ``arrays`` + ``meta`` a model abhm must not use."""
     check_meta(meta.to_dict())
     check_arrays(arrays, meta)
+    check_extent(arrays, meta)
+
+
+def check_extent(arrays: dict[str, np.ndarray], meta: ModelMeta) -> None:
+    """The training data's extent (what ``predict`` rasters by default) lies where the hinges are:
+    every sample has a hinge within a spacing (data and grid placements; a random placement within
+    MAX_DRIFT spacings), so data bounds far beyond them ask for work the model cannot back. An
+    untiled model's check (a tile's hinges cover only its part of the map)."""
+    positions = arrays["prior_positions"]
+    if meta.data_bounds is None or positions.shape[0] == 0:
+        return
+    spacing = float(arrays["hinge_spacing"].max()) if "hinge_spacing" in arrays else meta.spacing_of_priors
+    pad = MAX_DRIFT * spacing + meta.radius
+    low, high = positions.min(axis=0).astype(np.float64) - pad, positions.max(axis=0).astype(np.float64) + pad
+    xmin, ymin, xmax, ymax = meta.data_bounds
+    if xmin < low[0] or ymin < low[1] or xmax > high[0] or ymax > high[1]:
+        raise ValueError(f"data_bounds {list(meta.data_bounds)} reach beyond the hinges ([{low[0]:.6g}, {low[1]:.6g}, "
+                         f"{high[0]:.6g}, {high[1]:.6g}] with {pad:.3g} m around them)")
 
 
 def check_arrays(arrays: dict[str, np.ndarray], meta: ModelMeta) -> None:
@@ -170,6 +190,56 @@ def check_arrays(arrays: dict[str, np.ndarray], meta: ModelMeta) -> None:
             raise ValueError(f"array {name!r} is {a.dtype}, the spec says {np.dtype(dtype)}")
         if len(shape) != a.ndim or any(e is not None and e != s for e, s in zip(shape, a.shape)):
             raise ValueError(f"array {name!r} has shape {a.shape}, expected {_shape_text(shape)}")
+    check_posterior(arrays, _largest_position_std(arrays, meta), meta.radius)
+    _check_hinges(arrays, meta)
+    held = arrays.get("held_out_scans")
+    if held is not None and held.size and int(held.min()) < 0:
+        raise ValueError("negative held-out scan indices")
+    if meta.observation is not None:
+        record = ObservationRecord(meta.observation.resolution, np.asarray(arrays["observed_runs"]))
+        record.validate()
+        if record.cells != meta.observation.cells:
+            raise ValueError(f"observed_runs hold {record.cells} cells, the metadata says {meta.observation.cells}")
+
+
+def _check_hinges(arrays: dict[str, np.ndarray], meta: ModelMeta) -> None:
+    """Each hinge's spacing is one the stored settings place hinges at, its radius the one that
+    spacing gives (model/build.py), and it starts inside the hinges' bounds: the radius sizes the
+    work of every prediction, so it is bounded by the settings, not by the file."""
+    model = meta.settings["model"]
+    radius = arrays.get("hinge_radius")
+    if radius is not None and radius.size and float(radius.max()) > meta.radius * (1 + 1e-6):
+        raise ValueError(f"hinge_radius reaches {float(radius.max()):.6g} m, more than the model's radius "
+                         f"{meta.radius:.6g} m")
+    spacing = arrays.get("hinge_spacing")
+    if spacing is not None and radius is not None:
+        aggregated = model["aggregation_lengthscales"]
+        allowed = {np.float32(model["hinge_spacing"])}
+        if model["placement"] == "data" and model["surface_spacing"] > 0 and not aggregated:
+            allowed.add(np.float32(model["surface_spacing"]))
+        if not np.isin(spacing, np.array(sorted(allowed), dtype=np.float32)).all():
+            raise ValueError(f"hinge_spacing holds spacings other than the stored settings' "
+                             f"{', '.join(f'{v:g}' for v in sorted(allowed))} m")
+        if aggregated:
+            expected = np.full(spacing.shape, model["cutoff"] * max(aggregated))
+        else:
+            expected = model["cutoff"] * meta.priors.lengthscale * spacing.astype(np.float64) / meta.spacing_of_priors
+        if not np.allclose(radius, expected, rtol=1e-6, atol=0.0):
+            raise ValueError("hinge_radius is not model.cutoff x each hinge's prior lengthscale (the stored settings)")
+    box = meta.bounds
+    pad = float(spacing.max()) if spacing is not None and spacing.size else meta.spacing_of_priors
+    positions = arrays["prior_positions"]
+    if positions.size and (float(positions[:, 0].min()) < box[0] - pad or float(positions[:, 1].min()) < box[1] - pad
+                           or float(positions[:, 0].max()) > box[2] + pad
+                           or float(positions[:, 1].max()) > box[3] + pad):
+        raise ValueError(f"prior_positions lie outside the hinges' bounds {list(box)}")
+
+
+def check_posterior(arrays: dict[str, np.ndarray], position_std: float, radius: float) -> None:
+    """ValueError naming what makes these posterior arrays (``POSTERIOR_ARRAYS``, with or without
+    the per-hinge ones) unusable: non-finite or runaway values, negative standard deviations,
+    collapsed lengthscales, hinges further than MAX_DRIFT x (``position_std`` + ``radius``) from
+    where they started. A model file and a checkpoint are checked alike."""
     for name in POSTERIOR_ARRAYS:
         a = arrays[name]
         if not np.all(np.isfinite(a)):
@@ -188,14 +258,6 @@ def check_arrays(arrays: dict[str, np.ndarray], meta: ModelMeta) -> None:
     if float(np.max(arrays["log_gamma_mean"], initial=0.0)) > MAX_LOG_GAMMA:
         raise ValueError(f"log_gamma_mean beyond {MAX_LOG_GAMMA:g} (lengthscales of less than 1e-17 m)")
     drift = float(np.max(np.abs(arrays["position_mean"].astype(np.float64) - arrays["prior_positions"]), initial=0.0))
-    allowed = MAX_DRIFT * (_largest_position_std(arrays, meta) + meta.radius)
+    allowed = MAX_DRIFT * (position_std + radius)
     if drift > allowed:
         raise ValueError(f"hinges moved up to {drift:.3g} m from where they started (more than {allowed:.3g} m)")
-    held = arrays.get("held_out_scans")
-    if held is not None and held.size and int(held.min()) < 0:
-        raise ValueError("negative held-out scan indices")
-    if meta.observation is not None:
-        record = ObservationRecord(meta.observation.resolution, np.asarray(arrays["observed_runs"]))
-        record.validate()
-        if record.cells != meta.observation.cells:
-            raise ValueError(f"observed_runs hold {record.cells} cells, the metadata says {meta.observation.cells}")

@@ -46,6 +46,11 @@ from abhm_cli.model.priors import Priors
 _GH_X, _GH_W = np.polynomial.hermite_e.hermegauss(24)
 _GH_W = _GH_W / _GH_W.sum()
 POSITION_NOISE_CAP = 0.1  # of a hinge's radius
+# Memory bounds of prediction, whatever the hinges' density, radius or kernel count: (point, hinge,
+# kernel) triples in flight in ``predict`` (about 64 bytes each), kernel rows of a block's features
+# in ``grid_moments`` (each a row of a block's columns and one of its rows, and their squares).
+PREDICT_PAIR_KERNELS = 1 << 20
+GRID_KERNEL_ROWS = 4096
 
 
 def inverse_softplus(value: float) -> float:
@@ -268,7 +273,10 @@ class ABHM(nn.Module):
 
     @torch.no_grad()
     def predict(self, xy: torch.Tensor, table: HingeIndex, chunk: int = 65536) -> tuple[torch.Tensor, torch.Tensor]:
-        """Predictive occupancy E[sigmoid(f)] and its variance, integrating q(w) by Gauss-Hermite."""
+        """Predictive occupancy E[sigmoid(f)] and its variance, integrating q(w) by Gauss-Hermite, at
+        most ``chunk`` points at a time, fewer where each pairs with many hinges and kernels (every
+        point's value is the same whatever the chunk: its sums run over its own pairs)."""
+        chunk = max(1, min(chunk, PREDICT_PAIR_KERNELS // max(1, table.width * self.kernels_per_hinge)))
         probs, variances = [], []
         for start in range(0, xy.shape[0], chunk):
             part = xy[start : start + chunk]
@@ -295,23 +303,25 @@ class ABHM(nn.Module):
         k = kernels if kernels is not None else GridKernels(self)
         near = k.near(xs, ys)
         bias_var = softplus(self.bias_rho) ** 2
+        shape = (ys.shape[0], xs.shape[0])
         if near.numel() == 0:
-            shape = (ys.shape[0], xs.shape[0])
             return torch.full(shape, float(self.bias_mean)), torch.full(shape, float(bias_var))
-        p, g, r2 = k.positions[near], k.gamma[near], (k.radius[near] ** 2)[:, None]   # (m, 2), (m, R, 2), (m, 1)
-
-        def factor(coords: torch.Tensor, axis: int) -> torch.Tensor:      # (m * R, len(coords))
-            d2 = (coords[None, :] - p[:, axis : axis + 1]) ** 2
-            inside = (d2 < r2).to(d2.dtype)
-            return (torch.exp(-g[:, :, axis, None] * d2[:, None, :]) * inside[:, None, :]).reshape(-1, coords.shape[0])
-
-        kx, ky = factor(xs, 0), factor(ys, 1)
-        w = k.weight_mean[near].reshape(-1, 1)
-        s2 = k.weight_var[near].reshape(-1, 1)
-        mean = ky.T @ (w * kx) + self.bias_mean
-        kx2, ky2 = kx * kx, ky * ky
-        var = ky2.T @ (s2 * kx2)
-        return mean, overlap_corrected(var, ky.T @ kx, ky2.T @ kx2, self.priors.weight_var) + bias_var
+        # The hinges near the block in groups of at most GRID_KERNEL_ROWS kernels, so memory does not
+        # grow with their density, radius or number of kernels; a block's groups are always the same,
+        # so a cell's value does not depend on how the raster is tiled.
+        per_group = max(1, GRID_KERNEL_ROWS // self.kernels_per_hinge)
+        sums = [torch.zeros(shape) for _ in range(4)]
+        for start in range(0, near.numel(), per_group):
+            group = near[start : start + per_group]
+            p, g, r2 = k.positions[group], k.gamma[group], (k.radius[group] ** 2)[:, None]   # (m, 2), (m, R, 2), (m, 1)
+            kx, ky = _axis_factor(xs, p, g, r2, 0), _axis_factor(ys, p, g, r2, 1)
+            w = k.weight_mean[group].reshape(-1, 1)
+            s2 = k.weight_var[group].reshape(-1, 1)
+            kx2, ky2 = kx * kx, ky * ky
+            for total, part in zip(sums, (ky.T @ (w * kx), ky2.T @ (s2 * kx2), ky.T @ kx, ky2.T @ kx2)):
+                total += part
+        mean, var, sum_phi, sum_phi2 = sums
+        return mean + self.bias_mean, overlap_corrected(var, sum_phi, sum_phi2, self.priors.weight_var) + bias_var
 
     @torch.no_grad()
     def predict_grid(self, xs: torch.Tensor, ys: torch.Tensor, block: int = 256,
@@ -357,6 +367,13 @@ class GridKernels:
         p, r = self.positions[lo:hi], self.radius[lo:hi]
         inside = (p[:, 0] > x0 - r) & (p[:, 0] < x1 + r) & (p[:, 1] > y0 - r) & (p[:, 1] < y1 + r)
         return inside.nonzero().squeeze(1) + lo
+
+
+def _axis_factor(coords: torch.Tensor, p: torch.Tensor, g: torch.Tensor, r2: torch.Tensor, axis: int) -> torch.Tensor:
+    """(m * R, len(coords)): each kernel's factor along one axis, zero outside its window."""
+    d2 = (coords[None, :] - p[:, axis : axis + 1]) ** 2
+    inside = (d2 < r2).to(d2.dtype)
+    return (torch.exp(-g[:, :, axis, None] * d2[:, None, :]) * inside[:, None, :]).reshape(-1, coords.shape[0])
 
 
 def overlap_corrected(var: torch.Tensor, sum_phi: torch.Tensor, sum_phi2: torch.Tensor,

@@ -69,14 +69,22 @@ def bounding_box_hinges(bounds: Bounds, settings: ModelSettings) -> int:
     return nx * ny
 
 
-# Bytes a hinge holds while a model trains: parameters and their Adam moments and gradients, the
-# derived buffers, its rows of the hinge table and of its gradient (float32), measured with margin.
-BYTES_PER_HINGE = 400
+# Bytes a parameter row of a hinge holds while a model trains (``ABHM.theta`` has 6 R + 4 rows for R
+# kernels): the parameter, its Adam moments and gradients, its rows of the hinge table and of its
+# gradient (float32), measured with margin: 400 bytes a hinge of one kernel.
+BYTES_PER_ROW = 40
 
 
-def require_hinges(count: int, what: str, advice: str) -> None:
-    """Refuse, before allocating, a model of ``count`` hinges that would not fit in memory."""
-    require_memory(count * BYTES_PER_HINGE, f"{what} ({count:,} hinges)", advice)
+def hinge_bytes(kernels: int) -> int:
+    """Bytes a hinge of ``kernels`` kernels holds while the model trains."""
+    return BYTES_PER_ROW * (6 * kernels + 4)
+
+
+def require_hinges(count: int, what: str, advice: str, kernels: int = 1) -> None:
+    """Refuse, before allocating, a model of ``count`` hinges of ``kernels`` kernels each that would not
+    fit in memory."""
+    require_memory(count * hinge_bytes(kernels), f"{what} ({count:,} hinges"
+                   + (f" of {kernels} kernels" if kernels > 1 else "") + ")", advice)
 
 
 SEGMENTS_PER_SWEEP = 1 << 18   # free segments swept at once: bounds the float64 copies (40 B a segment)
@@ -89,7 +97,7 @@ def plan_hinges(samples: Samples, bounds: Bounds, settings: ModelSettings, seed:
                        f"a {settings.placement} placement over the {xmax - xmin:.4g} x {ymax - ymin:.4g} m "
                        f"bounding box at model.hinge_spacing {settings.hinge_spacing:g} m",
                        "use model.placement data (hinges only where the samples are), a coarser model.hinge_spacing "
-                       "or a smaller model.bounds_margin")
+                       "or a smaller model.bounds_margin" + _fewer_kernels(settings), kernels_of(settings))
         positions = place_hinges(settings.placement, bounds, settings.hinge_spacing, seed)
         return HingePlan(positions, np.full(positions.shape[0], settings.hinge_spacing), positions.shape[0], 0)
     hits = samples.points.xy[samples.points.occupied == 1]
@@ -120,8 +128,18 @@ def plan_hinges(samples: Samples, bounds: Bounds, settings: ModelSettings, seed:
     require_hinges(plan.positions.shape[0], f"a model of {plan.open_hinges:,} open-space hinges at "
                    f"model.hinge_spacing {settings.hinge_spacing:g} m and {plan.surface_hinges:,} surface hinges at "
                    f"model.surface_spacing {settings.surface_spacing:g} m",
-                   "use a coarser model.hinge_spacing or model.surface_spacing")
+                   "use a coarser model.hinge_spacing or model.surface_spacing" + _fewer_kernels(settings),
+                   kernels_of(settings))
     return plan
+
+
+def kernels_of(settings: ModelSettings) -> int:
+    """Kernels per hinge: one learned kernel, or the aggregated lengthscales."""
+    return max(1, len(settings.aggregation_lengthscales))
+
+
+def _fewer_kernels(settings: ModelSettings) -> str:
+    return ", or fewer model.aggregation_lengthscales" if len(settings.aggregation_lengthscales) > 1 else ""
 
 
 def make_model(plan: HingePlan, settings: ModelSettings, occupied_fraction: float) -> ABHM:
