@@ -6,13 +6,15 @@ therefore needs only the parameters, the optimiser state, the step and the neigh
 positions, and a resumed run ends with the same posterior as an uninterrupted one.
 
 Over 400 lines: the Trainer's state (parameters, its own Adam, the neighbour lists, the batch being
-prepared on the second core, the step) is what the loop, the checkpoint / resume and the divergence
-checks all read and write; apart, each would reach into the others.
+prepared on the second core, the step) is what the loop, the checkpoint / resume, the validation of a
+checkpoint before it is resumed from and the divergence checks all read and write; apart, each would
+reach into the others.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import os
 import threading
@@ -30,8 +32,8 @@ from abhm_cli import interrupts
 from abhm_cli.config import TrainSettings
 from abhm_cli.errors import AbhmError, InputError, TrainingInterrupted
 from abhm_cli.formats.checkpoint import load_checkpoint, save_checkpoint
-from abhm_cli.formats.model_npz import MAX_DRIFT, MAX_LOG_GAMMA
-from abhm_cli.model.abhm import ABHM, PARAMETER_NAMES, POSITION_NOISE_CAP
+from abhm_cli.formats.model_npz import MAX_DRIFT, MAX_LOG_GAMMA, check_posterior
+from abhm_cli.model.abhm import ABHM, PARAMETER_NAMES, POSITION_NOISE_CAP, posterior_arrays
 from abhm_cli.model.elbo import HingeConstants, elbo_gradient, kl_term, touched_hinges
 from abhm_cli.limits import require_memory
 from abhm_cli.model.neighbours import BYTES_PER_ENTRY, HingeIndex, index_entries
@@ -278,52 +280,19 @@ class Trainer:
         return 4 * params + self.table_offsets.numel() * 8 + (64 << 20)
 
     def load_checkpoint(self) -> None:
-        """Restore the state; a checkpoint that is not one of this model's is bad input (exit 3)."""
+        """Restore the state; a checkpoint that is not one of this model's, or holds anything this
+        build's training could not have written (``check_state``), is bad input (exit 3)."""
         state = load_checkpoint(self.checkpoint, max_bytes=self._checkpoint_budget())
-
-        def bad(why: str) -> InputError:
-            return InputError(self.checkpoint, f"does not belong to this build ({why}); start over with --force")
-
-        needed = {"step", "model", "optimizer", "table_offsets", "history", "n"}
-        if not isinstance(state, dict) or not needed <= set(state):
-            raise bad("it lacks the training state")
-        if state["n"] != self.n:
-            raise bad(f"it was trained on {state['n']} points, these are {self.n}")
-        step = state["step"]
-        if not (isinstance(step, int) and not isinstance(step, bool) and step >= 0):
-            raise bad(f"step {step!r}")
-        history = np.asarray(state["history"]) if isinstance(state["history"], np.ndarray) else None
-        if history is None or history.dtype != np.float64 or history.ndim != 2 or history.shape[1] != 4:
-            raise bad("its loss history is malformed")
-        offsets = state["table_offsets"]
-        if not (isinstance(offsets, torch.Tensor) and offsets.shape == self.table_offsets.shape
-                and offsets.dtype == self.table_offsets.dtype):
-            raise bad("its neighbour table does not match the hinges")
-        slack = state.get("table_slack")
-        if not (isinstance(slack, torch.Tensor) and slack.shape == self.table_slack.shape
-                and slack.dtype == self.table_slack.dtype):
-            raise bad("its neighbour slack does not match the hinges")
-        try:
-            self.model.load_state_dict(state["model"])
-            self.optimizer.load_state_dict(state["optimizer"])
-        except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as exc:
-            raise bad(str(exc).splitlines()[0]) from None
-        # load_state_dict checks the parameters' shapes, not the optimiser moments': check them here,
-        # and that everything is finite, so a tampered file fails now and not in the first step.
-        for moments in self.optimizer.state.values():
-            for key, value in moments.items():
-                if not bool(torch.isfinite(value).all()):
-                    raise bad(f"non-finite optimiser state {key!r}")
-        if not all(bool(torch.isfinite(t).all()) for t in self.model.state_dict().values()) \
-                or not np.all(np.isfinite(history)) or not bool(torch.isfinite(offsets).all()) \
-                or not bool(torch.isfinite(slack).all()):
-            raise bad("non-finite values")
-        self.step = step
-        self.history = [dict(zip(("step", "elbo", "nll", "kl"), map(float, row))) for row in history]
-        self.table_offsets = offsets
-        self.table_slack = slack
+        check_state(self, state)
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = state["step"]
+        self.history = [dict(zip(("step", "elbo", "nll", "kl"), map(float, row))) for row in state["history"]]
+        self.table_offsets = state["table_offsets"]
+        self.table_slack = state["table_slack"]
         self._set_limits()
         self.table = self._build_lists(self.table_offsets)
+        require_step_memory(self.model, self.batch, self.table)
         self.constants = HingeConstants.of(self.model)
 
     # -- one step ------------------------------------------------------------------------------
@@ -553,3 +522,220 @@ def check_parameters(trainer: Trainer) -> None:
 
 def history_array(history: list[dict[str, float]]) -> np.ndarray:
     return np.array([[h["step"], h["elbo"], h["nll"], h["kl"]] for h in history], dtype=np.float64).reshape(-1, 4)
+
+
+# -- resume: what a checkpoint must hold --------------------------------------------------------
+# What ``build --resume`` accepts of a checkpoint's state (formats/checkpoint.md, "What Trainer
+# stores"), checked as strictly as a model file: every entry there, of the type, dtype and shape the
+# build's own model gives it, finite, in range and consistent with the stored settings and with itself,
+# before any of it is loaded.
+#
+# A checkpoint is a function of the build (its samples, settings and seed) and of its steps, so most of
+# it is known before it is read: the fixed buffers and the neighbour slack are the fresh model's, bit
+# for bit; the rows of ``theta`` no optimiser group has moved are their initial values; the weights
+# have taken one Adam step a training step, the kernels at most as many; the learning rates lie on the
+# schedule of ``train.learning_rate`` (from it down to a tenth of it); the loss history has a row every
+# HISTORY_EVERY steps. (``train.iterations`` may change on resume, so the schedule's exact rates and
+# the end of the warm-up are not known: what is checked holds whatever it was.) What is left (the
+# learned rows, Adam's moments, the neighbour table's offsets) must be finite and within the bounds
+# training itself never crosses (the model file's posterior checks, Adam's |m| <= 7.3 sqrt(v)).
+# ``check_state`` raises InputError (exit 3) naming the entry.
+ENTRIES = ("step", "n", "model", "optimizer", "table_offsets", "table_slack", "history")
+MOMENTS = ("step", "exp_avg", "exp_avg_sq")
+# Adam's first moment is bounded by its second: |m| <= (1 - b1) / sqrt(1 - b2) / sqrt(1 - b1^2 / b2)
+# sqrt(v) (Cauchy-Schwarz over the two running sums), 7.27 sqrt(v) for b1 = 0.9, b2 = 0.999; with a
+# margin for float32 rounding, and an absolute floor where v underflowed.
+MOMENT_RATIO = 8.0
+MOMENT_FLOOR = 1e-18
+
+
+class _Refusal(Exception):
+    """An entry that is not what this build's checkpoint holds (``belongs``: a mismatch with the
+    build rather than a malformed value)."""
+
+    def __init__(self, entry: str, why: str, belongs: bool = False) -> None:
+        super().__init__(entry, why)
+        self.entry, self.why, self.belongs = entry, why, belongs
+
+
+def check_state(trainer: Trainer, state: Any) -> None:
+    """Refuse (InputError naming ``trainer.checkpoint`` and the entry) a state the trainer must not
+    resume from."""
+    try:
+        _check(trainer, state)
+    except _Refusal as refusal:
+        if refusal.belongs:
+            raise InputError(trainer.checkpoint, f"does not belong to this build ({refusal.entry}: {refusal.why}); "
+                                                 "start over with --force") from None
+        raise InputError(trainer.checkpoint, f"corrupt checkpoint: {refusal.entry} {refusal.why}; start over with "
+                                             "--force") from None
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _tensor(value: Any, entry: str, like: torch.Tensor) -> torch.Tensor:
+    """``value`` as a tensor of exactly ``like``'s dtype and shape, all finite."""
+    if not isinstance(value, torch.Tensor):
+        raise _Refusal(entry, f"must be a tensor, not {type(value).__name__}")
+    if value.dtype != like.dtype:
+        raise _Refusal(entry, f"is {value.dtype}, not {like.dtype}")
+    if tuple(value.shape) != tuple(like.shape):
+        raise _Refusal(entry, f"has shape {tuple(value.shape)}, this build's is {tuple(like.shape)}", belongs=True)
+    if value.dtype.is_floating_point and not bool(torch.isfinite(value).all()):
+        raise _Refusal(entry, "holds non-finite values")
+    return value
+
+
+def _keys(value: Any, entry: str, expected: tuple[str, ...]) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise _Refusal(entry, f"must be a mapping, not {type(value).__name__}")
+    missing = [k for k in expected if k not in value]
+    if missing:
+        raise _Refusal(entry or "the state", f"lacks {', '.join(missing)}", belongs=True)
+    extra = [k for k in value if k not in expected]
+    if extra:
+        raise _Refusal(f"{entry}.{extra[0]}" if entry else str(extra[0]), "is not an entry of a checkpoint")
+    return value
+
+
+def _check(trainer: Trainer, state: Any) -> None:
+    _keys(state, "", ENTRIES)
+    n, step = state["n"], state["step"]
+    if not _is_int(n) or n != trainer.n:
+        raise _Refusal("n", f"it was trained on {n!r} points, these are {trainer.n}", belongs=True)
+    if not _is_int(step) or not 0 <= step <= trainer.iterations:
+        raise _Refusal("step", f"must be an integer in [0, {trainer.iterations}] (train.iterations), not "
+                               f"{_brief(step)}", belongs=_is_int(step))
+    # history: a row every HISTORY_EVERY steps, [step, elbo, nll, kl] with elbo = -(nll + kl)
+    history = state["history"]
+    if not (isinstance(history, np.ndarray) and history.dtype == np.float64 and history.ndim == 2
+            and history.shape[1] == 4):
+        raise _Refusal("history", "must be a (T, 4) float64 array")
+    if not np.all(np.isfinite(history)) or not np.array_equal(history[:, 1], -(history[:, 2] + history[:, 3])):
+        raise _Refusal("history", "holds non-finite or inconsistent values (elbo = -(nll + kl))")
+    # a row at every multiple of HISTORY_EVERY up to the step, and at the last step of each earlier run
+    steps = history[:, 0]
+    every = np.arange(HISTORY_EVERY, step + 1, HISTORY_EVERY, dtype=np.float64)
+    if (steps.size and (not np.all(steps == np.floor(steps)) or steps[0] < 1 or steps[-1] > step
+                        or not np.all(np.diff(steps) > 0))) or not np.isin(every, steps).all():
+        raise _Refusal("history", f"holds the steps of another run (rows at {_brief(steps.tolist())}, step {step})",
+                       belongs=True)
+    kernel_steps = _check_optimizer(trainer, state["optimizer"], step)
+    _check_model(trainer, _keys(state["model"], "model", tuple(trainer.model.state_dict())), kernel_steps)
+    _check_table(trainer, state["table_offsets"], state["table_slack"])
+
+
+def _brief(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 24 else f"{value:.4g}" if isinstance(value, (int, float)) else text[:21] + "..."
+
+
+def _check_model(trainer: Trainer, model: dict[str, Any], steps: dict[str, int]) -> None:
+    """``steps``: the Adam steps each optimiser group has taken (``_check_optimizer``)."""
+    fresh = trainer.model.state_dict()
+    for name, like in fresh.items():
+        value = _tensor(model[name], f"model.{name}", like)
+        if name != "theta" and not torch.equal(value, like):
+            raise _Refusal(f"model.{name}", "differs from this build's (a fixed buffer: from the samples and the "
+                                            "settings)", belongs=True)
+    theta = model["theta"]
+    for group in trainer.optimizer.param_groups:  # rows of a group that never stepped: still the initial values
+        if not steps[group["name"]] and not torch.equal(theta[group["rows"]], fresh["theta"][group["rows"]]):
+            raise _Refusal("model.theta", f"rows of {group['name']} changed though they were never trained",
+                           belongs=True)
+    frozen = torch.ones(theta.shape[0], dtype=torch.bool)
+    for rows in trainer.model.trainable_rows().values():
+        frozen[rows] = False
+    if not torch.equal(theta[frozen], fresh["theta"][frozen]):
+        raise _Refusal("model.theta", "rows of frozen parameters differ from their initial values", belongs=True)
+    probe = copy.deepcopy(trainer.model)  # the posterior of these values, not of the trainer's
+    with torch.no_grad():
+        probe.theta.copy_(theta)
+    position_std = math.sqrt(float(probe.prior_position_var.max())) if probe.hinges else 0.0
+    try:
+        check_posterior(posterior_arrays(probe), position_std, probe.radius)
+    except ValueError as exc:
+        raise _Refusal("model.theta", f"is not a posterior training can reach: {exc}") from None
+
+
+def _check_optimizer(trainer: Trainer, optimizer: Any, step: int) -> dict[str, int]:
+    """The optimiser's entries; returns the Adam steps each group has taken."""
+    optimizer = _keys(optimizer, "optimizer", ("state", "param_groups"))
+    groups, mine = optimizer["param_groups"], trainer.optimizer.param_groups
+    if not isinstance(groups, list) or len(groups) != len(mine):
+        raise _Refusal("optimizer.param_groups", f"must list this build's {len(mine)} groups", belongs=True)
+    base = trainer.settings.learning_rate
+    rates: dict[str, float] = {}
+    for i, (stored, group) in enumerate(zip(groups, mine)):
+        entry = f"optimizer.param_groups[{i}]"
+        stored = _keys(stored, entry, ("lr", "name", "rows"))
+        if stored["name"] != group["name"] or stored["rows"] != [group["rows"].start, group["rows"].stop]:
+            raise _Refusal(entry, f"is not this build's {group['name']} group", belongs=True)
+        lr = stored["lr"]
+        # the rate the last step ran with: the base rate before any step, then on the schedule (from the
+        # base down to a tenth of it); the kernels' is the weights', or 0 in the warm-up
+        if step == 0:
+            allowed, wanted = lr == base, f"{base!r}, train.learning_rate, at step 0"
+        elif group["name"] == "kernels":
+            allowed, wanted = lr == 0.0 or lr == rates.get("weights"), "0 (the warm-up) or the weights' rate"
+        else:
+            allowed = isinstance(lr, float) and base / 10 * (1 - 1e-12) <= lr <= base
+            wanted = f"in [{base / 10:g}, {base:g}], train.learning_rate's schedule"
+        if not (isinstance(lr, float) and math.isfinite(lr) and allowed):
+            raise _Refusal(f"{entry}.lr", f"must be {wanted}, not {_brief(lr)}",
+                           belongs=isinstance(lr, float) and math.isfinite(lr) and 0 <= lr <= 1)
+        rates[group["name"]] = lr
+    state = optimizer["state"]
+    if not isinstance(state, dict) or not all(_is_int(k) for k in state):
+        raise _Refusal("optimizer.state", "must map group indices to moments")
+    extra = [k for k in state if not 0 <= k < len(mine)]
+    if extra:
+        raise _Refusal(f"optimizer.state.{extra[0]}", "is not a group of this build", belongs=True)
+    steps: dict[str, int] = {}
+    for i, group in enumerate(mine):
+        entry = f"optimizer.state.{i}"
+        name = group["name"]
+        # the weights step at every training step; the kernels at most as often, and in the last
+        # step when its rate is not 0 (Adam skips a group whose rate is 0)
+        needed = name == "weights" and step > 0 or name == "kernels" and step > 0 and rates[name] > 0
+        if i not in state:
+            if needed:
+                raise _Refusal(entry, f"lacks the moments of group {name}, which stepped by step {step}", belongs=True)
+            steps[name] = 0
+            continue
+        moments = _keys(state[i], entry, MOMENTS)
+        counter = float(_tensor(moments["step"], f"{entry}.step", torch.zeros((), dtype=torch.float32)))
+        if not (counter.is_integer() and (counter == step if name == "weights" else 1 <= counter <= step)):
+            wanted = f"the {step} steps" if name == "weights" else f"1 to {step} steps"
+            raise _Refusal(f"{entry}.step", f"is {counter:g}, not {wanted} group {name} can have taken by step {step}",
+                           belongs=True)
+        steps[name] = int(counter)
+        block = trainer.optimizer.block(i)
+        m = _tensor(moments["exp_avg"], f"{entry}.exp_avg", block)
+        v = _tensor(moments["exp_avg_sq"], f"{entry}.exp_avg_sq", block)
+        if bool((v < 0).any()):
+            raise _Refusal(f"{entry}.exp_avg_sq", "holds negative values (a mean of squares)")
+        if bool((m.abs() > MOMENT_RATIO * v.sqrt() + MOMENT_FLOOR).any()):
+            raise _Refusal(f"{entry}.exp_avg", f"exceeds {MOMENT_RATIO:g} sqrt(exp_avg_sq), which Adam's moments "
+                                               "never do")
+    return steps
+
+
+def _check_table(trainer: Trainer, offsets: Any, slack: Any) -> None:
+    model = trainer.model
+    offsets = _tensor(offsets, "table_offsets", trainer.table_offsets)
+    slack = _tensor(slack, "table_slack", trainer.table_slack)
+    if not torch.equal(slack, trainer.table_slack):
+        raise _Refusal("table_slack", "differs from this build's (from the hinges' radii)", belongs=True)
+    if not model.learn_positions:
+        if bool((offsets != 0).any()):
+            raise _Refusal("table_offsets", "must be 0: this build does not learn positions", belongs=True)
+        return
+    # where the neighbour lists were built: hinge positions, so as far from their priors as a hinge may go
+    drift = float((offsets * model.hinge_spacing).abs().max()) if model.hinges else 0.0
+    allowed = MAX_DRIFT * (math.sqrt(float(model.prior_position_var.max())) + model.radius) if model.hinges else 0.0
+    if drift > allowed:
+        raise _Refusal("table_offsets", f"put hinges {drift:.3g} m from where they started (more than "
+                                        f"{allowed:.3g} m)")

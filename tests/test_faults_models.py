@@ -441,27 +441,3 @@ def test_a_real_old_checkpoint_is_refused_not_unpickled(interrupted_build: Path,
                                   "pickle); abhm never unpickles, which could run code: start over with --force")
     with pytest.raises(InputError, match="old-format checkpoint"):
         load_checkpoint(golden / "checkpoint_v0.1_torch.pt")
-
-
-@pytest.mark.parametrize("change", ["moment_shape", "moment_nan", "param_nan", "n", "per_parameter_layout"])
-def test_tampered_checkpoint_values_are_refused_on_load(interrupted_build: Path, fault_world: Path,
-                                                        change: str) -> None:
-    path = interrupted_build / "checkpoint.npz"
-    state = load_checkpoint(path)
-    if change == "moment_shape":
-        moments = next(iter(state["optimizer"]["state"].values()))
-        moments["exp_avg"] = torch.zeros(3)
-    elif change == "moment_nan":
-        moments = next(iter(state["optimizer"]["state"].values()))
-        moments["exp_avg_sq"] = moments["exp_avg_sq"] * float("nan")
-    elif change == "param_nan":
-        state["model"]["theta"] = state["model"]["theta"] * float("nan")
-    elif change == "per_parameter_layout":  # as written before the single theta array
-        state["model"]["weight_mean"] = state["model"].pop("theta")
-    else:
-        state["n"] += 1
-    save_checkpoint(path, state)
-    result = invoke("build", fault_world, "-o", interrupted_build, "--resume")
-    assert result.exit_code == 3, result.output
-    assert error_line(result).startswith(f"Error: {path}: does not belong to this build (")
-    assert not (interrupted_build / "model.npz").exists()

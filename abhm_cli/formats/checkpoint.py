@@ -5,8 +5,9 @@
 tensors, numpy arrays and scalars, bool, int, float, str and None. Every tensor or array becomes an
 entry ``a<i>.npy`` of an ``.npz``; the structure goes to the JSON entry ``skeleton`` with each array
 replaced by a tag naming its entry. ``load_checkpoint`` reads it back with the bounded reader of the
-model file (no pickle, no entry read unless the skeleton names it, sizes checked before anything is
-decompressed), so a checkpoint can hold numbers and nothing that runs. Anything else, a truncated
+model file (no pickle, an entry the skeleton does not name refused unread, sizes checked before
+anything is decompressed), so a checkpoint can hold numbers and nothing that runs. What the state
+must hold is the trainer's to check (``abhm_cli.train.check_state``). Anything else, a truncated
 or random file, an old ``torch.save`` pickle, is ``InputError`` (exit 3) naming the file.
 """
 
@@ -101,6 +102,10 @@ class _Decoder:
         names = list(_array_names(node))
         if len(set(names)) != len(names):
             raise NpzError("the skeleton names an array twice")
+        named = {SKELETON, *(n for n in names if isinstance(n, str))}
+        for entry in self.npz.entries():  # a checkpoint holds its skeleton and the arrays it names, nothing else
+            if not (entry.endswith(".npy") and entry[:-4] in named):
+                raise NpzError(f"entry {entry!r} is not part of the checkpoint (its skeleton does not name it)")
         total = 0
         for name in names:
             if not isinstance(name, str) or not name.startswith("a") or not self.npz.has(name):
