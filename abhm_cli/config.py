@@ -299,7 +299,7 @@ class Rule:
                 raise UsageError(source, f"{dotted} must be set")
             return
         if isinstance(value, list) and self.max_items is not None and len(value) > self.max_items:
-            raise UsageError(source, f"{dotted} must hold at most {self.max_items} values, not {len(value)}")
+            raise UsageError(source, f"{dotted} must be {self.describe()}, not {len(value)} values")
         for item in value if isinstance(value, list) else [value]:
             given = item
             if self.choices:

@@ -105,7 +105,8 @@ def test_a_thousand_aggregated_lengthscales_are_refused_by_their_range(fault_wor
     config = _config(tmp_path, {"model": {"aggregation_lengthscales": [0.5] * 1000}})
     result = invoke("build", fault_world, "-o", out, *FAULT_FAST, "--config", config, env={"ABHM_MEMORY_LIMIT": "1G"})
     assert result.exit_code == 2, result.output
-    assert error_line(result) == f"Error: {config}: model.aggregation_lengthscales must hold at most 32 values, not 1000"
+    assert error_line(result) == (f"Error: {config}: model.aggregation_lengthscales must be at most 32 values, each "
+                                  ">= 0.001 and <= 100000, not 1000 values")
     assert not out.exists()
 
 
