@@ -102,7 +102,7 @@ train:
   # training points per step (an integer in [1, 2**63 - 1])
   batch_size: 4096
   # Adam's learning rate at the start (it decays to a tenth over the run); about what a step moves a
-  #   weight, a log lengthscale or a position (in hinge spacings) by (> 0 and <= 1)
+  #   weight, a log lengthscale or a position (in hinge spacings) by (>= 1e-12 and <= 1)
   learning_rate: 0.05
   # steps between checkpoints (an integer in [1, 2**63 - 1])
   checkpoint_every: 500

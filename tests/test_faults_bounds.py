@@ -44,17 +44,19 @@ LIMITS = [(resource.RLIMIT_AS, "ulimit -v", "VmSize"), (resource.RLIMIT_DATA, "u
 
 @pytest.mark.parametrize("limit,name,used", LIMITS, ids=["RLIMIT_AS", "RLIMIT_DATA"])
 def test_the_budget_counts_the_resource_limits(limit: int, name: str, used: str) -> None:
-    code = ("import sys; from abhm_cli import limits; budget, source = limits._budget(); "
-            f"print(budget, source, limits._status_bytes({used!r}))")
+    # what the process holds is read first: it only grows, so the budget computed after is at most
+    # the limit less it
+    code = (f"from abhm_cli import limits; held = limits._status_bytes({used!r}); budget, source = limits._budget(); "
+            "print(held, budget, limits._meminfo_available(), source)")
     size = 3 << 30
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                             preexec_fn=_limited(limit, size), env={k: v for k, v in os.environ.items()
                                                                    if k != "ABHM_MEMORY_LIMIT"})
     assert result.returncode == 0, result.stderr
-    budget, source, mapped = result.stdout.split()[0], " ".join(result.stdout.split()[1:-1]), result.stdout.split()[-1]
-    assert int(budget) <= size - int(mapped)
-    if int(budget) == size - int(mapped):
-        assert source == name
+    held, budget, free, source = result.stdout.split(maxsplit=3)
+    assert 0 < int(budget) <= size - int(held)
+    if int(free) > size:
+        assert source.strip() == name
 
 
 @pytest.mark.parametrize("limit,name,used", LIMITS, ids=["RLIMIT_AS", "RLIMIT_DATA"])
@@ -114,9 +116,9 @@ def test_threads_beyond_the_cpus_run_as_many_as_there_are(tmp_path: Path) -> Non
     import torch
 
     from abhm_cli.config import TrainSettings
-    from tests.test_train import trainer
+    from tests.test_train import trainer, wall_points
 
-    t = trainer(tmp_path, __import__("tests.test_train", fromlist=["wall_points"]).wall_points(), iterations=5)
+    t = trainer(tmp_path, wall_points(), iterations=5)
     t.settings = TrainSettings(iterations=5, batch_size=256, threads=1024)
     with t.running(prefetch=False):
         assert torch.get_num_threads() <= len(os.sched_getaffinity(0))
