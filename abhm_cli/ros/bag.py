@@ -1,9 +1,13 @@
 """ROS 1 bags (format 2.0), read by our own record reader.
 
 A bag without an index (a recording that was not closed) or with a damaged one is read record by
-record, including the complete records of a cut-off last chunk. Of an indexed bag only the index
-section's connection and chunk-info records are loaded (memory does not grow with the bag), and
-each chunk's IndexData (right after it) locates the messages a pass wants.
+record, including the complete records of a cut-off last chunk. Damage met while streaming (a chunk
+that does not decompress, a record that does not fit) is raised naming its byte offset, and ends the
+read there with a warning (``RosLog.messages``), as in an MCAP file. The file is read through a
+``ClampedReader``: a damaged length field cannot make a read allocate past the end of the file.
+Of an indexed bag only the index section's connection and chunk-info records are loaded (memory
+does not grow with the bag), and each chunk's IndexData (right after it) locates the messages a
+pass wants.
 
 Over 400 lines: one reader of one file format (record headers, chunks, the index section and its
 per-chunk IndexData), which only makes sense read together.
@@ -16,11 +20,12 @@ import struct
 from collections.abc import Iterator
 from enum import IntEnum
 from pathlib import Path
-from typing import Any, BinaryIO, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from abhm_cli.errors import InputError
+from abhm_cli.input_files import ClampedReader
 from abhm_cli.ros.compression import decompress, decompress_partial
 from abhm_cli.ros.errors import Malformed, NoIndex, Truncated, damage_errors, describe
 from abhm_cli.ros.log import RosLog, TopicInfo
@@ -75,10 +80,13 @@ def _time(raw: Any) -> int:
     return sec * 10**9 + nsec
 
 
-def _inflate(compression: str, data: bytes, partial: bool) -> bytes:
+def _inflate(compression: str, data: bytes, partial: bool, size: int | None) -> bytes:
+    """A chunk's records; ``size``: what its header says they take, uncompressed."""
     if compression not in ("none", "bz2", "lz4"):
         raise Malformed(f"unsupported chunk compression {compression!r}")
-    return decompress_partial(data, compression) if partial else decompress(data, compression)
+    if partial:
+        return decompress_partial(data, compression, size)
+    return decompress(data, compression, None if compression == "none" else size)
 
 
 class BagRecords:
@@ -93,7 +101,7 @@ class BagRecords:
     are then never parsed in the pass that does not want them.
     """
 
-    def __init__(self, stream: BinaryIO, use_index: bool = False) -> None:
+    def __init__(self, stream: ClampedReader, use_index: bool = False) -> None:
         self.stream = stream
         self.conns: dict[int, tuple[str, str]] = {}  # id -> topic, msgtype
         self.definitions: dict[str, str] = {}
@@ -104,7 +112,7 @@ class BagRecords:
 
     def _rewind(self) -> None:
         self.stream.seek(0)
-        if not self.stream.readline().startswith(MAGIC + b"2.0"):
+        if not self.stream.read(len(MAGIC) + 4).startswith(MAGIC + b"2.0\n"):
             raise Malformed("not a ROS bag 2.0")
 
     def _next_header(self) -> tuple[int, dict[bytes, bytes], int] | None:
@@ -128,7 +136,16 @@ class BagRecords:
         """
         f = self.stream
         self._rewind()
-        while (record := self._next_header()) is not None:
+        while True:
+            at = f.tell()
+            try:
+                record = self._next_header()
+            except Truncated:
+                raise Truncated(f"the file ends inside the record at byte {at}") from None
+            except damage_errors() as exc:
+                raise Malformed(f"the record at byte {at}: {describe(exc)}") from None
+            if record is None:
+                return
             op, fields, dlen = record
             if op not in (RecordOp.MESSAGE_DATA, RecordOp.CHUNK, RecordOp.CONNECTION):
                 f.seek(dlen, 1)
@@ -137,17 +154,25 @@ class BagRecords:
             if op == RecordOp.CHUNK:
                 cut = len(data) < dlen  # a recording cut short: its last chunk is incomplete
                 index = self._chunk_index() if self.use_index and self.known_connections and not cut else None
-                yield from self._chunk(fields, data, wanted, partial=cut, index=index)
+                try:
+                    yield from self._chunk(fields, data, wanted, partial=cut, index=index)
+                except damage_errors() as exc:
+                    raise Malformed(f"the chunk at byte {at}: {describe(exc)}") from None
                 if cut:
-                    raise Truncated("the file ends inside a chunk")
+                    raise Truncated(f"the file ends inside a chunk (the chunk at byte {at})")
             elif len(data) < dlen:
-                raise Truncated("the file ends inside a record")
-            elif op == RecordOp.CONNECTION:
-                self._connection(fields, data)
+                raise Truncated(f"the file ends inside the record at byte {at}")
             else:
-                topic = self.conns.get(_unpack("<I", fields[b"conn"], 0)[0], ("",))[0]
+                try:
+                    if op == RecordOp.CONNECTION:
+                        self._connection(fields, data)
+                        continue
+                    topic = self.conns.get(_unpack("<I", fields[b"conn"], 0)[0], ("",))[0]
+                    stamp = _time(fields[b"time"])
+                except damage_errors() as exc:
+                    raise Malformed(f"the record at byte {at}: {describe(exc)}") from None
                 if wanted is None or topic in wanted:
-                    yield RawMessage(topic, _time(fields[b"time"]), data)
+                    yield RawMessage(topic, stamp, data)
 
     def read_index(self) -> tuple[dict[int, int], int | None, int | None]:
         """Connections, messages per connection and the time span (ns) from the index section that
@@ -284,7 +309,8 @@ class BagRecords:
 
     def _chunk(self, fields: dict[bytes, bytes], data: bytes, wanted: set[str] | None,
                partial: bool, index: dict[int, bytes] | None = None) -> Iterator[RawMessage]:
-        data = _inflate(fields.get(b"compression", b"none").decode(), data, partial)
+        size = _unpack("<I", fields[b"size"], 0)[0] if len(fields.get(b"size", b"")) == 4 else None
+        data = _inflate(fields.get(b"compression", b"none").decode(), data, partial, size)
         conns = self.conns
         ids = {cid for cid, (topic, _) in conns.items() if wanted is None or topic in wanted}
         mv = memoryview(data)
@@ -294,7 +320,10 @@ class BagRecords:
                 yield from picked
                 return
         pos, end = 0, len(data)
-        while pos + 4 <= end:
+        while pos < end:
+            at = pos
+            if pos + 4 > end:
+                break
             (hlen,) = _unpack("<I", data, pos)
             hs = pos + 4
             if hs + hlen + 4 > end:
@@ -319,6 +348,10 @@ class BagRecords:
                 (cid,) = _unpack("<I", rec[b"conn"], 0)
                 if cid in ids:
                     yield RawMessage(conns[cid][0], _time(rec[b"time"]), mv[body:pos])
+        else:
+            return
+        if not partial:  # a whole chunk ends with its last record
+            raise Malformed(f"the record at byte {at} of its {end} bytes runs past its end")
 
     def _learn(self, header: bytes, offsets: dict[bytes, int]) -> None:
         conn, time = offsets.get(b"conn"), offsets.get(b"time")
@@ -347,7 +380,7 @@ class _Bag(RosLog):
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
-        self.stream: BinaryIO = open(path, "rb")
+        self.stream = ClampedReader(open(path, "rb"))
 
     def _raw(self, topics: set[str]) -> Iterator[RawMessage]:
         try:

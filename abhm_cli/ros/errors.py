@@ -8,6 +8,8 @@ damage, whichever library raised them.
 
 from __future__ import annotations
 
+import functools
+import importlib
 import sqlite3
 import struct
 
@@ -31,15 +33,27 @@ _DAMAGE: tuple[type[BaseException], ...] = (
 
 
 def damage_errors() -> tuple[type[BaseException], ...]:
-    """Exceptions that mean "the log is damaged here" (ours, rosbags' and mcap's; CRC mismatches
-    are ValueErrors)."""
+    """Exceptions that mean "the log is damaged here" (ours, rosbags' and mcap's, and the zstd
+    codecs' that rosbags decompresses MCAP chunks with; CRC mismatches are ValueErrors, lz4's
+    errors RuntimeErrors, bz2's OSErrors)."""
+    return (*_DAMAGE, *_library_damage())
+
+
+@functools.cache
+def _library_damage() -> tuple[type[BaseException], ...]:
     from mcap.exceptions import McapError
     from rosbags.highlevel import AnyReaderError
     from rosbags.rosbag1 import ReaderError as Rosbag1Error
     from rosbags.rosbag2 import ReaderError as Rosbag2Error
     from rosbags.serde import SerdeError
 
-    return (*_DAMAGE, McapError, AnyReaderError, Rosbag1Error, Rosbag2Error, SerdeError)
+    found: list[type[BaseException]] = [McapError, AnyReaderError, Rosbag1Error, Rosbag2Error, SerdeError]
+    for module in ("zstandard", "backports.zstd", "compression.zstd"):
+        try:
+            found.append(getattr(importlib.import_module(module), "ZstdError"))
+        except (ImportError, AttributeError):
+            continue
+    return tuple(found)
 
 
 def describe(exc: BaseException) -> str:

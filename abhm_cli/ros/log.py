@@ -34,6 +34,7 @@ class RosLog:
         self.start_ns: int | None = None
         self.end_ns: int | None = None
         self.warnings: list[str] = []
+        self.damage: str | None = None  # what ended the last read that met damage
         self.store: Any = None
         self.digests: dict[str, str] = {}  # msgtype -> MD5 / RIHS01 hash, where the log records one
 
@@ -58,7 +59,9 @@ class RosLog:
             self.warnings.append(message)
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
-        """The messages on ``topics`` in the container's order; damage ends the stream with a warning."""
+        """The messages on ``topics`` in the container's order; damage ends the stream with a warning
+        (and is kept in ``damage``): every container's readers raise one of ``damage_errors()``, with
+        where it is (the chunk's or record's byte offset) where they know it."""
         wanted = {t for t in topics if t in self.topics}
         if not wanted:
             return
@@ -68,7 +71,8 @@ class RosLog:
                 count += 1
                 yield item
         except damage_errors() as exc:
-            self.warn(f"stopped reading after {count} message(s) of {', '.join(sorted(wanted))}: {describe(exc)}")
+            self.damage = describe(exc)
+            self.warn(f"stopped reading after {count} message(s) of {', '.join(sorted(wanted))}: {self.damage}")
 
     def digest(self, msgtype: str) -> str | None:
         """The log's MD5 sum (ROS 1) or RIHS01 hash (ROS 2) of ``msgtype``."""

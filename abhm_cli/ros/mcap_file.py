@@ -9,9 +9,12 @@ its messages are then found by fixed-offset unpacks (the library's ``breakup_chu
 object per record: 2-3x the time of the walk here, see benchmarks/results/ingest_ros_containers.md).
 What no library does: the complete records of a chunk cut by the end of the file are recovered.
 
-A CRC that does not match (of a chunk, or of a streamed file's data section) is damage like any
-other: the read of that file stops there with a warning (``RosLog.messages``); what was read before
-it had checked out.
+A CRC that does not match (of a chunk, or of a streamed file's data section), a chunk that does not
+decompress or whose records do not fit it, is damage like any other: the read of that file stops
+there with a warning naming the chunk's offset (``RosLog.messages``), as a damaged chunk of a ROS 1
+bag does; what was read before it had checked out. The file is read through a ``ClampedReader``
+and a chunk may not claim more than a share of the memory budget uncompressed, so a damaged length
+field cannot make the library allocate past the end of the file.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from io import BytesIO
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import IO, Any, cast
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import InvalidMagic, McapError
@@ -34,6 +37,8 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.summary import Summary
 
 from abhm_cli.errors import InputError
+from abhm_cli.input_files import ClampedReader
+from abhm_cli.limits import format_bytes, memory_budget
 from abhm_cli.ros.compression import decompress, decompress_partial
 from abhm_cli.ros.errors import Malformed, Truncated, damage_errors, describe
 from abhm_cli.ros.log import RosLog, TopicInfo
@@ -47,8 +52,12 @@ _unpack = struct.unpack_from
 _MESSAGE, _CHANNEL, _SCHEMA = Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA
 
 
-def _chunk_data(chunk: Chunk) -> bytes:
-    """A chunk's records, decompressed and checked against its CRC (0: none recorded)."""
+def _chunk_data(chunk: Chunk, limit: int) -> bytes:
+    """A chunk's records, decompressed (to at most ``limit`` bytes) and checked against its CRC
+    (0: none recorded)."""
+    if chunk.uncompressed_size > limit:
+        raise Malformed(f"it claims {format_bytes(chunk.uncompressed_size)} uncompressed, more than a chunk may "
+                        f"hold here ({format_bytes(limit)}: a share of the memory budget)")
     data = decompress(chunk.data, chunk.compression, chunk.uncompressed_size)
     if len(data) != chunk.uncompressed_size:
         raise Malformed(f"an MCAP chunk holds {len(data)} bytes, not {chunk.uncompressed_size}")
@@ -69,7 +78,8 @@ class McapFile:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.stream: BinaryIO = open(path, "rb")
+        self.stream = ClampedReader(open(path, "rb"))
+        self.chunk_limit = memory_budget() // (CHUNK_LOOKAHEAD + 2)  # chunks held at once, decompressed
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
         self.counts: dict[int, int] = {}   # per channel id, from the summary
@@ -79,7 +89,7 @@ class McapFile:
         self.summary: Summary | None = None
         self.partial = False  # cut short: read up to the cut
         try:
-            reader = SeekingReader(self.stream)
+            reader = SeekingReader(self._io)
             self.profile = reader.get_header().profile
         except (InvalidMagic, struct.error):
             self.close()
@@ -101,6 +111,11 @@ class McapFile:
         self.counts = dict(stats.channel_message_counts)
         if stats.message_count:
             self.start_ns, self.end_ns = stats.message_start_time, stats.message_end_time
+
+    @property
+    def _io(self) -> IO[bytes]:
+        """The clamped file, for the mcap library (it reads, seeks and tells only)."""
+        return cast(IO[bytes], self.stream)
 
     def _ends_with_magic(self) -> bool:
         self.stream.seek(-len(MAGIC), 2)
@@ -142,36 +157,41 @@ class McapFile:
         """Messages on ``wanted`` topics (all if None), in file order. Raises Truncated where the
         file ends early, after the complete records before the cut (those of a cut chunk too)."""
         ids: set[int] = set()
-        ahead: collections.deque[tuple[Any, Any]] = collections.deque()
+        ahead: collections.deque[tuple[int, Any, Any]] = collections.deque()
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-mcap-chunks")
         try:
-            for record in self._records():
-                item = pool.submit(_chunk_data, record) if isinstance(record, Chunk) else None
-                ahead.append((record, item))
+            for at, record in self._records():
+                item = pool.submit(_chunk_data, record, self.chunk_limit) if isinstance(record, Chunk) else None
+                ahead.append((at, record, item))
                 if len(ahead) > CHUNK_LOOKAHEAD:
                     yield from self._messages_of(*ahead.popleft(), wanted, ids)
             while ahead:
                 yield from self._messages_of(*ahead.popleft(), wanted, ids)
         except Truncated:
             while ahead:  # the last chunk may be the one the cut went through
-                record, item = ahead.popleft()
-                yield from self._messages_of(record, item, wanted, ids, cut=not ahead)
+                at, record, item = ahead.popleft()
+                yield from self._messages_of(at, record, item, wanted, ids, cut=not ahead)
             raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
-    def _records(self) -> Iterator[Any]:
-        """Chunks by the summary's index, or every record of the data section when there is none."""
+    def _records(self) -> Iterator[tuple[int, Any]]:
+        """(byte offset, record): chunks by the summary's index, or every record of the data section
+        when there is none."""
         if self.summary is not None:
             for index in sorted(self.summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-                self.stream.seek(index.chunk_start_offset)
-                chunk = next(StreamReader(self.stream, skip_magic=True, emit_chunks=True).records)
+                at = index.chunk_start_offset
+                self.stream.seek(at)
+                try:
+                    chunk = next(StreamReader(self._io, skip_magic=True, emit_chunks=True).records, None)
+                except damage_errors() as exc:
+                    raise Malformed(f"the chunk at byte {at} cannot be read: {describe(exc)}") from None
                 if not isinstance(chunk, Chunk):
-                    raise Malformed(f"the summary's chunk index points at no chunk (byte {index.chunk_start_offset})")
-                yield chunk
+                    raise Malformed(f"the summary's chunk index points at no chunk (byte {at})")
+                yield at, chunk
             return
         self.stream.seek(0)
-        records = StreamReader(self.stream, emit_chunks=True, validate_crcs=True).records
+        records = StreamReader(self._io, emit_chunks=True, validate_crcs=True).records
         while True:
             at = self.stream.tell()  # where the next record starts
             try:
@@ -180,23 +200,23 @@ class McapFile:
                 return
             except CRCValidationError:
                 raise
-            except damage_errors() + (UnicodeDecodeError,):
-                size = self._size()
+            except damage_errors() as exc:
+                size = self.stream.size
                 if self.stream.tell() < size:
-                    raise
+                    raise Malformed(f"the record at byte {at}: {describe(exc)}") from None
                 cut = self._cut_chunk(at)
                 if cut is not None:
-                    yield cut
+                    yield at, cut
                 raise Truncated(f"truncated: the record at byte {at} runs past the end of the file ({size} bytes)"
                                 ) from None
             if isinstance(record, (Schema, Channel, Message, Chunk)):
-                yield record
+                yield at, record
 
     def _cut_chunk(self, at: int) -> Chunk | None:
         """The chunk record at ``at`` that the end of the file cuts, with the data there is (the
         library's StreamReader drops it); None when the record is no chunk or its header is cut too."""
         self.stream.seek(at)
-        stream = ReadDataStream(self.stream)
+        stream = ReadDataStream(self._io)
         try:
             if stream.read1() != Opcode.CHUNK:
                 return None
@@ -205,25 +225,29 @@ class McapFile:
         except (McapError, struct.error, UnicodeDecodeError):
             return None
 
-    def _size(self) -> int:
-        return Path(self.path).stat().st_size
-
-    def _messages_of(self, record: Any, item: Future[bytes] | None, wanted: set[str] | None, ids: set[int],
-                     cut: bool = False) -> Iterator[RawMessage]:
+    def _messages_of(self, at: int, record: Any, item: Future[bytes] | None, wanted: set[str] | None,
+                     ids: set[int], cut: bool = False) -> Iterator[RawMessage]:
+        """The messages of the record at byte ``at``; damage in it is raised as Malformed naming it."""
         if isinstance(record, Chunk):
             assert item is not None
             try:
                 data = item.result()
-            except CRCValidationError:
-                raise
-            except Exception:  # a cut chunk: recover its complete records (re-raised unless cut)
-                if not cut:
-                    raise
-                data = decompress_partial(record.data, record.compression)
-            yield from self._walk(data, wanted, ids, partial=cut)
+            except damage_errors() as exc:  # a cut chunk: recover its complete records (else damage)
+                if not cut or isinstance(exc, CRCValidationError):
+                    raise Malformed(f"the chunk at byte {at}: {describe(exc)}") from None
+                data = decompress_partial(record.data, record.compression,
+                                          min(record.uncompressed_size, self.chunk_limit))
+            try:
+                yield from self._walk(data, wanted, ids, partial=cut)
+            except damage_errors() as exc:
+                raise Malformed(f"the chunk at byte {at}: {describe(exc)}") from None
         elif isinstance(record, Message):
             if wanted is None or record.channel_id in ids:
-                yield RawMessage(self.channels[record.channel_id].topic, record.log_time, record.data)
+                channel = self.channels.get(record.channel_id)
+                if channel is None:
+                    raise Malformed(f"the message at byte {at} is on channel {record.channel_id}, which no "
+                                    "channel record defines")
+                yield RawMessage(channel.topic, record.log_time, record.data)
         else:
             self._add(record, wanted, ids)
 
@@ -255,7 +279,11 @@ class McapFile:
             if op == _MESSAGE:
                 cid, _, stamp = _unpack("<HIQ", data, body_at)
                 if wanted is None or cid in ids:
-                    yield RawMessage(channels[cid].topic, stamp, mv[body_at + 22:pos])
+                    channel = channels.get(cid)
+                    if channel is None:
+                        raise Malformed(f"the message at byte {body_at - 9} of its records is on channel {cid}, "
+                                        "which no channel record defines")
+                    yield RawMessage(channel.topic, stamp, mv[body_at + 22:pos])
             elif op == _CHANNEL or op == _SCHEMA:
                 self._add(_record(Channel if op == _CHANNEL else Schema, mv[body_at:pos]), wanted, ids)
 
@@ -327,9 +355,10 @@ class McapLog(RosLog):
         for f in self.files:
             try:
                 yield from f.messages(topics)
-            except damage_errors():
+            except damage_errors() as exc:
                 if not f.partial:
-                    raise
+                    name = "" if f.path == self.path else f"{f.path.name}: "
+                    raise Malformed(f"{name}{describe(exc)}") from None
                 # where the scan at opening stopped, and reported
 
     def close(self) -> None:

@@ -215,7 +215,10 @@ def _first_frame(logs: Sequence[RosLog], topic: str, msgtype: str) -> str:
             except damage_errors():
                 continue
             return normalize_frame(msg.frame if msgtype == LASERSCAN else msg.header.frame_id)
-    raise InputError(where(logs), f"no message on {topic} could be decoded")
+    damaged = [log for log in logs if log.damage]
+    of = f" of {damaged[0].path}" if len(logs) > 1 and damaged else ""
+    damage = f"; the read{of} stopped at damage: {damaged[0].damage}" if damaged else ""
+    raise InputError(where(logs), f"no message on {topic} could be decoded{damage}")
 
 
 def plan_ros_read(logs: Sequence[RosLog], settings: RosSettings, stats: RosStats | None = None,

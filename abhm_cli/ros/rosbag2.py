@@ -1,8 +1,9 @@
 """rosbag2 directories (sqlite3 or MCAP storage) and bare ``.db3`` files, through rosbags' AnyReader.
 
 rosbags reads the metadata, the storage files (with ``compression_mode`` file or message too),
-the definitions they store and, for MCAP storage, checks every chunk's CRC (a mismatch ends the
-read with a warning, as any damage does). Humble-era sqlite3 bags store no definitions: they decode
+the definitions they store and, for MCAP storage, checks every chunk's CRC (a mismatch, or a chunk
+that does not decompress, ends the read with a warning naming the stamp of the last message read,
+as any damage does). Humble-era sqlite3 bags store no definitions: they decode
 with the typestore named in the settings.
 """
 
@@ -12,6 +13,7 @@ import contextlib
 from collections.abc import Iterator
 from pathlib import Path
 
+from abhm_cli.ros.errors import Malformed, damage_errors, describe
 from abhm_cli.ros.log import RosLog, TopicInfo
 from abhm_cli.ros.messages import RawMessage, typestore as named_typestore
 
@@ -43,8 +45,14 @@ class RosbagsLog(RosLog):
 
     def _raw(self, topics: set[str]) -> Iterator[RawMessage]:
         conns = [c for c in self.reader.connections if c.topic in topics]
-        for conn, stamp, raw in self.reader.messages(connections=conns):
-            yield RawMessage(conn.topic, stamp, raw)
+        last = None
+        try:
+            for conn, stamp, raw in self.reader.messages(connections=conns):
+                yield RawMessage(conn.topic, stamp, raw)
+                last = stamp
+        except damage_errors() as exc:  # rosbags names no offset: where, by the messages' stamps
+            at = "before the first message" if last is None else f"after the message logged at {last / 1e9:.9f} s"
+            raise Malformed(f"{describe(exc)} ({at})") from None
 
     def close(self) -> None:
         with contextlib.suppress(Exception):

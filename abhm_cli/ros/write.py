@@ -37,12 +37,14 @@ def write_ros_log(
     container: str,
     message: str = "laserscan",
     laser_offset: tuple[float, float, float] = (0.2, 0.0, 0.0),
+    mcap_chunk_size: int = 1 << 20,
 ) -> None:
     """Write ``scans`` (laser poses in ``odom``) to ``path`` as one ROS log, atomically.
 
     ``container``: ros1 (.bag), ros2-sqlite3 / ros2-mcap (rosbag2 directory), mcap (bare ROS2
     MCAP file), mcap-ros1 (bare ROS1-profile MCAP). ``message``: laserscan or pointcloud2.
-    ``laser_offset`` = (x, y, yaw) of the laser in ``base_link``.
+    ``laser_offset`` = (x, y, yaw) of the laser in ``base_link``. ``mcap_chunk_size``: the bytes
+    of messages a bare MCAP file's zstd chunks hold (tests write many small chunks).
     """
     if container not in CONTAINERS:
         raise ValueError(f"container must be one of {', '.join(CONTAINERS)}, not {container!r}")
@@ -67,7 +69,7 @@ def write_ros_log(
             _write_rosbag2(tmp, store, topics, records, mcap=container == "ros2-mcap")
     else:
         with _atomic_file(path) as tmp:
-            _write_bare_mcap(tmp, store, topics, records, ros1=ros1)
+            _write_bare_mcap(tmp, store, topics, records, ros1=ros1, chunk_size=mcap_chunk_size)
 
 
 class _Builder:
@@ -210,12 +212,12 @@ def _write_rosbag2(path: Path, store: Any, topics: list[tuple[str, str]], record
 
 
 def _write_bare_mcap(path: Path, store: Any, topics: list[tuple[str, str]], records: Iterator[RawMessage], *,
-                     ros1: bool) -> None:
+                     ros1: bool, chunk_size: int) -> None:
     from mcap.writer import Writer
 
     version = 1 if ros1 else 2
     with open(path, "wb") as stream:
-        writer = Writer(stream)
+        writer = Writer(stream, chunk_size=chunk_size)
         writer.start(profile="ros1" if ros1 else "ros2", library="abhm")
         channels: dict[str, int] = {}
         schemas: dict[str, int] = {}
