@@ -29,6 +29,7 @@ import yaml
 
 from abhm_cli.config_tiles import TILE_RULES, KeyframeSettings, TileSettings, check_tiles  # hook: tiles (issue 11)
 from abhm_cli.errors import InputError, UsageError
+from abhm_cli.input_files import load_yaml_text, read_small
 
 PLACEMENTS = ("data", "grid", "mc", "halton", "ghalton", "sobol")
 
@@ -517,7 +518,7 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
         if isinstance(value, str):
             value = [v for v in value.replace(",", " ").split() if v]
         if not isinstance(value, (list, tuple)):
-            raise UsageError(where, f"expected a list, got {value!r}")
+            raise UsageError(where, f"expected a list, got {_shown(value)}")
         return [_coerce(v, args[0], where) for v in value]
     try:
         if annotation is bool:
@@ -543,8 +544,15 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
                 raise ValueError
             return str(value)
     except (TypeError, ValueError, OverflowError):
-        raise UsageError(where, f"{value!r} is not a valid {getattr(annotation, '__name__', annotation)}") from None
+        kind = getattr(annotation, "__name__", annotation)
+        raise UsageError(where, f"{_shown(value)} is not a valid {kind}") from None
     return value
+
+
+def _shown(value: Any, limit: int = 80) -> str:
+    """A value in a one-line message: its repr, clipped (a YAML value is bounded: abhm_cli/input_files.py)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 # Settings older versions wrote and this one no longer has: ignored in stored settings (a model file's,
@@ -577,15 +585,15 @@ def _merge(target: Any, data: Mapping[str, Any], source: str, prefix: str, store
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
+    """A settings file: a regular file of at most MAX_YAML_BYTES, YAML of bounded size once its
+    aliases are expanded (abhm_cli/input_files.py); InputError otherwise."""
     p = Path(path)
+    raw = read_small(p, "a settings file")
     try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except OSError as exc:
-        raise InputError.from_os_error(p, exc) from None
+        text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise InputError(p, f"not UTF-8 text: {exc.reason}") from None
-    except yaml.YAMLError as exc:
-        raise InputError(p, f"not valid YAML: {str(exc).splitlines()[0]}") from None
+    data = load_yaml_text(text, p) or {}
     if not isinstance(data, dict):
         raise InputError(p, "the top level must be a mapping of sections")
     return data

@@ -77,10 +77,11 @@ def open_text(path: Path) -> IO[str]:
         raise InputError.from_os_error(path, exc) from None
 
 
-def bounded_lines(handle: IO[str], path: Path, first: int = 1, limit: int = MAX_LINE) -> Iterator[str]:
+def bounded_lines(handle: IO[str], path: Path, first: int = 1, limit: int | None = None) -> Iterator[str]:
     """The lines of ``handle`` (with their newlines; ``first``: the number of the next one), each
-    read only up to ``limit`` characters: a longer one is refused naming its number, before more
-    of it is held in memory. Reads nothing past the line it yields."""
+    read only up to ``limit`` (MAX_LINE) characters: a longer one is refused naming its number,
+    before more of it is held in memory. Reads nothing past the line it yields."""
+    limit = MAX_LINE if limit is None else limit
     lineno = first - 1
     while True:
         line = handle.readline(limit + 1)

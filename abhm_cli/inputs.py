@@ -27,6 +27,7 @@ from abhm_cli.formats.csv_points import read_points
 from abhm_cli.formats.csv_scans import CsvScansReader
 from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.tum import Trajectory, read_tum
+from abhm_cli.input_files import require_file
 from abhm_cli.keyframes import keyframes  # hook: keyframes (issue 11)
 from abhm_cli.progress import Progress
 from abhm_cli.publish import frame_warning
@@ -91,11 +92,14 @@ def sha256_of(path: Path) -> str:
 
 def describe_inputs(paths: list[Path]) -> list[InputFile]:
     """Format and hash of every input; the first place an input is opened, so an unreadable one is
-    refused here (exit 3) before anything else is done."""
+    refused here (exit 3) before anything else is done, as is a pipe or a device (each input is
+    read several times: abhm_cli/input_files.py)."""
     files = []
     for path in paths:
         if not path.exists():
             raise InputError(path, "no such file")
+        if not path.is_dir():
+            require_file(path)
         try:
             fmt = input_format(path)
             digest = sha256_of(path)

@@ -16,7 +16,7 @@ import numpy as np
 from abhm_cli.atomic import atomic_open
 from abhm_cli.config import InputSettings
 from abhm_cli.errors import InputError
-from abhm_cli.formats.detect import open_text, require_file
+from abhm_cli.input_files import bounded_lines, open_text, require_file
 from abhm_cli.scan import Scan
 
 FLASER = "FLASER"
@@ -106,7 +106,7 @@ class CarmenReader:
         self.scans_read = 0
         self.warnings = []
         with open_text(self.path) as handle:
-            for lineno, line in enumerate(handle, 1):
+            for lineno, line in enumerate(bounded_lines(handle, self.path), 1):
                 tokens = line.split()
                 kind = tokens[0] if tokens else ""
                 try:

@@ -19,7 +19,8 @@ import numpy as np
 
 from abhm_cli.atomic import atomic_open
 from abhm_cli.errors import InputError
-from abhm_cli.formats.detect import is_ignorable, open_text, require_file
+from abhm_cli.formats.detect import is_ignorable
+from abhm_cli.input_files import bounded_lines, open_text, read_stream, require_file
 from abhm_cli.scan import LabelledPoints
 
 POINTS_COLUMNS = ("t", "x", "y", "occupied")
@@ -80,7 +81,7 @@ def read_predictions(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     path = Path(path)
     require_file(path)
     with open_text(path) as handle:
-        header = next((line for line in handle if not is_ignorable(line)), "")
+        header = next((line for line in bounded_lines(handle, path) if not is_ignorable(line)), "")
     columns = PREDICTION_COLUMNS if [f.strip() for f in header.split(",")] == list(PREDICTION_COLUMNS) \
         else OLD_PREDICTION_COLUMNS
     data = _read_table(path, columns, _finite_xy_ok, _check_finite_xy)
@@ -125,8 +126,8 @@ def _check_finite_xy(values: Sequence[float], fields: Sequence[str]) -> str | No
 
 def _read_stream(stream: IO[str], columns: tuple[str, ...], table_ok: Callable[[np.ndarray], bool],
                  row_check: RowCheck) -> np.ndarray:
-    """A table from a stream read whole (stdin), through the same parsers as a file."""
-    text = stream.read()
+    """A table from a stream read whole, once (stdin), through the same parsers as a file."""
+    text = read_stream(stream, STDIN_NAME)
     return _read_table(Path(STDIN_NAME), columns, table_ok, row_check, opener=lambda: io.StringIO(text))
 
 
@@ -137,8 +138,8 @@ def _read_table(path: Path, columns: tuple[str, ...], table_ok: Callable[[np.nda
         require_file(path)
         opener = lambda: open_text(path)  # noqa: E731
     with opener() as handle:
-        _read_header(handle, path, columns)
-        data = _fast_parse(handle, len(columns))
+        header_line = _read_header(handle, path, columns)
+        data = _fast_parse(handle, path, header_line + 1, len(columns))
     if data is not None and table_ok(data):
         return data
     return _slow_parse(path, columns, row_check, opener)
@@ -147,7 +148,7 @@ def _read_table(path: Path, columns: tuple[str, ...], table_ok: Callable[[np.nda
 def _read_header(handle: IO[str], path: Path, columns: tuple[str, ...]) -> int:
     expected = ",".join(columns)
     lineno = 0
-    for line in iter(handle.readline, ""):
+    for line in bounded_lines(handle, path):
         lineno += 1
         if is_ignorable(line):
             continue
@@ -157,8 +158,8 @@ def _read_header(handle: IO[str], path: Path, columns: tuple[str, ...]) -> int:
     raise InputError(path, f"empty file: no header line; expected {expected!r}")
 
 
-def _fast_parse(handle: IO[str], ncols: int) -> np.ndarray | None:
-    rows = (line for line in handle if not is_ignorable(line))
+def _fast_parse(handle: IO[str], path: Path, first: int, ncols: int) -> np.ndarray | None:
+    rows = (line for line in bounded_lines(handle, path, first) if not is_ignorable(line))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
@@ -176,7 +177,7 @@ def _slow_parse(path: Path, columns: tuple[str, ...], row_check: RowCheck,
     rows: list[list[float]] = []
     with opener() as handle:
         header_line = _read_header(handle, path, columns)
-        for lineno, line in enumerate(handle, header_line + 1):
+        for lineno, line in enumerate(bounded_lines(handle, path, header_line + 1), header_line + 1):
             if is_ignorable(line):
                 continue
             fields = line.rstrip("\r\n").split(",")

@@ -19,7 +19,8 @@ import numpy as np
 from abhm_cli.atomic import atomic_open
 from abhm_cli.errors import InputError
 from abhm_cli.formats.carmen import cut_warning, fit_angle_grid, grid_angles
-from abhm_cli.formats.detect import is_ignorable, open_text, require_file
+from abhm_cli.formats.detect import is_ignorable
+from abhm_cli.input_files import bounded_lines, open_text, require_file
 from abhm_cli.scan import Scan
 
 HEADER = "t,x,y,theta,angle_min,angle_increment,range_max,ranges..."
@@ -41,7 +42,7 @@ class CsvScansReader:
         self.warnings = []
         header_seen = False
         with open_text(self.path) as handle:
-            for lineno, line in enumerate(handle, 1):
+            for lineno, line in enumerate(bounded_lines(handle, self.path), 1):
                 if is_ignorable(line):
                     self.lines_ignored["blank" if not line.strip() else "comment"] += 1
                     continue

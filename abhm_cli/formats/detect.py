@@ -2,7 +2,8 @@
 
 ``detect_format`` looks at the content first (the first line that is neither blank nor a ``#``
 comment) and uses the file extension only to break a tie, e.g. a CARMEN log that starts with
-message types abhm does not know. It reads at most ``SNIFF_BYTES`` of the file.
+message types abhm does not know. It reads at most ``SNIFF_BYTES`` of the file, a regular one
+(``require_file`` and ``open_text`` are abhm_cli/input_files.py's).
 """
 
 from __future__ import annotations
@@ -10,9 +11,11 @@ from __future__ import annotations
 import codecs
 import re
 from pathlib import Path
-from typing import IO
 
 from abhm_cli.errors import InputError
+from abhm_cli.input_files import open_text, require_file
+
+__all__ = ["FORMATS", "detect_format", "is_ignorable", "open_text", "require_file"]  # the readers' helpers
 
 FORMATS = ("carmen", "csv-scans", "csv-points")
 
@@ -43,25 +46,6 @@ _MAGIC_HINTS = (
     (b"\x1f\x8b", "looks gzip-compressed: decompress it first"),
     (b"PK\x03\x04", "looks like a zip archive"),
 )
-
-
-def require_file(path: Path, directory: str = "is a directory, not a file") -> Path:
-    """Return ``path`` as a Path if it is an existing regular file, else raise InputError (``directory``:
-    what it says of a directory)."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "no such file")
-    if path.is_dir():
-        raise InputError(path, directory)
-    return path
-
-
-def open_text(path: Path) -> IO[str]:
-    """Open an input for reading as text; undecodable bytes become U+FFFD rather than failing."""
-    try:
-        return open(path, encoding="utf-8-sig", errors="replace", newline=None)
-    except OSError as exc:
-        raise InputError.from_os_error(path, exc) from None
 
 
 def is_ignorable(line: str) -> bool:

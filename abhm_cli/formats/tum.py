@@ -17,7 +17,7 @@ from typing import IO
 import numpy as np
 
 from abhm_cli.errors import InputError
-from abhm_cli.formats.detect import open_text, require_file
+from abhm_cli.input_files import bounded_lines, file_size, open_text, require_file
 from abhm_cli.limits import require_memory
 
 COLUMNS = "timestamp tx ty tz qx qy qz qw"
@@ -50,16 +50,13 @@ def read_tum(path: Path) -> Trajectory:
     the line: a row without exactly 8 numbers, a non-finite value, a quaternion that is not of unit
     length, a timestamp that repeats, or no pose at all."""
     path = require_file(Path(path))
-    try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise InputError.from_os_error(path, exc) from None
+    size = file_size(path)
     require_memory(size * 2, f"the trajectory {path.name}", "give a shorter trajectory", path=path, error=InputError)
     values = array("d")
     lines: list[int] = []
     with open_text(path) as handle:
         try:
-            for lineno, line in enumerate(handle, 1):
+            for lineno, line in enumerate(bounded_lines(handle, path), 1):
                 text = line.strip()
                 if not text or text.startswith("#"):
                     continue

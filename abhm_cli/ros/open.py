@@ -2,6 +2,8 @@
 
 A file is recognised by its first bytes or, failing that, its suffix; a directory is a rosbag2 bag
 when it holds ``metadata.yaml`` (or, without it, storage files of a recording that was not closed).
+Every file of a log (the log, a rosbag2 directory's metadata.yaml and storage files) must be a
+regular file: a pipe or a device is refused before any library opens it (abhm_cli/input_files.py).
 """
 
 from __future__ import annotations
@@ -11,9 +13,8 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
-import yaml
-
 from abhm_cli.errors import InputError
+from abhm_cli.input_files import load_yaml_text, read_small, require_file
 from abhm_cli.ros.bag import MAGIC as BAG_MAGIC
 from abhm_cli.ros.bag import OLD_MAGICS, open_bag
 from abhm_cli.ros.errors import damage_errors, describe
@@ -42,6 +43,8 @@ def open_ros_log(path: Path, typestore: str = DEFAULT_TYPESTORE) -> RosLog:
     path = Path(path)
     if not path.exists():
         raise InputError(path, "no such file or directory")
+    if not path.is_dir():
+        require_file(path)
     try:
         return _open_dir(path, typestore) if path.is_dir() else _open_file(path, typestore)
     except InputError:
@@ -100,15 +103,18 @@ def _open_file(path: Path, typestore: str) -> RosLog:
 
 def _open_dir(path: Path, typestore: str) -> RosLog:
     meta = path / "metadata.yaml"
-    if not meta.is_file():
+    if not meta.exists():
         return _open_unclosed_dir(path, typestore)
     try:
-        info = (yaml.safe_load(meta.read_text()) or {})["rosbag2_bagfile_information"]
+        info = (load_yaml_text(read_small(meta, "a rosbag2 metadata.yaml"), meta) or {})["rosbag2_bagfile_information"]
         storage = info.get("storage_identifier", "")
         compression = info.get("compression_mode", "") or ""
         files = [path / Path(p).name for p in info.get("relative_file_paths", [])]
-    except (yaml.YAMLError, KeyError, TypeError, AttributeError, UnicodeDecodeError) as exc:
+    except (KeyError, TypeError, AttributeError) as exc:
         raise InputError(meta, f"not a rosbag2 metadata file: {describe(exc)}") from None
+    for file in files:  # before rosbags opens them
+        if file.exists() or file.is_symlink():
+            require_file(file)
     container = f"rosbag2 ({storage or 'unknown storage'})"
     try:
         return RosbagsLog(path, container, typestore)
@@ -124,6 +130,8 @@ def _open_unclosed_dir(path: Path, typestore: str) -> RosLog:
     """A rosbag2 directory without metadata.yaml (ROS 2 writes it when a recording stops): its
     storage files are read directly."""
     mcaps, db3s = sorted(path.glob("*.mcap")), sorted(path.glob("*.db3"))
+    for file in mcaps + db3s:
+        require_file(file)
     if mcaps and not db3s:
         log: RosLog = McapLog(path, mcaps, "rosbag2 (mcap)", typestore)
     elif len(db3s) == 1 and not mcaps:
