@@ -311,13 +311,20 @@ class Rule:
 
 POSITIVE = Rule(low=0, open_low=True)
 NOT_NEGATIVE = Rule(low=0)
+# The longest beam abhm follows (m): a beam's free space is swept cell by cell at the hinge spacing and
+# the observation resolution, so a fan of beams costs time with the area it covers (40 scans of 31 beams
+# 1 km long take minutes, 200 m seconds). 200 m is past every planar lidar and the slices of 3D ones;
+# longer ranges are glitches or not in metres. Bounds max_range and no_return_free_cap: every beam's free
+# segment, and so the work one beam asks for.
+MAX_BEAM_RANGE = 200.0
+_BEAM = f"> 0 and <= {MAX_BEAM_RANGE:g} m, the longest beam abhm follows"
 RULES: dict[str, Rule] = {
     "input.flaser_angles": Rule(choices=("auto", "ramos-ott", "inclusive")),
     "input.flaser_fov_deg": Rule(low=0, open_low=True, high=360),
-    "samples.max_range": POSITIVE,
+    "samples.max_range": Rule(low=0, open_low=True, high=MAX_BEAM_RANGE, text=_BEAM),
     "samples.free_per_metre": Rule(low=0, high=1000),  # a free point every millimetre at most
     "samples.hit_margin": NOT_NEGATIVE,
-    "samples.no_return_free_cap": NOT_NEGATIVE,
+    "samples.no_return_free_cap": Rule(low=0, high=MAX_BEAM_RANGE, text=f">= 0 and <= {MAX_BEAM_RANGE:g} m"),
     "samples.min_free_per_beam": Rule(low=0, high=1_000_000),
     "model.hinge_spacing": POSITIVE,
     "model.placement": Rule(choices=PLACEMENTS),

@@ -242,3 +242,38 @@ def test_query_points_on_stdin_are_bounded_by_the_memory_budget(fault_model: Pat
     assert error_line(result) == ("Error: <stdin>: more than 204.8 kB of text: reading it would exceed the memory "
                                   "budget (ABHM_MEMORY_LIMIT or free RAM)")
     assert result.stdout == ""
+
+
+# -- the work a beam asks for -----------------------------------------------------------------------
+
+def _far_beams(path: Path) -> Path:
+    """A CSV of 40 scans whose 31 beams all end 90 km away (the sensor's range_max field: 100 km)."""
+    rows = ["t,x,y,theta,angle_min,angle_increment,range_max,ranges..."]
+    rows += [",".join(map(repr, [float(i), 0.1 * i, 0.0, 0.0, -1.5, 0.1, 1e5] + [9e4] * 31)) for i in range(40)]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_beams_longer_than_the_bound_are_refused_as_settings(tmp_path: Path) -> None:
+    log = _far_beams(tmp_path / "far.csv")
+    out = tmp_path / "out"
+    config = tmp_path / "cap.yaml"
+    config.write_text("samples:\n  no_return_free_cap: 90000\n")
+    flag, yaml_file = run(["build", log, "-o", out, "--max-range", "1e5", *FAULT_FAST],
+                          ["build", log, "-o", out, "--config", config, *FAULT_FAST])
+    refused(flag, "Error: --max-range (samples.max_range) must be > 0 and <= 200 m, the longest beam abhm follows, "
+                  "not 100000.0", code=2)
+    refused(yaml_file, f"Error: {config}: samples.no_return_free_cap must be >= 0 and <= 200 m, not 90000.0", code=2)
+    (environment,) = run(["build", log, "-o", out, *FAULT_FAST], env={"ABHM_SAMPLES_MAX_RANGE": "90000"})
+    refused(environment, "Error: samples.max_range must be > 0 and <= 200 m, the longest beam abhm follows, "
+                         "not 90000.0", code=2)
+    assert listing(out) == []
+
+
+def test_beams_past_the_max_range_are_no_returns_and_cheap(tmp_path: Path) -> None:
+    # the same log under the defaults: every beam is a no-return (free space up to 10 m)
+    log = _far_beams(tmp_path / "far.csv")
+    out = tmp_path / "out"
+    (built,) = run(["build", log, "-o", out, *FAULT_FAST])
+    assert built.returncode == 0, built.stderr
+    assert "model.npz" in listing(out)
