@@ -277,3 +277,56 @@ def test_beams_past_the_max_range_are_no_returns_and_cheap(tmp_path: Path) -> No
     (built,) = run(["build", log, "-o", out, *FAULT_FAST])
     assert built.returncode == 0, built.stderr
     assert "model.npz" in listing(out)
+
+
+# -- tf that tf2 would refuse ------------------------------------------------------------------------
+
+BAD_QUATERNIONS = [np.array([math.nan, 0, 0, 1.0]), np.zeros(4), np.array([1e200, 0, 0, 1e200]),
+                   np.array([0, 0, 3.0, 4.0])]
+
+
+def tf_log(path: Path, ros1: bool, bad: list[np.ndarray], static_bad: bool = False) -> Path:
+    """Scans between /tf samples of a robot driving along x and turning (yaw 0.2 t); ``bad``
+    rotations are given at stamps between the good ones, where they would bend the poses."""
+    m = Msgs(ros1)
+    items = [("/scan", LS, float(t), m.laserscan(float(t), "laser", -1.0, 0.5, np.full(5, 3.0)))
+             for t in np.arange(0.5, 9.5, 0.25)]
+    items += [("/tf", TF, float(s), m.tf(float(s), "odom", "base_link", (float(s), 0.0, 0.0), quat_from_yaw(0.2 * s)))
+              for s in np.arange(0.0, 10.01, 0.5)]
+    for k, q in enumerate(bad * 3):
+        s = 0.6 + 0.5 * k
+        items.append(("/tf", TF, s, m.tf(s, "odom", "base_link", (s, 0.0, 0.0), q)))
+    items.append(static_tf(m, "base_link", "laser", (0.0, 0.0, 0.0), BAD_QUATERNIONS[1] if static_bad
+                           else np.array([0, 0, 0, 1.0])))
+    return write_custom(path, items, ros1=ros1)
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_bad_tf_quaternions_are_ignored_and_counted(tmp_path: Path, ros1: bool) -> None:
+    suffix = ".bag" if ros1 else ""
+    clean, _ = read(tf_log(tmp_path / f"clean{suffix}", ros1, []))
+    bad = tf_log(tmp_path / f"bad{suffix}", ros1, BAD_QUATERNIONS)
+    got, stats = read(bad)
+    assert len(got) == len(clean) == 36
+    for a, b in zip(got, clean):  # the poses of the clean log: the bad samples were never used
+        assert (a.x, a.y) == pytest.approx((b.x, b.y), abs=1e-9)
+        assert abs(math.remainder(a.theta - b.theta, math.tau)) < 1e-9
+    warning = ("transform odom -> base_link: ignored 12 of 33 sample(s) with a NaN or infinite value or a rotation "
+               "that is not a unit quaternion (zero, huge, or |q|^2 off 1 by more than 0.01), as tf2 does")
+    assert warning in stats.warnings
+    out = tmp_path / "out"
+    result = invoke("build", bad, "-o", out, *FAULT_FAST)
+    assert result.exit_code == 0, result.output
+    assert f"Warning: {warning}" in result.output
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_a_static_transform_with_a_bad_rotation_leaves_the_scans_without_poses(tmp_path: Path, ros1: bool) -> None:
+    bad = tf_log(tmp_path / ("bad.bag" if ros1 else "bad"), ros1, [], static_bad=True)
+    with pytest.raises(InputError) as caught:
+        read(bad)
+    assert caught.value.message == (
+        "no poses for the scans on /scan (frame 'laser'): no tf links it to a moving frame, and there is no "
+        "nav_msgs/Odometry or PoseStamped/PoseWithCovarianceStamped topic; transform base_link -> laser: ignored 1 of "
+        "1 sample(s) with a NaN or infinite value or a rotation that is not a unit quaternion (zero, huge, or |q|^2 "
+        "off 1 by more than 0.01), as tf2 does")

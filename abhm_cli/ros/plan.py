@@ -294,9 +294,10 @@ def _trajectory_buffer(logs: Sequence[RosLog], tf: TransformBuffer, sources: lis
 
 def _describe_tree(buffer: TransformBuffer) -> str:
     tree = buffer.tree()
+    ignored = f"; {buffer.ignored_note()}" if buffer.ignored else ""
     if not tree:
-        return "the log has no tf transforms"
-    return "tf tree: " + ", ".join(f"{p} -> {c}" for c, p in sorted(tree.items()))
+        return f"the log has no tf transforms{ignored}"
+    return "tf tree: " + ", ".join(f"{p} -> {c}" for c, p in sorted(tree.items())) + ignored
 
 
 def _choose_pose_source(logs: Sequence[RosLog], settings: RosSettings, tf: TransformBuffer, frame: str,
@@ -314,9 +315,10 @@ def _choose_pose_source(logs: Sequence[RosLog], settings: RosSettings, tf: Trans
         if source not in ("auto", kind):
             raise InputError(here, f"pose topic {topic} is a {kind} topic, not {source}")
         return _PoseChoice(kind, topic)
+    ignored = f"; {tf.ignored_note()}" if tf.ignored else ""
     if source == "tf":
         if not tf.tree():
-            raise InputError(here, "no poses: --pose-source tf but the log has no tf transforms")
+            raise InputError(here, f"no poses: --pose-source tf but the log has no tf transforms{ignored}")
         return _PoseChoice("tf", "")
     if source == "auto":
         root = tf.root_of(frame)
@@ -326,7 +328,7 @@ def _choose_pose_source(logs: Sequence[RosLog], settings: RosSettings, tf: Trans
         if not source:
             raise InputError(here, f"no poses for the scans on {scan_topic} (frame {frame!r}): no tf links it to a "
                                    "moving frame, and there is no nav_msgs/Odometry or PoseStamped/"
-                                   "PoseWithCovarianceStamped topic")
+                                   f"PoseWithCovarianceStamped topic{ignored}")
     candidates = odoms if source == "odom" else poses
     if not candidates:
         kinds = "nav_msgs/Odometry" if source == "odom" else "PoseStamped or PoseWithCovarianceStamped"

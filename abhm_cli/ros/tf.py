@@ -11,6 +11,9 @@ Semantics (those of tf2's ``lookupTransform(target, source, time)``):
   common ancestor.
 
 Stamps are float seconds. Quaternions are ``(x, y, z, w)``. Everything is vectorised over stamps.
+A sample tf2 would refuse is ignored and counted, with a warning, as tf2's ``setTransform`` does: a
+NaN or infinite stamp or value, or a rotation that is not a unit quaternion (all zero, huge, or
+``|q|^2`` off 1 by more than ``QUATERNION_TOLERANCE``); never read as the identity.
 Odometry and pose topics are fed into the same buffer as ordinary dynamic transforms
 (``parent = header.frame_id``, ``child = the body frame``), see formats/ros.md.
 
@@ -25,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 IDENTITY_Q = np.array([0.0, 0.0, 0.0, 1.0])
+QUATERNION_TOLERANCE = 0.01  # on |q|^2 - 1: tf2's QUATERNION_NORMALIZATION_TOLERANCE
 
 
 def normalize_frame(frame: str) -> str:
@@ -172,6 +176,7 @@ class TransformBuffer:
     def __init__(self) -> None:
         self._edges: dict[str, _Edge] = {}
         self.warnings: list[str] = []
+        self.ignored: dict[tuple[str, str], list[int]] = {}  # (parent, child) -> [ignored, given] samples
 
     def add(
         self,
@@ -193,6 +198,7 @@ class TransformBuffer:
         quaternions = np.asarray(quaternions, dtype=np.float64).reshape(-1, 4)
         if not (stamps.shape[0] == translations.shape[0] == quaternions.shape[0]):
             raise ValueError("stamps, translations and quaternions differ in length")
+        stamps, translations, quaternions = self._usable(parent, child, stamps, translations, quaternions)
         if stamps.shape[0] == 0:
             return
         if parent == child:
@@ -296,7 +302,37 @@ class TransformBuffer:
                                 float(edge.stamps[0]), float(edge.stamps[-1])))
         return out
 
+    def ignored_note(self) -> str:
+        """What was ignored, for a message that says why frames are not connected ("" if nothing)."""
+        return "; ".join(self._ignored_warning(*key) for key in self.ignored)
+
     # -- internals
+
+    def _usable(self, parent: str, child: str, stamps: np.ndarray, translations: np.ndarray,
+                quaternions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The samples tf2 would take; the others are counted (per edge) and warned about."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            norm2 = np.sum(quaternions * quaternions, axis=1)
+            good = (np.isfinite(stamps) & np.isfinite(translations).all(axis=1) & np.isfinite(norm2)
+                    & (np.abs(norm2 - 1.0) <= QUATERNION_TOLERANCE))
+        count = self.ignored.setdefault((parent, child), [0, 0])
+        count[1] += int(stamps.shape[0])
+        if good.all():
+            if not count[0]:
+                del self.ignored[(parent, child)]
+            return stamps, translations, quaternions
+        old = self._ignored_warning(parent, child) if count[0] else None
+        count[0] += int((~good).sum())
+        new = self._ignored_warning(parent, child)
+        self.warnings = [new if w == old else w for w in self.warnings]
+        self._warn(new)
+        return stamps[good], translations[good], quaternions[good]
+
+    def _ignored_warning(self, parent: str, child: str) -> str:
+        bad, given = self.ignored[(parent, child)]
+        return (f"transform {parent} -> {child}: ignored {bad} of {given} sample(s) with a NaN or infinite value or a "
+                f"rotation that is not a unit quaternion (zero, huge, or |q|^2 off 1 by more than "
+                f"{QUATERNION_TOLERANCE:g}), as tf2 does")
 
     def _warn(self, message: str) -> None:
         if message not in self.warnings:

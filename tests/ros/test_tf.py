@@ -156,10 +156,12 @@ def test_chain_validity_is_the_intersection_of_its_links() -> None:
 
 
 def test_quaternions_are_normalised() -> None:
+    # within tf2's tolerance (|q|^2 within 0.01 of 1): normalised and used
     buf = TransformBuffer()
-    buf.add("odom", "base", np.array([0.0, 1.0]), np.zeros((2, 3)), np.array([[0, 0, 2.0, 2.0], [0, 0, 0, 3.0]]), static=False)
+    s = math.sqrt(0.5) * 1.002
+    buf.add("odom", "base", np.array([0.0, 1.0]), np.zeros((2, 3)), np.array([[0, 0, s, s], [0, 0, 0, 0.997]]), static=False)
     _, q, ok = buf.lookup("odom", "base", np.array([0.0, 0.5]))
-    assert ok.all()
+    assert ok.all() and buf.warnings == []
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0)
     assert yaw_of(q).tolist() == pytest.approx([math.pi / 2, math.pi / 4])
 
