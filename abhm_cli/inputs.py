@@ -251,6 +251,23 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
     return samples
 
 
+def check_holdout(inputs: list[InputFile], spec: str, length: int, scans: int) -> None:
+    """Refuse hold-out blocks of ``length`` scans that would hold out all ``scans`` of the read: a
+    setting that does not fit the log (UsageError), unless labelled points are among the inputs:
+    their scans are their distinct timestamps, so points whose ``t`` repeats are what is short of
+    scans (InputError naming the files, exit 3)."""
+    if scans > length:
+        return
+    points = [i.path for i in inputs if i.format == POINTS]
+    if points:
+        names = points[0] if len(points) == 1 else ", ".join(p.name for p in points)
+        raise InputError(names, f"the read has {scans} scan(s): labelled points sharing a timestamp t form one "
+                                f"scan, too few for hold-out blocks of {length} scans ({spec!r}); give each scan "
+                                f"of the points its own t, or use a shorter LEN")
+    raise UsageError("holdout.spec", f"{spec!r}: blocks of {length} scans hold out the whole log ({scans} scans); "
+                                     "use a shorter LEN")
+
+
 MAX_COORDINATE = 1e5  # metres from the origin; float32 training keeps 8 mm there, and nothing past it maps well
 
 

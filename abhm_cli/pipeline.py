@@ -33,8 +33,8 @@ from abhm_cli.observation import observe_samples
 from abhm_cli.progress import Progress
 from abhm_cli.samples import SampleStats, holdout_blocks
 from abhm_cli.scan import Samples
-from abhm_cli.inputs import (InputFile, ReadScope, check_coordinates, describe_inputs, load_samples, scope_of,
-                             sha256_of)
+from abhm_cli.inputs import (InputFile, ReadScope, check_coordinates, check_holdout, describe_inputs, load_samples,
+                             scope_of, sha256_of)
 from abhm_cli.locking import directory_lock, is_lock_file
 from abhm_cli.trajectory import PoseRecord
 from abhm_cli.train import Trainer, TrainingDiverged, TrainResult, history_array, likely_setting
@@ -204,9 +204,7 @@ def _build(paths: list[Path], out_dir: Path, settings: Settings, *, force: bool,
     held = np.zeros(0, dtype=np.int64)
     if holdout is not None:
         scans = int(np.unique(samples.scan_indices()).shape[0])
-        if scans <= holdout[1]:
-            raise UsageError("holdout.spec", f"{settings.holdout.spec!r}: blocks of {holdout[1]} scans hold out the "
-                                             f"whole log ({scans} scans); use a shorter LEN")
+        check_holdout(inputs, settings.holdout.spec, holdout[1], scans)
         held = holdout_blocks(samples.scan_indices(), holdout[0], holdout[1], settings.train.seed)
     train = samples.without_scans(held)
 

@@ -67,8 +67,8 @@ from abhm_cli.limits import format_bytes, memory_budget, require_memory
 from abhm_cli.model.abhm import gauss_hermite_sigmoid
 from abhm_cli.model.priors import derive_priors
 from abhm_cli.observation import ObservationRecord
-from abhm_cli.inputs import (POINTS, InputFile, ReadScope, describe_inputs, labelled_point_files, read_scans,
-                             scope_of, sha256_of)
+from abhm_cli.inputs import (POINTS, InputFile, ReadScope, check_holdout, describe_inputs, labelled_point_files,
+                             read_scans, scope_of, sha256_of)
 from abhm_cli.pipeline import (BUILD_FILES, CONFIG_FILE, MODEL_FILE, POSES_FILE, STATE_FILE, check_same_inputs,
                                locked_build, own_files, read_build_json, resume_settings)
 from abhm_cli.progress import CountProgress
@@ -468,9 +468,7 @@ def _ingest_phase(inputs: list[InputFile], settings: Settings, scope: ReadScope,
     holdout = parse_holdout(settings.holdout.spec)
     held = np.zeros(0, dtype=np.int64)
     if holdout is not None:
-        if result.scans.shape[0] <= holdout[1]:
-            raise UsageError("holdout.spec", f"{settings.holdout.spec!r}: blocks of {holdout[1]} scans hold out the "
-                                             f"whole log ({result.scans.shape[0]} scans); use a shorter LEN")
+        check_holdout(inputs, settings.holdout.spec, holdout[1], int(result.scans.shape[0]))
         held = holdout_blocks(result.scans, holdout[0], holdout[1], settings.train.seed)
     keep = ~np.isin(result.scans, held)
     train_samples = int(result.scan_samples[keep].sum())

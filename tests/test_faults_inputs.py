@@ -330,3 +330,27 @@ def test_a_static_transform_with_a_bad_rotation_leaves_the_scans_without_poses(t
         "nav_msgs/Odometry or PoseStamped/PoseWithCovarianceStamped topic; transform base_link -> laser: ignored 1 of "
         "1 sample(s) with a NaN or infinite value or a rotation that is not a unit quaternion (zero, huge, or |q|^2 "
         "off 1 by more than 0.01), as tf2 does")
+
+
+# -- duplicated timestamps -------------------------------------------------------------------------
+
+def test_labelled_points_whose_timestamps_repeat_are_bad_input_for_a_holdout(fault_world: Path,
+                                                                             tmp_path: Path) -> None:
+    points = tmp_path / "points.csv"
+    result = invoke("samples", fault_world, "-o", points)
+    assert result.exit_code == 0, result.output
+    lines = points.read_text().splitlines()
+    same = tmp_path / "same_t.csv"
+    same.write_text("\n".join([lines[0], *("5.0," + line.split(",", 1)[1] for line in lines[1:])]) + "\n")
+    out = tmp_path / "out"
+    result = invoke("build", same, "-o", out, "--holdout", "blocks:0.2:5", *FAULT_FAST)
+    assert result.exit_code == 3, result.output
+    assert error_line(result) == (
+        f"Error: {same}: the read has 1 scan(s): labelled points sharing a timestamp t form one scan, too few for "
+        "hold-out blocks of 5 scans ('blocks:0.2:5'); give each scan of the points its own t, or use a shorter LEN")
+    assert listing(out) == []
+    result = invoke("build", fault_world, "-o", out, "--holdout", "blocks:0.2:40", *FAULT_FAST)  # a short log: exit 2
+    assert result.exit_code == 2
+    assert error_line(result) == ("Error: holdout.spec: 'blocks:0.2:40': blocks of 40 scans hold out the whole log "
+                                  "(20 scans); use a shorter LEN")
+    assert listing(out) == []
