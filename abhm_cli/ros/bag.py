@@ -448,6 +448,7 @@ class UnindexedBag(_Bag):
         self.start_ns, self.end_ns = start, end
         self.warn(f"the bag {why}: read record by record" + (f", up to where {damage}" if damage else ""))
         self.partial = damage is not None
+        self.damage = damage
         self._adopt_connections(counts)
 
     def _cut_short(self, exc: Truncated) -> None:
@@ -497,5 +498,5 @@ def open_bag(path: Path, head: bytes) -> RosLog:
         return IndexedBag(path)
     except NoIndex:
         return UnindexedBag(path, "has no index (a recording that was not closed?)")
-    except (Malformed, struct.error, UnicodeDecodeError, ValueError):
+    except damage_errors():
         return UnindexedBag(path, "has a damaged index (a truncated file?)")

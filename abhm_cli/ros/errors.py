@@ -28,7 +28,7 @@ class NoIndex(Exception):
 
 _DAMAGE: tuple[type[BaseException], ...] = (
     OSError, EOFError, ValueError, KeyError, IndexError, struct.error, sqlite3.DatabaseError,
-    RuntimeError, Malformed, Truncated,
+    RuntimeError, OverflowError, Malformed, Truncated,
 )
 
 

@@ -32,7 +32,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Chunk, DataEnd, Message, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.summary import Summary
 
@@ -46,6 +46,7 @@ from abhm_cli.ros.messages import Definition, RawMessage, normalize_msgtype, sto
 
 CHUNK_LOOKAHEAD = 2  # chunks decompressed ahead of the walk
 MAGIC = b"\x89MCAP0\r\n"
+FOOTER_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length; summary start, summary offset start, summary CRC
 ENCODINGS = ("ros1", "cdr")  # message encodings abhm decodes; other channels are listed, never read
 
 _unpack = struct.unpack_from
@@ -97,11 +98,11 @@ class McapFile:
         except (McapError, UnicodeDecodeError):
             self.close()
             raise InputError(path, "not an MCAP file (no header record)") from None
-        if not self._ends_with_magic():
-            return  # no footer: cut short (streamed, see messages)
+        if not self._ends_with_magic() or not self._summary_checks_out():
+            return  # no footer (cut short), or a summary that is damaged: streamed, see messages
         try:
             self.summary = reader.get_summary()
-        except damage_errors() + (UnicodeDecodeError,):
+        except damage_errors():
             self.summary = None
         stats = self.summary.statistics if self.summary else None
         if self.summary is None or stats is None or not self.summary.chunk_indexes:
@@ -116,6 +117,32 @@ class McapFile:
     def _io(self) -> IO[bytes]:
         """The clamped file, for the mcap library (it reads, seeks and tells only)."""
         return cast(IO[bytes], self.stream)
+
+    def _summary_checks_out(self) -> bool:
+        """False when the footer's summary CRC (0: none recorded) does not match the summary section
+        (all bytes from its start through the footer's summary_offset_start field)."""
+        at = self.stream.size - len(MAGIC) - FOOTER_SIZE
+        if at < len(MAGIC):
+            return False
+        self.stream.seek(at)
+        footer = self.stream.read(FOOTER_SIZE)
+        op, length, start, _, crc = struct.unpack("<BQQQI", footer)
+        if op != Opcode.FOOTER or length != FOOTER_SIZE - 9:
+            return False
+        if not start or not crc:
+            return True  # no summary section, or no CRC of it
+        end = at + FOOTER_SIZE - 4
+        if not len(MAGIC) <= start < end:
+            return False
+        self.stream.seek(start)
+        computed = 0
+        while start < end:
+            block = self.stream.read(min(1 << 20, end - start))
+            if not block:
+                return False
+            computed = zlib.crc32(block, computed)
+            start += len(block)
+        return computed == crc
 
     def _ends_with_magic(self) -> bool:
         self.stream.seek(-len(MAGIC), 2)
@@ -159,19 +186,25 @@ class McapFile:
         ids: set[int] = set()
         ahead: collections.deque[tuple[int, Any, Any]] = collections.deque()
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abhm-mcap-chunks")
+        records = self._records()
         try:
-            for at, record in self._records():
+            while True:
+                try:
+                    at, record = next(records)
+                except StopIteration:
+                    break
+                except damage_errors() as exc:  # reading stopped: the records read before it come first
+                    cut = isinstance(exc, Truncated)
+                    while ahead:  # after a cut, the last chunk may be the one the cut went through
+                        at, record, item = ahead.popleft()
+                        yield from self._messages_of(at, record, item, wanted, ids, cut=cut and not ahead)
+                    raise
                 item = pool.submit(_chunk_data, record, self.chunk_limit) if isinstance(record, Chunk) else None
                 ahead.append((at, record, item))
                 if len(ahead) > CHUNK_LOOKAHEAD:
                     yield from self._messages_of(*ahead.popleft(), wanted, ids)
             while ahead:
                 yield from self._messages_of(*ahead.popleft(), wanted, ids)
-        except Truncated:
-            while ahead:  # the last chunk may be the one the cut went through
-                at, record, item = ahead.popleft()
-                yield from self._messages_of(at, record, item, wanted, ids, cut=not ahead)
-            raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
@@ -209,6 +242,8 @@ class McapFile:
                     yield at, cut
                 raise Truncated(f"truncated: the record at byte {at} runs past the end of the file ({size} bytes)"
                                 ) from None
+            if isinstance(record, DataEnd):
+                return  # the summary section follows: what a damaged summary would say, the data has said
             if isinstance(record, (Schema, Channel, Message, Chunk)):
                 yield at, record
 
@@ -327,8 +362,10 @@ class McapLog(RosLog):
         count = sum(mcap.scanned.values())
         where = "the cut" if isinstance(damage, Truncated) else "the damage"
         if damage is None:
-            self.warn(f"{name}MCAP without a summary (unindexed): read by scanning the whole file")
+            self.warn(f"{name}MCAP without a readable summary (unindexed, or its summary damaged): read by scanning "
+                      "the whole file")
         elif count:
+            self.damage = f"{name}{describe(damage)}"
             self.warn(f"{name}{describe(damage)}: read the {count} complete messages before {where}")
         else:
             mcap.close()

@@ -19,7 +19,7 @@ from abhm_cli.ros.bag import MAGIC as BAG_MAGIC
 from abhm_cli.ros.bag import OLD_MAGICS, open_bag
 from abhm_cli.ros.errors import damage_errors, describe
 from abhm_cli.ros.log import RosLog
-from abhm_cli.ros.mcap_file import McapLog
+from abhm_cli.ros.mcap_file import McapFile, McapLog
 from abhm_cli.ros.rosbag2 import RosbagsLog
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -116,14 +116,34 @@ def _open_dir(path: Path, typestore: str) -> RosLog:
         if file.exists() or file.is_symlink():
             require_file(file)
     container = f"rosbag2 ({storage or 'unknown storage'})"
+    direct = storage == "mcap" and compression.lower() in ("", "none") and bool(files)
+    if direct and not all(_summary_reads(file) for file in files):
+        # a cut file or a damaged summary: read as a bare MCAP file is, as far as it goes (rosbags
+        # would follow the damaged lengths of its summary records)
+        log = McapLog(path, files, container, typestore)
+        log.warnings.insert(0, "an MCAP file of the bag has no readable summary: its MCAP files are read directly")
+        return log
     try:
         return RosbagsLog(path, container, typestore)
     except damage_errors() as exc:
-        if storage != "mcap" or compression.lower() not in ("", "none") or not files:
+        if not direct:
             raise
-        log = McapLog(path, files, container, typestore)  # e.g. a file cut short: as far as it goes
+        log = McapLog(path, files, container, typestore)
         log.warnings.insert(0, f"rosbags cannot open the bag ({describe(exc)}): its MCAP files are read directly")
         return log
+
+
+def _summary_reads(file: Path) -> bool:
+    """Whether an MCAP file (that exists) ends with a summary our clamped reader reads."""
+    if not file.exists():
+        return True  # McapLog or rosbags says it is missing
+    try:
+        mcap = McapFile(file)
+    except InputError:
+        return False
+    indexed = mcap.indexed
+    mcap.close()
+    return indexed
 
 
 def _open_unclosed_dir(path: Path, typestore: str) -> RosLog:

@@ -191,12 +191,13 @@ def choose_scan_topics(logs: Sequence[RosLog], settings: RosSettings) -> list[To
                 raise InputError(where(logs), f"topic {topic} is {everything[topic]}, not a scan type "
                                               f"(LaserScan or PointCloud2); scan topics: {_list(scans)}")
             if topic not in scans:
-                raise InputError(where(logs), f"scan topic {topic} has no messages")
+                raise InputError(where(logs), f"scan topic {topic} has no messages{damage_note(logs)}")
             chosen.append(TopicChoice(topic, scans[topic]))
         return chosen
     if not scans:
         listing = ", ".join(f"{k} ({v})" for k, v in sorted(everything.items())) or "none"
-        raise InputError(where(logs), f"no scans: no sensor_msgs/LaserScan or PointCloud2 messages; topics: {listing}")
+        raise InputError(where(logs), f"no scans: no sensor_msgs/LaserScan or PointCloud2 messages; topics: {listing}"
+                                      f"{damage_note(logs)}")
     if len(scans) > 1:
         raise InputError(where(logs), f"several scan topics: {_list(scans)}; choose one with --scan-topic "
                                       "(repeat it, or give a comma list, to merge several)")
@@ -215,10 +216,14 @@ def _first_frame(logs: Sequence[RosLog], topic: str, msgtype: str) -> str:
             except damage_errors():
                 continue
             return normalize_frame(msg.frame if msgtype == LASERSCAN else msg.header.frame_id)
+    raise InputError(where(logs), f"no message on {topic} could be decoded{damage_note(logs)}")
+
+
+def damage_note(logs: Sequence[RosLog]) -> str:
+    """Where damage stopped a read of the logs, for a message saying what is missing ("" if none did)."""
     damaged = [log for log in logs if log.damage]
     of = f" of {damaged[0].path}" if len(logs) > 1 and damaged else ""
-    damage = f"; the read{of} stopped at damage: {damaged[0].damage}" if damaged else ""
-    raise InputError(where(logs), f"no message on {topic} could be decoded{damage}")
+    return f"; the read{of} stopped at damage: {damaged[0].damage}" if damaged else ""
 
 
 def plan_ros_read(logs: Sequence[RosLog], settings: RosSettings, stats: RosStats | None = None,

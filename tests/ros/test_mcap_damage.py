@@ -240,3 +240,71 @@ def test_a_damaged_bag_chunk_is_named_as_an_mcap_chunk_is(tmp_path: Path) -> Non
     assert_poses(got, read(full)[0][: len(got)])
     stops = [w for w in stats.warnings if "stopped reading" in w]
     assert stops and all(re.search(r"the chunk at byte \d+: its bz2 data does not decompress", w) for w in stops)
+
+
+@pytest.mark.parametrize("container", ["mcap", "ros2-mcap"])
+def test_a_damaged_summary_is_read_past_by_scanning_the_file(tmp_path: Path, container: str) -> None:
+    # flips in the summary section (schemas, channels, statistics, chunk indexes at the end of the
+    # file), and a summary record whose length field claims 2^62 bytes: the footer's summary CRC
+    # shows the damage and the data section is streamed, every message read. rosbags writes no
+    # summary CRC: there a flip in a channel record can go unseen (never an internal error)
+    scans = make_scans(60, beams=361, seed=3)
+    source = tmp_path / "source" / ("bare.mcap" if container == "mcap" else "bag")
+    source.parent.mkdir()
+    write_ros_log(source, scans, container=container, mcap_chunk_size=16384)
+    file = source / "bag.mcap" if source.is_dir() else source
+    raw = file.read_bytes()
+    footer = len(raw) - 8 - 29  # the footer record: opcode, length, summary start, summary offset start, crc
+    summary = int.from_bytes(raw[footer + 9:footer + 17], "little")
+    assert 0 < summary < footer
+
+    def huge_record(raw: bytes) -> bytes:
+        out = bytearray(raw)
+        out[summary + 1:summary + 9] = (1 << 62).to_bytes(8, "little")
+        return bytes(out)
+
+    rng = np.random.default_rng(SEED)
+    changes = [huge_record, *(flipped(int(at)) for at in rng.integers(summary, footer, 10))]
+    for i, change in enumerate(changes):
+        path = damaged_copy(source, tmp_path, f"summary{i}{source.suffix}", change)
+        try:
+            got, stats = read(path)
+        except InputError as exc:
+            assert container == "ros2-mcap" and exc.path == str(path), exc
+            continue
+        if container == "mcap" or change is huge_record:
+            assert_poses(got, scans)
+            assert any("without a readable summary" in w for w in stats.warnings), stats.warnings
+
+
+def test_a_damaged_bag_index_is_read_past_record_by_record(tmp_path: Path) -> None:
+    # a connection record of the index section without its conn field: the index is not believed,
+    # the bag is read record by record (it was "cannot read the log: b'conn'")
+    scans = make_scans(60, beams=361, seed=3)
+    full = tmp_path / "full.bag"
+    write_ros_log(full, scans, container="ros1")
+    raw = bytearray(full.read_bytes())
+    at = raw.rindex(b"conn=")
+    raw[at:at + 5] = b"conx="
+    damaged = tmp_path / "damaged.bag"
+    damaged.write_bytes(bytes(raw))
+    got, stats = read(damaged)
+    assert_poses(got, scans)
+    assert any("the bag has a damaged index (a truncated file?): read record by record" in w for w in stats.warnings)
+
+
+def test_a_bag_cut_before_its_first_scan_says_where_the_read_stopped(tmp_path: Path) -> None:
+    from tests.ros.helpers import LS, Msgs, moving_tf, write_custom
+
+    m = Msgs(True)
+    items = moving_tf(m, np.arange(0.0, 20.0, 0.05), np.arange(0.0, 20.0, 0.05))  # 400 tf messages first
+    items += [("/scan", LS, 30.0 + i, m.laserscan(30.0 + i, "laser", -1.0, 0.5, np.full(5, 3.0))) for i in range(5)]
+    full = write_custom(tmp_path / "full.bag", items, ros1=True)
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(full.read_bytes()[:20000])
+    with pytest.raises(InputError) as caught:
+        read(cut)
+    assert caught.value.path == str(cut)
+    assert caught.value.message.startswith("no scans: no sensor_msgs/LaserScan or PointCloud2 messages; topics: ")
+    assert caught.value.message.endswith("; the read stopped at damage: the file ends inside a chunk (the chunk at "
+                                         "byte 4109)")

@@ -115,6 +115,10 @@ def test_a_chunk_index_pointing_elsewhere_ends_the_read_with_a_warning(tmp_path:
     # the chunk index record names its chunk's offset first: point it at the header record instead
     record = raw.rindex(int(index.chunk_start_offset).to_bytes(8, "little"))
     raw[record:record + 8] = (8).to_bytes(8, "little")
+    (tmp_path / "crc.mcap").write_bytes(bytes(raw))
+    got, stats = read(tmp_path / "crc.mcap")  # the footer's summary CRC shows it: the data section is streamed
+    assert len(got) == 10 and any("without a readable summary" in w for w in stats.warnings)
+    raw[len(raw) - 12:len(raw) - 8] = bytes(4)  # a summary without its CRC: the index is believed
     path.write_bytes(bytes(raw))
     with open(path, "rb") as stream:
         assert [isinstance(c, ChunkIndex) and c.chunk_start_offset for c in make_reader(stream).get_summary().chunk_indexes] == [8]
