@@ -16,9 +16,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from abhm_cli.atomic import atomic_directory, atomic_path
+from abhm_cli.errors import InputError
+from abhm_cli.input_files import load_yaml_text, read_small
 from abhm_cli.ros.messages import LASERSCAN, ODOMETRY, POINTCLOUD2, TFMESSAGE, RawMessage, typestore
 from abhm_cli.scan import Scan
 
@@ -241,10 +242,11 @@ def _atomic_file(path: Path) -> Iterator[Path]:
 
 def rosbag2_files(directory: Path) -> list[str]:
     """What a rosbag2 directory's ``metadata.yaml`` says belongs to the bag (plain file names)."""
+    meta_file = directory / "metadata.yaml"
     try:
-        meta = yaml.safe_load((directory / "metadata.yaml").read_text(encoding="utf-8"))
+        meta = load_yaml_text(read_small(meta_file, "a rosbag2 metadata.yaml"), meta_file)
         names = meta["rosbag2_bagfile_information"]["relative_file_paths"]
-    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+    except (InputError, KeyError, TypeError):
         return []
     if not isinstance(names, list):
         return []
