@@ -44,13 +44,14 @@ ros:
   # PointCloud2: frame the height band is applied in.
   cloud_frame: null
 samples:
-  # beams at or beyond this (m) are no-returns: free points only, no endpoint (> 0)
+  # beams at or beyond this (m) are no-returns: free points only, no endpoint (> 0 and <= 200 m, the
+  #   longest beam abhm follows)
   max_range: 40.0
   # free training samples per metre of beam, drawn uniformly (>= 0 and <= 1000)
   free_per_metre: 0.5
   # free samples stop this far (m) before the hit (>= 0)
   hit_margin: 0.0
-  # a no-return beam gives free samples (and observes cells) up to this distance (m) (>= 0)
+  # a no-return beam gives free samples (and observes cells) up to this distance (m) (>= 0 and <= 200 m)
   no_return_free_cap: 10.0
   # free samples per beam at least (>= 0 and <= 1e+06)
   min_free_per_beam: 1
