@@ -29,6 +29,7 @@ import yaml
 
 from abhm_cli.config_tiles import TILE_RULES, KeyframeSettings, TileSettings, check_tiles  # hook: tiles (issue 11)
 from abhm_cli.errors import InputError, UsageError
+from abhm_cli.input_files import load_yaml_text, read_small
 
 PLACEMENTS = ("data", "grid", "mc", "halton", "ghalton", "sobol")
 
@@ -343,6 +344,12 @@ def _brief(value: Any) -> str:
     return text if len(text) <= 24 else f"{value:.4g}" if isinstance(value, (int, float)) else text[:21] + "..."
 
 
+# The longest beam abhm follows (m): a beam's free space is swept cell by cell at the hinge spacing and
+# the observation resolution, so a fan of beams costs time with the area it covers (40 scans of 31 beams
+# 1 km long take minutes, 200 m seconds). 200 m is past every planar lidar and the slices of most 3D
+# ones; bounds max_range and no_return_free_cap: every beam's free segment, the work one beam asks for.
+MAX_BEAM_RANGE = 200.0
+_BEAM = f"> 0 and <= {MAX_BEAM_RANGE:g} m, the longest beam abhm follows"
 LENGTH = Rule(low=0, open_low=True, high=MAX_LENGTH)          # (0, 100 km]
 DISTANCE = Rule(low=0, high=MAX_LENGTH)                       # [0, 100 km]
 SPACING = Rule(low=MIN_LENGTH, high=MAX_LENGTH)               # [1 mm, 100 km]
@@ -352,10 +359,10 @@ RULES: dict[str, Rule] = {
     "input.flaser_fov_deg": Rule(low=0, open_low=True, high=360),
     "ros.cloud_z_min": Rule(low=-MAX_LENGTH, high=MAX_LENGTH),
     "ros.cloud_z_max": Rule(low=-MAX_LENGTH, high=MAX_LENGTH),
-    "samples.max_range": LENGTH,
+    "samples.max_range": Rule(low=0, open_low=True, high=MAX_BEAM_RANGE, text=_BEAM),
     "samples.free_per_metre": Rule(low=0, high=1000),  # a free point every millimetre at most
     "samples.hit_margin": DISTANCE,
-    "samples.no_return_free_cap": DISTANCE,
+    "samples.no_return_free_cap": Rule(low=0, high=MAX_BEAM_RANGE, text=f">= 0 and <= {MAX_BEAM_RANGE:g} m"),
     "samples.min_free_per_beam": Rule(low=0, high=1_000_000),
     "model.hinge_spacing": SPACING,
     "model.placement": Rule(choices=PLACEMENTS),
@@ -566,7 +573,7 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
         if isinstance(value, str):
             value = [v for v in value.replace(",", " ").split() if v]
         if not isinstance(value, (list, tuple)):
-            raise UsageError(where, f"expected a list, got {value!r}")
+            raise UsageError(where, f"expected a list, got {_shown(value)}")
         return [_coerce(v, args[0], where) for v in value]
     try:
         if annotation is bool:
@@ -592,8 +599,15 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
                 raise ValueError
             return str(value)
     except (TypeError, ValueError, OverflowError):
-        raise UsageError(where, f"{value!r} is not a valid {getattr(annotation, '__name__', annotation)}") from None
+        kind = getattr(annotation, "__name__", annotation)
+        raise UsageError(where, f"{_shown(value)} is not a valid {kind}") from None
     return value
+
+
+def _shown(value: Any, limit: int = 80) -> str:
+    """A value in a one-line message: its repr, clipped (a YAML value is bounded: abhm_cli/input_files.py)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 # Settings older versions wrote and this one no longer has: ignored in stored settings (a model file's,
@@ -633,15 +647,15 @@ def _merge(target: Any, data: Mapping[str, Any], source: str, prefix: str, store
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
+    """A settings file: a regular file of at most MAX_YAML_BYTES, YAML of bounded size once its
+    aliases are expanded (abhm_cli/input_files.py); InputError otherwise."""
     p = Path(path)
+    raw = read_small(p, "a settings file")
     try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except OSError as exc:
-        raise InputError.from_os_error(p, exc) from None
+        text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise InputError(p, f"not UTF-8 text: {exc.reason}") from None
-    except yaml.YAMLError as exc:
-        raise InputError(p, f"not valid YAML: {str(exc).splitlines()[0]}") from None
+    data = load_yaml_text(text, p) or {}
     if not isinstance(data, dict):
         raise InputError(p, "the top level must be a mapping of sections")
     return data

@@ -27,6 +27,7 @@ from abhm_cli.formats.csv_points import read_points
 from abhm_cli.formats.csv_scans import CsvScansReader
 from abhm_cli.formats.detect import detect_format
 from abhm_cli.formats.tum import Trajectory, read_tum
+from abhm_cli.input_files import require_file
 from abhm_cli.keyframes import keyframes  # hook: keyframes (issue 11)
 from abhm_cli.progress import Progress
 from abhm_cli.publish import frame_warning
@@ -91,11 +92,14 @@ def sha256_of(path: Path) -> str:
 
 def describe_inputs(paths: list[Path]) -> list[InputFile]:
     """Format and hash of every input; the first place an input is opened, so an unreadable one is
-    refused here (exit 3) before anything else is done."""
+    refused here (exit 3) before anything else is done, as is a pipe or a device (each input is
+    read several times: abhm_cli/input_files.py)."""
     files = []
     for path in paths:
         if not path.exists():
             raise InputError(path, "no such file")
+        if not path.is_dir():
+            require_file(path)
         try:
             fmt = input_format(path)
             digest = sha256_of(path)
@@ -245,6 +249,23 @@ def load_samples(inputs: list[InputFile], settings: Settings, stats: SampleStats
         names = ", ".join(i.path.name for i in inputs)
         raise InputError(inputs[0].path if len(inputs) == 1 else names, f"no usable scans ({stats.summary()})")
     return samples
+
+
+def check_holdout(inputs: list[InputFile], spec: str, length: int, scans: int) -> None:
+    """Refuse hold-out blocks of ``length`` scans that would hold out all ``scans`` of the read: a
+    setting that does not fit the log (UsageError), unless labelled points are among the inputs:
+    their scans are their distinct timestamps, so points whose ``t`` repeats are what is short of
+    scans (InputError naming the files, exit 3)."""
+    if scans > length:
+        return
+    points = [i.path for i in inputs if i.format == POINTS]
+    if points:
+        names = points[0] if len(points) == 1 else ", ".join(p.name for p in points)
+        raise InputError(names, f"the read has {scans} scan(s): labelled points sharing a timestamp t form one "
+                                f"scan, too few for hold-out blocks of {length} scans ({spec!r}); give each scan "
+                                f"of the points its own t, or use a shorter LEN")
+    raise UsageError("holdout.spec", f"{spec!r}: blocks of {length} scans hold out the whole log ({scans} scans); "
+                                     "use a shorter LEN")
 
 
 MAX_COORDINATE = 1e5  # metres from the origin; float32 training keeps 8 mm there, and nothing past it maps well

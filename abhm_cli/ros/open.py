@@ -2,6 +2,8 @@
 
 A file is recognised by its first bytes or, failing that, its suffix; a directory is a rosbag2 bag
 when it holds ``metadata.yaml`` (or, without it, storage files of a recording that was not closed).
+Every file of a log (the log, a rosbag2 directory's metadata.yaml and storage files) must be a
+regular file: a pipe or a device is refused before any library opens it (abhm_cli/input_files.py).
 """
 
 from __future__ import annotations
@@ -11,14 +13,13 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
-import yaml
-
 from abhm_cli.errors import InputError
+from abhm_cli.input_files import load_yaml_text, read_small, require_file
 from abhm_cli.ros.bag import MAGIC as BAG_MAGIC
 from abhm_cli.ros.bag import OLD_MAGICS, open_bag
 from abhm_cli.ros.errors import damage_errors, describe
 from abhm_cli.ros.log import RosLog
-from abhm_cli.ros.mcap_file import McapLog
+from abhm_cli.ros.mcap_file import McapFile, McapLog
 from abhm_cli.ros.rosbag2 import RosbagsLog
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -42,6 +43,8 @@ def open_ros_log(path: Path, typestore: str = DEFAULT_TYPESTORE) -> RosLog:
     path = Path(path)
     if not path.exists():
         raise InputError(path, "no such file or directory")
+    if not path.is_dir():
+        require_file(path)
     try:
         return _open_dir(path, typestore) if path.is_dir() else _open_file(path, typestore)
     except InputError:
@@ -100,30 +103,55 @@ def _open_file(path: Path, typestore: str) -> RosLog:
 
 def _open_dir(path: Path, typestore: str) -> RosLog:
     meta = path / "metadata.yaml"
-    if not meta.is_file():
+    if not meta.exists():
         return _open_unclosed_dir(path, typestore)
     try:
-        info = (yaml.safe_load(meta.read_text()) or {})["rosbag2_bagfile_information"]
+        info = (load_yaml_text(read_small(meta, "a rosbag2 metadata.yaml"), meta) or {})["rosbag2_bagfile_information"]
         storage = info.get("storage_identifier", "")
         compression = info.get("compression_mode", "") or ""
         files = [path / Path(p).name for p in info.get("relative_file_paths", [])]
-    except (yaml.YAMLError, KeyError, TypeError, AttributeError, UnicodeDecodeError) as exc:
+    except (KeyError, TypeError, AttributeError) as exc:
         raise InputError(meta, f"not a rosbag2 metadata file: {describe(exc)}") from None
+    for file in files:  # before rosbags opens them
+        if file.exists() or file.is_symlink():
+            require_file(file)
     container = f"rosbag2 ({storage or 'unknown storage'})"
+    direct = storage == "mcap" and compression.lower() in ("", "none") and bool(files)
+    if direct and not all(_summary_reads(file) for file in files):
+        # a cut file or a damaged summary: read as a bare MCAP file is, as far as it goes (rosbags
+        # would follow the damaged lengths of its summary records)
+        log = McapLog(path, files, container, typestore)
+        log.warnings.insert(0, "an MCAP file of the bag has no readable summary: its MCAP files are read directly")
+        return log
     try:
         return RosbagsLog(path, container, typestore)
     except damage_errors() as exc:
-        if storage != "mcap" or compression.lower() not in ("", "none") or not files:
+        if not direct:
             raise
-        log = McapLog(path, files, container, typestore)  # e.g. a file cut short: as far as it goes
+        log = McapLog(path, files, container, typestore)
         log.warnings.insert(0, f"rosbags cannot open the bag ({describe(exc)}): its MCAP files are read directly")
         return log
+
+
+def _summary_reads(file: Path) -> bool:
+    """Whether an MCAP file (that exists) ends with a summary our clamped reader reads."""
+    if not file.exists():
+        return True  # McapLog or rosbags says it is missing
+    try:
+        mcap = McapFile(file)
+    except InputError:
+        return False
+    indexed = mcap.indexed
+    mcap.close()
+    return indexed
 
 
 def _open_unclosed_dir(path: Path, typestore: str) -> RosLog:
     """A rosbag2 directory without metadata.yaml (ROS 2 writes it when a recording stops): its
     storage files are read directly."""
     mcaps, db3s = sorted(path.glob("*.mcap")), sorted(path.glob("*.db3"))
+    for file in mcaps + db3s:
+        require_file(file)
     if mcaps and not db3s:
         log: RosLog = McapLog(path, mcaps, "rosbag2 (mcap)", typestore)
     elif len(db3s) == 1 and not mcaps:

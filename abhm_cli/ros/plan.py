@@ -191,12 +191,13 @@ def choose_scan_topics(logs: Sequence[RosLog], settings: RosSettings) -> list[To
                 raise InputError(where(logs), f"topic {topic} is {everything[topic]}, not a scan type "
                                               f"(LaserScan or PointCloud2); scan topics: {_list(scans)}")
             if topic not in scans:
-                raise InputError(where(logs), f"scan topic {topic} has no messages")
+                raise InputError(where(logs), f"scan topic {topic} has no messages{damage_note(logs)}")
             chosen.append(TopicChoice(topic, scans[topic]))
         return chosen
     if not scans:
         listing = ", ".join(f"{k} ({v})" for k, v in sorted(everything.items())) or "none"
-        raise InputError(where(logs), f"no scans: no sensor_msgs/LaserScan or PointCloud2 messages; topics: {listing}")
+        raise InputError(where(logs), f"no scans: no sensor_msgs/LaserScan or PointCloud2 messages; topics: {listing}"
+                                      f"{damage_note(logs)}")
     if len(scans) > 1:
         raise InputError(where(logs), f"several scan topics: {_list(scans)}; choose one with --scan-topic "
                                       "(repeat it, or give a comma list, to merge several)")
@@ -215,7 +216,14 @@ def _first_frame(logs: Sequence[RosLog], topic: str, msgtype: str) -> str:
             except damage_errors():
                 continue
             return normalize_frame(msg.frame if msgtype == LASERSCAN else msg.header.frame_id)
-    raise InputError(where(logs), f"no message on {topic} could be decoded")
+    raise InputError(where(logs), f"no message on {topic} could be decoded{damage_note(logs)}")
+
+
+def damage_note(logs: Sequence[RosLog]) -> str:
+    """Where damage stopped a read of the logs, for a message saying what is missing ("" if none did)."""
+    damaged = [log for log in logs if log.damage]
+    of = f" of {damaged[0].path}" if len(logs) > 1 and damaged else ""
+    return f"; the read{of} stopped at damage: {damaged[0].damage}" if damaged else ""
 
 
 def plan_ros_read(logs: Sequence[RosLog], settings: RosSettings, stats: RosStats | None = None,
@@ -291,9 +299,10 @@ def _trajectory_buffer(logs: Sequence[RosLog], tf: TransformBuffer, sources: lis
 
 def _describe_tree(buffer: TransformBuffer) -> str:
     tree = buffer.tree()
+    ignored = f"; {buffer.ignored_note()}" if buffer.ignored else ""
     if not tree:
-        return "the log has no tf transforms"
-    return "tf tree: " + ", ".join(f"{p} -> {c}" for c, p in sorted(tree.items()))
+        return f"the log has no tf transforms{ignored}"
+    return "tf tree: " + ", ".join(f"{p} -> {c}" for c, p in sorted(tree.items())) + ignored
 
 
 def _choose_pose_source(logs: Sequence[RosLog], settings: RosSettings, tf: TransformBuffer, frame: str,
@@ -311,9 +320,10 @@ def _choose_pose_source(logs: Sequence[RosLog], settings: RosSettings, tf: Trans
         if source not in ("auto", kind):
             raise InputError(here, f"pose topic {topic} is a {kind} topic, not {source}")
         return _PoseChoice(kind, topic)
+    ignored = f"; {tf.ignored_note()}" if tf.ignored else ""
     if source == "tf":
         if not tf.tree():
-            raise InputError(here, "no poses: --pose-source tf but the log has no tf transforms")
+            raise InputError(here, f"no poses: --pose-source tf but the log has no tf transforms{ignored}")
         return _PoseChoice("tf", "")
     if source == "auto":
         root = tf.root_of(frame)
@@ -323,7 +333,7 @@ def _choose_pose_source(logs: Sequence[RosLog], settings: RosSettings, tf: Trans
         if not source:
             raise InputError(here, f"no poses for the scans on {scan_topic} (frame {frame!r}): no tf links it to a "
                                    "moving frame, and there is no nav_msgs/Odometry or PoseStamped/"
-                                   "PoseWithCovarianceStamped topic")
+                                   f"PoseWithCovarianceStamped topic{ignored}")
     candidates = odoms if source == "odom" else poses
     if not candidates:
         kinds = "nav_msgs/Odometry" if source == "odom" else "PoseStamped or PoseWithCovarianceStamped"

@@ -16,9 +16,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from abhm_cli.atomic import atomic_directory, atomic_path
+from abhm_cli.errors import InputError
+from abhm_cli.input_files import load_yaml_text, read_small
 from abhm_cli.ros.messages import LASERSCAN, ODOMETRY, POINTCLOUD2, TFMESSAGE, RawMessage, typestore
 from abhm_cli.scan import Scan
 
@@ -37,12 +38,14 @@ def write_ros_log(
     container: str,
     message: str = "laserscan",
     laser_offset: tuple[float, float, float] = (0.2, 0.0, 0.0),
+    mcap_chunk_size: int = 1 << 20,
 ) -> None:
     """Write ``scans`` (laser poses in ``odom``) to ``path`` as one ROS log, atomically.
 
     ``container``: ros1 (.bag), ros2-sqlite3 / ros2-mcap (rosbag2 directory), mcap (bare ROS2
     MCAP file), mcap-ros1 (bare ROS1-profile MCAP). ``message``: laserscan or pointcloud2.
-    ``laser_offset`` = (x, y, yaw) of the laser in ``base_link``.
+    ``laser_offset`` = (x, y, yaw) of the laser in ``base_link``. ``mcap_chunk_size``: the bytes
+    of messages a bare MCAP file's zstd chunks hold (tests write many small chunks).
     """
     if container not in CONTAINERS:
         raise ValueError(f"container must be one of {', '.join(CONTAINERS)}, not {container!r}")
@@ -67,7 +70,7 @@ def write_ros_log(
             _write_rosbag2(tmp, store, topics, records, mcap=container == "ros2-mcap")
     else:
         with _atomic_file(path) as tmp:
-            _write_bare_mcap(tmp, store, topics, records, ros1=ros1)
+            _write_bare_mcap(tmp, store, topics, records, ros1=ros1, chunk_size=mcap_chunk_size)
 
 
 class _Builder:
@@ -210,12 +213,12 @@ def _write_rosbag2(path: Path, store: Any, topics: list[tuple[str, str]], record
 
 
 def _write_bare_mcap(path: Path, store: Any, topics: list[tuple[str, str]], records: Iterator[RawMessage], *,
-                     ros1: bool) -> None:
+                     ros1: bool, chunk_size: int) -> None:
     from mcap.writer import Writer
 
     version = 1 if ros1 else 2
     with open(path, "wb") as stream:
-        writer = Writer(stream)
+        writer = Writer(stream, chunk_size=chunk_size)
         writer.start(profile="ros1" if ros1 else "ros2", library="abhm")
         channels: dict[str, int] = {}
         schemas: dict[str, int] = {}
@@ -239,10 +242,11 @@ def _atomic_file(path: Path) -> Iterator[Path]:
 
 def rosbag2_files(directory: Path) -> list[str]:
     """What a rosbag2 directory's ``metadata.yaml`` says belongs to the bag (plain file names)."""
+    meta_file = directory / "metadata.yaml"
     try:
-        meta = yaml.safe_load((directory / "metadata.yaml").read_text(encoding="utf-8"))
+        meta = load_yaml_text(read_small(meta_file, "a rosbag2 metadata.yaml"), meta_file)
         names = meta["rosbag2_bagfile_information"]["relative_file_paths"]
-    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+    except (InputError, KeyError, TypeError):
         return []
     if not isinstance(names, list):
         return []
