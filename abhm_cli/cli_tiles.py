@@ -56,7 +56,7 @@ def _build_tiled(logs: list[Path], out_dir: Path, settings: Any, *, force: bool,
     stats = result.sample_stats
     if stats.reader:
         _info(f"read: {stats.reader}")
-    for warning in stats.warnings:
+    for warning in [*stats.warnings, *result.warnings]:
         _info(f"Warning: {warning}")
     _info(f"input: {stats.summary()}")
     if result.auto:
@@ -64,9 +64,10 @@ def _build_tiled(logs: list[Path], out_dir: Path, settings: Any, *, force: bool,
     spread = sorted(result.tile_seconds)
     timing = (f"; tile time min {spread[0]:.1f} s, median {spread[len(spread) // 2]:.1f} s, max {spread[-1]:.1f} s"
               if spread else "")
+    where = f" on {result.workers} workers ({result.address})" if result.trained else ""
     _info(f"{result.tiles} tiles of {result.grid.size:g} m (margin {result.grid.margin:g} m): trained {result.trained}"
-          f"{f', reused {result.reused} from the interrupted build' if result.reused else ''} on {result.workers} "
-          f"workers ({result.address}) in {result.train_seconds:.1f} s{timing}")
+          f"{f', reused {result.reused} from the interrupted build' if result.reused else ''}{where} in "
+          f"{result.train_seconds:.1f} s{timing}")
     _info(f"held out {result.held_out_scans} scans; trained on {result.train_samples} samples (tile margins "
           f"included) with {result.hinges} hinges; build {result.seconds:.1f} s")
     observation = result.observation

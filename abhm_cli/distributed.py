@@ -13,19 +13,38 @@ shards are in transit.
 
 ``fit_tile`` is the one place a tile is trained: the single-model path of ``pipeline.build``
 (``plan_hinges`` over the tile's own samples, ``make_model``, ``Trainer``), one torch thread and no
-batch-preparing thread (``TILE_PREFETCH``: a Dask worker is one core's worth of work).
+batch-preparing thread (``TILE_PREFETCH``: a Dask worker is one core's worth of work). A worker
+reads its shard strictly (``shards.read_shard`` against the size, CRC and counts the ingest
+recorded) and reports a damaged one as ``ShardDamaged``, bad input naming the file.
+
+What can go wrong with a cluster is one error line, never a hang or a traceback:
+
+- before connecting, an address this installation cannot use (``tls://`` without Dask's TLS
+  certificates, ``ucx://`` without distributed-ucxx) is a usage error (``check_address``), and a
+  scheduler must answer Dask's handshake within ``tiles.connect_timeout`` (``probe``: a port that
+  accepts connections and says nothing would otherwise hold ``distributed.Client`` forever);
+- an embedded cluster checks the open-file limit first (``check_open_files``), and its workers
+  never take SIGINT or SIGHUP (``WORKER_BLOCKED``): Ctrl-C reaches the whole process group, the
+  build stops its own workers, and a worker would print a traceback;
+- mid-build, a lost scheduler, a cancelled task or a cluster without a worker for longer than
+  ``Engine.grace`` is a ClusterError (``run_tiles``' watch), and Dask's own log records (which
+  carry tracebacks) are silenced while the build runs (``_quiet_logs``).
 """
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import logging
 import os
 import resource
+import signal
+import socket
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,12 +54,12 @@ import torch
 
 from abhm_cli.config import Settings
 from abhm_cli.config_tiles import TileSettings
-from abhm_cli.errors import AbhmError, ClusterError
+from abhm_cli.errors import EXIT_FAILURE, AbhmError, ClusterError, InputError, UsageError
 from abhm_cli.model.abhm import posterior_arrays
 from abhm_cli.model.build import hinge_bounds, make_model, plan_hinges
 from abhm_cli.observation import observe_samples
 from abhm_cli.scan import Samples
-from abhm_cli.shards import read_shard, shard_samples
+from abhm_cli.shards import ShardError, ShardRecord, read_shard, shard_samples
 from abhm_cli.tiles import Bounds, TileIndex, intersect, tile_key
 from abhm_cli.train import Trainer, history_array
 
@@ -100,6 +119,15 @@ class TileFailed(Exception):
         self.key, self.message, self.exit_code = key, message, exit_code
 
 
+class ShardDamaged(Exception):
+    """A shard that is not what the ingest wrote (``shards.read_shard``), seen by the worker. Plain
+    arguments, as ``TileFailed``."""
+
+    def __init__(self, name: str, message: str) -> None:
+        super().__init__(name, message)
+        self.name, self.message = name, message
+
+
 class TileError(AbhmError):
     """``TileFailed`` in the client: ``Error: tile <i>_<j>: <why>`` with the cause's exit code."""
 
@@ -118,6 +146,8 @@ class TileTask:
     occupied_fraction: float            # of the map's training samples: the bias of every tile
     held: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     fingerprint: str = ""               # of everything above but the shard's form: names the task
+    shard_record: ShardRecord | None = None   # the shard's size, CRC-32 and counts, as the ingest recorded them
+    shard_name: str = ""                # the shard's path on the client, for messages
 
     @property
     def key(self) -> str:
@@ -129,7 +159,13 @@ def train_tile(task: TileTask) -> dict[str, np.ndarray]:
     record of the tile's samples (``observed_runs``: the cells its beams, clipped to its region,
     observed; the client joins the tiles' records into the map's). A tile left without samples by
     the hold-out returns only its counts."""
-    points, segments = read_shard(task.shard)
+    name = task.shard_name or f"the shard of tile {tile_key(task.index)}"
+    try:
+        points, segments = read_shard(task.shard, task.shard_record, task.region)
+    except ShardError as exc:
+        raise ShardDamaged(name, f"corrupt shard: {exc}") from None
+    except OSError as exc:
+        raise ShardDamaged(name, InputError.from_os_error(name, exc).message) from None
     samples = shard_samples(points, segments, task.held)
     counts = np.array([len(samples), samples.occupied], dtype=np.int64)
     if len(samples) == 0:
@@ -141,6 +177,8 @@ def train_tile(task: TileTask) -> dict[str, np.ndarray]:
         arrays["observed_runs"] = observe_samples(samples, settings.observation.resolution).runs
     except AbhmError as exc:
         raise TileFailed(tile_key(task.index), exc.message, exc.exit_code) from None
+    except OSError as exc:   # the worker's own disk (its temporary directory): not the client's connection
+        raise TileFailed(tile_key(task.index), f"the worker failed: {exc}", EXIT_FAILURE) from None
     arrays["counts"] = counts
     arrays["train_seconds"] = np.array(time.monotonic() - started)
     arrays["peak_rss"] = np.array(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, dtype=np.int64)
@@ -148,12 +186,28 @@ def train_tile(task: TileTask) -> dict[str, np.ndarray]:
 
 
 # -- clusters --------------------------------------------------------------------------------------
+# How long the build waits, mid-build, for a cluster without a worker to get one back before it
+# gives up (the finished tiles are kept): an embedded cluster's nannies restart a dead worker in
+# seconds, so its wait is at least this; a remote one waits tiles.connect_timeout.
+EMBEDDED_WORKER_GRACE = 60.0
+# Open files the client needs for an embedded cluster: its own, and per worker the nanny's pipes,
+# queues and connections (measured: 45 with 2 workers).
+EMBEDDED_FILES = (32, 12)
+# Signals the embedded workers never take: the terminal sends Ctrl-C (and a hang-up) to the whole
+# process group, and the build itself stops its workers; a worker would otherwise print a traceback.
+# (Not SIGTERM: the nanny stops a worker with it.)
+WORKER_BLOCKED = {signal.SIGINT, signal.SIGHUP}
+POLL_SECONDS = 0.1
+WATCH_SECONDS = 1.0
+
+
 @dataclass
 class Engine:
     client: Any                      # distributed.Client
     local: bool                      # an embedded LocalCluster: workers share this machine's disk
     workers: int
     address: str
+    grace: float = EMBEDDED_WORKER_GRACE   # how long a cluster may have no worker mid-build
 
 
 def default_workers() -> int:
@@ -169,42 +223,195 @@ def warm_worker() -> int:
     return os.getpid()
 
 
+def _warm(client: Any, address: str) -> None:
+    try:
+        client.run(warm_worker)
+    except ImportError as exc:
+        raise ClusterError(address, f"a worker cannot import abhm ({exc}): install the same abhm (and "
+                                    "constraints.txt) on every worker machine") from None
+
+
+@contextmanager
+def _quiet_logs() -> Iterator[None]:
+    """Dask's and tornado's loggers silenced for the build: what goes wrong reaches the user as one
+    error line (their ERROR records carry tracebacks, e.g. when the scheduler goes away)."""
+    names = [n for n in logging.root.manager.loggerDict if n.split(".")[0] in ("distributed", "tornado")]
+    loggers = [logging.getLogger(n) for n in {"distributed", "tornado", *names}]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
+
+
+@contextmanager
+def _signals_blocked() -> Iterator[None]:
+    """``WORKER_BLOCKED`` blocked in this thread for the block: the threads it starts (the cluster's
+    event loop and the nannies' process starters) inherit the mask, and so does every worker process
+    they start, restarts included; a signal that arrives meanwhile is delivered when it ends."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    from multiprocessing import resource_tracker
+
+    # Python < 3.13 unblocks SIGINT in the thread that first starts multiprocessing's resource
+    # tracker (bpo-33613's workaround): start it now, so that no worker's start does.
+    resource_tracker.ensure_running()
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, WORKER_BLOCKED)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def check_open_files(workers: int) -> None:
+    """An embedded cluster of ``workers`` needs open files: raise the soft limit towards the hard
+    one when it is too low, and refuse with one line when the hard limit is (a LocalCluster that
+    runs out fails half-started with tracebacks)."""
+    need = EMBEDDED_FILES[0] + EMBEDDED_FILES[1] * workers
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY or soft >= need:
+        return
+    if hard == resource.RLIM_INFINITY or hard >= need:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (need if hard == resource.RLIM_INFINITY else min(hard, 4 * need),
+                                                    hard))
+        return
+    raise ClusterError(None, f"the open-file limit (ulimit -n) is {soft}, too low for an embedded Dask cluster of "
+                             f"{workers} workers (it needs about {need}): raise it (ulimit -n {max(1024, need)}), "
+                             "or use fewer --workers")
+
+
+def check_address(address: str) -> None:
+    """Refuse, before connecting, a scheduler address this installation cannot use: a scheme whose
+    Dask backend is missing (``ucx://`` without distributed-ucxx), or ``tls://`` without the TLS
+    certificates in Dask's configuration. A usage error (exit code 2) naming the address."""
+    import importlib.util
+
+    from distributed.comm import registry
+    from distributed.security import Security
+
+    scheme = address.split("://", 1)[0]
+    if scheme == "ucx" and importlib.util.find_spec("distributed_ucxx") is None:
+        raise UsageError(address, "a ucx:// scheduler needs Dask's UCX support (the distributed-ucxx package), which "
+                                  "is not installed; use a tcp:// address")
+    try:
+        registry.get_backend(scheme).get_connector()
+    except (ValueError, TypeError, ImportError, NotImplementedError) as exc:
+        raise UsageError(address, f"Dask cannot connect to a {scheme}:// address in this installation ({exc}); use a "
+                                  "tcp:// address") from None
+    if scheme == "tls" and Security().get_connection_args("client").get("ssl_context") is None:
+        raise UsageError(address, "a tls:// scheduler needs Dask's TLS certificates, which are not configured: set "
+                                  "distributed.comm.tls.ca-file, distributed.comm.tls.client.cert and "
+                                  "distributed.comm.tls.client.key in the Dask configuration (or the "
+                                  "DASK_DISTRIBUTED__COMM__TLS__... variables), or use a tcp:// address")
+
+
+def probe(address: str, timeout: float) -> None:
+    """One connection to ``address`` and Dask's handshake over it, both within ``timeout``
+    (``distributed.Client`` bounds the connection but not the handshake: a port that accepts
+    connections and says nothing would hold it forever). ClusterError (exit code 1) otherwise."""
+    import asyncio
+
+    from distributed.comm import connect as comm_connect
+    from distributed.security import Security
+
+    args = Security().get_connection_args("client")
+    outcome: list[BaseException | None] = []
+
+    async def handshake() -> None:
+        comm = await asyncio.wait_for(comm_connect(address, timeout=timeout, **args), timeout)
+        await comm.close()
+
+    def run() -> None:
+        try:
+            asyncio.run(handshake())
+            outcome.append(None)
+        except BaseException as exc:  # noqa: BLE001 -- handed to the caller's thread
+            outcome.append(exc)
+
+    thread = threading.Thread(target=run, name="abhm-scheduler-probe", daemon=True)
+    thread.start()
+    thread.join(timeout + 5)
+    error = outcome[0] if outcome else TimeoutError()
+    if error is None:
+        return
+    if isinstance(error, (TimeoutError, asyncio.TimeoutError)) and _accepts_connections(address):
+        raise ClusterError(address, f"accepts connections but did not answer as a Dask scheduler within {timeout:g} "
+                                    "s: is it one?")
+    if isinstance(error, (OSError, TimeoutError, asyncio.TimeoutError, ValueError)):
+        reason = str(error) or error.__class__.__name__
+        raise ClusterError(address, f"cannot reach the Dask scheduler within {timeout:g} s ({reason})")
+    raise error
+
+
+def _reason(exc: BaseException) -> str:
+    """An exception as a short reason: Dask's comm errors say which connection object first."""
+    text = str(exc)
+    if text.startswith("in <") and ">: " in text:
+        text = text.split(">: ", 1)[1]
+    return f"{exc.__class__.__name__}: {text}" if text else exc.__class__.__name__
+
+
+def _accepts_connections(address: str) -> bool:
+    """Whether a TCP connection to the host and port of ``address`` succeeds at once."""
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    try:
+        host, port = parse_host_port(parse_address(address)[1])
+        with socket.create_connection((host, port), timeout=1.0):
+            return True
+    except (OSError, ValueError, TypeError):
+        return False
+
+
 @contextmanager
 def connect(settings: TileSettings) -> Iterator[Engine]:
     """A client of the scheduler at ``settings.scheduler``, or of an embedded LocalCluster."""
     from distributed import Client, LocalCluster
 
-    for name in ("distributed", "tornado"):
-        logging.getLogger(name).setLevel(logging.ERROR)
-    cluster = None
-    if settings.scheduler:
-        try:
-            client = Client(settings.scheduler, timeout=settings.connect_timeout)
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise ClusterError(settings.scheduler, f"cannot reach the Dask scheduler within "
-                                                   f"{settings.connect_timeout:g} s ({exc})") from None
-        try:
-            client.wait_for_workers(1, timeout=settings.connect_timeout)
-        except (OSError, TimeoutError) as exc:
-            client.close()
-            raise ClusterError(settings.scheduler, f"the Dask scheduler has no workers after "
-                                                   f"{settings.connect_timeout:g} s ({exc.__class__.__name__}); start "
-                                                   "some with `dask worker ADDRESS --nworkers 1 --nthreads 1`"
-                               ) from None
-        workers = len(client.scheduler_info().get("workers", {}))
-    else:
-        workers = settings.workers or default_workers()
-        # config: each worker's nanny applies it to every worker process it starts, restarts included
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR, config=EMBEDDED_WORKER_CONFIG)
-        client = Client(cluster)
-    try:
-        client.run(warm_worker)
-        yield Engine(client, cluster is not None, workers, str(client.scheduler.address))
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    with _quiet_logs(), ExitStack() as stack:
+        if settings.scheduler:
+            check_address(settings.scheduler)
+            probe(settings.scheduler, settings.connect_timeout)
+            try:
+                client = Client(settings.scheduler, timeout=settings.connect_timeout)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise ClusterError(settings.scheduler, f"cannot reach the Dask scheduler within "
+                                                       f"{settings.connect_timeout:g} s ({exc})") from None
+            stack.callback(client.close)
+            try:
+                client.wait_for_workers(1, timeout=settings.connect_timeout)
+            except (OSError, TimeoutError) as exc:
+                raise ClusterError(settings.scheduler, f"the Dask scheduler has no workers after "
+                                                       f"{settings.connect_timeout:g} s ({exc.__class__.__name__}); "
+                                                       "start some with `dask worker ADDRESS --nworkers 1 --nthreads 1`"
+                                   ) from None
+            workers = len(client.scheduler_info().get("workers", {}))
+            grace = settings.connect_timeout
+        else:
+            workers = settings.workers or default_workers()
+            check_open_files(workers)
+            with _signals_blocked():
+                # config: each worker's nanny applies it to every worker process it starts, restarts included
+                try:
+                    # No dashboard; the scheduler's HTTP server (health routes) on a free loopback
+                    # port, not 0.0.0.0:8787 (a second build on the machine would warn about it).
+                    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                           dashboard_address=None, silence_logs=logging.CRITICAL,
+                                           scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                           config=EMBEDDED_WORKER_CONFIG)
+                except Exception as exc:  # noqa: BLE001 -- whatever stopped it, one line
+                    raise ClusterError(None, f"the embedded Dask cluster of {workers} workers did not start "
+                                             f"({exc.__class__.__name__}: {exc})") from None
+                stack.callback(cluster.close)
+                client = Client(cluster)
+                stack.callback(client.close)
+            grace = max(settings.connect_timeout, EMBEDDED_WORKER_GRACE)
+        _warm(client, str(client.scheduler.address))
+        yield Engine(client, not settings.scheduler, workers, str(client.scheduler.address), grace)
 
 
 def engine_of(client: Any) -> Engine:
@@ -212,8 +419,36 @@ def engine_of(client: Any) -> Engine:
     workers read shard paths only when the scheduler is on this machine."""
     address = str(client.scheduler.address)
     local = address.startswith(("inproc://", "tcp://127.", "tcp://localhost"))
-    client.run(warm_worker)
+    _warm(client, address)
     return Engine(client, local, len(client.scheduler_info().get("workers", {})), address)
+
+
+class _WorkerWatch:
+    """Notices a cluster left without a worker (every one died or left, and none came back) for
+    longer than ``engine.grace``, and a client that lost its scheduler."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.checked = self.seen = time.monotonic()
+
+    def check(self, task: TileTask | None) -> None:
+        now = time.monotonic()
+        if now - self.checked < WATCH_SECONDS:
+            return
+        self.checked = now
+        where = f" during tile {tile_key(task.index)}" if task is not None else ""
+        client = self.engine.client
+        if getattr(client, "status", "running") not in ("running", "connecting"):
+            raise ClusterError(self.engine.address, f"lost the Dask scheduler{where} (the client is {client.status})")
+        try:
+            workers = len(client.nthreads())
+        except (OSError, TimeoutError) as exc:
+            raise ClusterError(self.engine.address, f"lost the Dask scheduler{where} ({_reason(exc)})") from None
+        if workers:
+            self.seen = now
+        elif now - self.seen > self.engine.grace:
+            raise ClusterError(self.engine.address, f"every Dask worker left the cluster{where}, and none joined "
+                                                    f"within {self.engine.grace:g} s")
 
 
 def run_tiles(engine: Engine, keys: list[str], make_task: Callable[[str], TileTask],
@@ -221,14 +456,17 @@ def run_tiles(engine: Engine, keys: list[str], make_task: Callable[[str], TileTa
     """Run the tiles ``keys`` with at most ``window`` (default 2 per worker) in flight; a task is made
     (``make_task``: its shard read, for a remote cluster) only when it is submitted, so the client
     holds ``window`` shards at most. ``on_done`` is called in the client for each result as it
-    arrives, in completion order."""
+    arrives, in completion order. A cluster that loses its scheduler, or has no worker for longer
+    than ``engine.grace``, is a ClusterError (never a hang); the tasks still in flight are cancelled."""
     from distributed import as_completed
+    from distributed.client import FutureCancelledError
     from distributed.scheduler import KilledWorker
 
     window = window or max(2, 2 * max(engine.workers, 1))
     queue = iter(keys)
     owner: dict[str, TileTask] = {}
     running = as_completed()
+    watch = _WorkerWatch(engine)
 
     def submit_next() -> None:
         key = next(queue, None)
@@ -237,23 +475,47 @@ def run_tiles(engine: Engine, keys: list[str], make_task: Callable[[str], TileTa
             owner[task.key] = task
             running.add(engine.client.submit(train_tile, task, key=task.key))
 
-    for _ in range(window):
-        submit_next()
-    for future in running:
-        task = owner.pop(future.key)
-        try:
-            result = future.result()
-        except TileFailed as exc:
-            raise TileError(exc) from None
-        except KilledWorker as exc:
-            raise ClusterError(engine.address, f"tile {tile_key(task.index)}: every worker that took it died "
-                                               f"({exc}); a tile may need more memory than a worker has") from None
-        except ImportError as exc:
-            raise ClusterError(engine.address, f"a worker cannot import abhm ({exc}): install the same abhm "
-                                               "(and constraints.txt) on every worker machine") from None
-        except (OSError, TimeoutError) as exc:
-            raise ClusterError(engine.address, f"lost the Dask scheduler during tile {tile_key(task.index)} "
-                                               f"({exc.__class__.__name__}: {exc})") from None
-        future.release()
-        on_done(task, result)
-        submit_next()
+    try:
+        for _ in range(window):
+            submit_next()
+        while not running.is_empty():
+            batch = running.next_batch(block=False)
+            if not batch:
+                watch.check(next(iter(owner.values()), None))
+                time.sleep(POLL_SECONDS)
+                continue
+            for future in batch:
+                task = owner.pop(future.key)
+                _take(engine, future, task, on_done, FutureCancelledError, KilledWorker)
+                submit_next()
+    finally:
+        if owner:
+            try:
+                engine.client.cancel(list(running.futures))
+            except Exception:  # noqa: BLE001 -- a lost cluster cannot cancel; the client closes anyway
+                pass
+
+
+def _take(engine: Engine, future: Any, task: TileTask, on_done: Callable[[TileTask, dict[str, np.ndarray]], None],
+          cancelled: type[BaseException], killed: type[BaseException]) -> None:
+    """One finished task: its result to ``on_done``, or its failure as the error the user sees."""
+    tile = tile_key(task.index)
+    try:
+        result = future.result()
+    except TileFailed as exc:
+        raise TileError(exc) from None
+    except ShardDamaged as exc:
+        raise InputError(exc.name, exc.message) from None
+    except killed as exc:
+        raise ClusterError(engine.address, f"tile {tile}: every worker that took it died ({exc}); a tile may need "
+                                           "more memory than a worker has") from None
+    except ImportError as exc:
+        raise ClusterError(engine.address, f"a worker cannot import abhm ({exc}): install the same abhm "
+                                           "(and constraints.txt) on every worker machine") from None
+    except (cancelled, asyncio.CancelledError) as exc:
+        raise ClusterError(engine.address, f"lost the Dask scheduler during tile {tile} (the task was cancelled: "
+                                           f"{getattr(exc, 'reason', 'unknown reason')})") from None
+    except (OSError, TimeoutError) as exc:
+        raise ClusterError(engine.address, f"lost the Dask scheduler during tile {tile} ({_reason(exc)})") from None
+    future.release()
+    on_done(task, result)

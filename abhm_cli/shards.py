@@ -13,12 +13,16 @@ shard file, so the ingest holds one batch at a time whatever the log's length. A
 
 Shard file (little-endian): 16 bytes ``ABHMSHD1`` + 8 reserved, then frames of a 16-byte header
 ``(kind, n)`` as two uint64 (kind 1: n ``POINT`` records, kind 2: n ``SEGMENT`` records) and the
-records. A shard travels to a worker as its path (a shared disk) or as its bytes.
+records. A shard travels to a worker as its path (a shared disk) or as its bytes. The writer
+keeps each shard's size and CRC-32 (``ShardWriter.records``), which the build's manifest records
+with its counts; ``read_shard`` checks a shard against them and every record's values before the
+tile trains on it (formats/tiled-state.md).
 """
 
 from __future__ import annotations
 
 import os
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,6 +52,15 @@ class TileCounts:
 
     def to_dict(self) -> dict[str, int]:
         return {"points": self.points, "occupied": self.occupied, "segments": self.segments, "free": self.free}
+
+
+@dataclass(frozen=True)
+class ShardRecord:
+    """What the manifest records of a shard: its size, CRC-32 and counts (checked by ``read_shard``)."""
+
+    bytes: int
+    crc32: int
+    counts: TileCounts
 
 
 _OFFSET, _SHIFT = 1 << 24, 1 << 26   # tile indices within +-16 million: keys fit an int64
@@ -91,6 +104,7 @@ class ShardWriter:
         self.counts: dict[TileIndex, TileCounts] = {}
         self.carry: dict[int, float] = {}     # fractional free samples not yet given out, per tile
         self.extent = Extent()
+        self._sums: dict[TileIndex, tuple[int, int]] = {}   # bytes and CRC-32 written to each shard
 
     def path(self, index: TileIndex) -> Path:
         assert self.directory is not None
@@ -99,12 +113,19 @@ class ShardWriter:
     def _append(self, index: TileIndex, kind: int, records: np.ndarray) -> None:
         if self.directory is None:
             return
-        path = self.path(index)
-        with open(path, "ab") as handle:
-            if handle.tell() == 0:
-                handle.write(MAGIC)
-            handle.write(np.array([kind, records.shape[0]], dtype="<u8").tobytes())
-            handle.write(records.tobytes())
+        size, crc = self._sums.get(index, (0, 0))
+        chunks = [np.array([kind, records.shape[0]], dtype="<u8").tobytes(), records.tobytes()]
+        if size == 0:
+            chunks.insert(0, MAGIC)
+        with open(self.path(index), "ab") as handle:
+            for chunk in chunks:
+                handle.write(chunk)
+                size, crc = size + len(chunk), zlib.crc32(chunk, crc)
+        self._sums[index] = (size, crc)
+
+    def records(self) -> dict[TileIndex, ShardRecord]:
+        """Size, CRC-32 and counts of every shard written."""
+        return {index: ShardRecord(size, crc, self.counts[index]) for index, (size, crc) in self._sums.items()}
 
     def _counts(self, index: TileIndex) -> TileCounts:
         return self.counts.setdefault(index, TileCounts())
@@ -242,24 +263,89 @@ class ShardWriter:
 
 
 # -- reading ---------------------------------------------------------------------------------------
-def read_shard(source: Path | str | bytes) -> tuple[np.ndarray, np.ndarray]:
-    """(POINT records, SEGMENT records) of a shard given as a path or as its bytes."""
-    data = source if isinstance(source, bytes) else Path(source).read_bytes()
+class ShardError(ValueError):
+    """A shard that is not what the ingest wrote."""
+
+
+# Slack on the region bounds: records lie in the region up to float rounding of the clipping.
+REGION_SLACK = 1e-6
+
+
+def read_shard(source: Path | str | bytes, record: ShardRecord | None = None,
+               region: tuple[float, float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(POINT records, SEGMENT records) of a shard given as a path or as its bytes.
+
+    With ``record`` (the manifest's), the size is checked before the file is read, then its CRC-32,
+    the frames and the counts; with ``region``, every record's values (finite, inside the tile's
+    region, labels 0 / 1, unit directions, positive lengths and counts). ShardError says what is wrong."""
+    if isinstance(source, bytes):
+        data = source
+    else:
+        with open(source, "rb") as handle:
+            size = os.fstat(handle.fileno()).st_size
+            if record is not None and size != record.bytes:   # before the file is read
+                raise ShardError(f"{size} bytes, but the ingest wrote {record.bytes}")
+            data = handle.read()
+    if record is not None:
+        if len(data) != record.bytes:
+            raise ShardError(f"{len(data)} bytes, but the ingest wrote {record.bytes}")
+        if zlib.crc32(data) != record.crc32:
+            raise ShardError("its CRC-32 is not the one the ingest recorded (the file changed)")
     if data[:8] != MAGIC[:8]:
-        raise ValueError("not an abhm shard")
+        raise ShardError("not an abhm shard")
     points: list[np.ndarray] = []
     segments: list[np.ndarray] = []
     at = len(MAGIC)
     while at < len(data):
+        if at + 16 > len(data):
+            raise ShardError(f"a damaged frame header at byte {at}")
         kind, n = (int(v) for v in np.frombuffer(data, "<u8", 2, at))
         at += 16
+        if kind not in (POINTS, SEGMENTS):
+            raise ShardError(f"a frame of unknown kind {kind} at byte {at - 16}")
         dtype = POINT if kind == POINTS else SEGMENT
-        if kind not in (POINTS, SEGMENTS) or at + n * dtype.itemsize > len(data):
-            raise ValueError("damaged shard frame")
+        if n > (len(data) - at) // dtype.itemsize:
+            raise ShardError(f"a frame at byte {at - 16} declares {n} records, more than the file holds")
         (points if kind == POINTS else segments).append(np.frombuffer(data, dtype, n, at))
         at += n * dtype.itemsize
     join = lambda parts, dtype: np.concatenate(parts) if parts else np.zeros(0, dtype)  # noqa: E731
-    return join(points, POINT), join(segments, SEGMENT)
+    point_records, segment_records = join(points, POINT), join(segments, SEGMENT)
+    if record is not None:
+        _check_counts(point_records, segment_records, record.counts)
+    if region is not None:
+        _check_values(point_records, segment_records, region)
+    return point_records, segment_records
+
+
+def _check_counts(points: np.ndarray, segments: np.ndarray, counts: TileCounts) -> None:
+    found = TileCounts(int(points.shape[0]), int(points["occupied"].sum(dtype=np.int64)), int(segments.shape[0]),
+                       int(segments["count"].sum(dtype=np.int64)))
+    if found != counts:
+        raise ShardError(f"holds {found.to_dict()}, but the ingest recorded {counts.to_dict()}")
+
+
+def _check_values(points: np.ndarray, segments: np.ndarray, region: tuple[float, float, float, float]) -> None:
+    x0, y0, x1, y1 = region
+    slack = REGION_SLACK * max(1.0, abs(x0), abs(y0), abs(x1), abs(y1))
+
+    def inside(x: np.ndarray, y: np.ndarray) -> bool:
+        return bool(np.all((x >= x0 - slack) & (x <= x1 + slack) & (y >= y0 - slack) & (y <= y1 + slack)))
+
+    if not all(np.all(np.isfinite(points[k])) for k in ("x", "y", "t")):
+        raise ShardError("a point with a non-finite coordinate or time")
+    if not inside(points["x"], points["y"]):
+        raise ShardError(f"a point outside the tile's region {list(region)}")
+    if np.any(points["occupied"] > 1) or np.any(points["scan"] < 0) or np.any(segments["scan"] < 0):
+        raise ShardError("a label other than 0 / 1, or a negative scan index")
+    if not all(np.all(np.isfinite(segments[k])) for k in ("ox", "oy", "t", "dx", "dy", "length")):
+        raise ShardError("a free segment with a non-finite value")
+    norm = np.hypot(segments["dx"].astype(np.float64), segments["dy"].astype(np.float64))
+    if np.any(np.abs(norm - 1) > 1e-3) or np.any(segments["length"] <= 0) or np.any(segments["count"] < 1):
+        raise ShardError("a free segment without a unit direction, a positive length and a sample")
+    length = segments["length"].astype(np.float64)
+    if not (inside(segments["ox"], segments["oy"])
+            and inside(segments["ox"] + length * segments["dx"], segments["oy"] + length * segments["dy"])):
+        raise ShardError(f"a free segment outside the tile's region {list(region)}")
 
 
 def shard_samples(points: np.ndarray, segments: np.ndarray, held: np.ndarray | None = None) -> Samples:

@@ -7,13 +7,15 @@ dtypes are refused, the declared size must equal header + shape x itemsize, and 
 expectations (dtype, shape, byte budget) are checked before a byte of data is decompressed. Data
 is then read into a preallocated array of exactly that size (zip members stream, so a
 decompression bomb cannot expand past the declared size) and the member's CRC is verified.
-Errors are ``NpzError``; the formats turn them into one-line InputErrors naming the file.
+Errors are ``NpzError``; the formats turn them into one-line InputErrors naming the file. ``read_npy``
+reads a bare ``.npy`` file the same way (a tiled build's held-out scans).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import struct
 import tokenize
@@ -183,7 +185,8 @@ def _read_header(fp: IO[bytes], name: str) -> ArrayHeader:
         raise
     except (ValueError, TypeError, SyntaxError, tokenize.TokenError, OSError, EOFError, zlib.error) as exc:
         # tokenize.TokenError: numpy re-tokenises a header it cannot evaluate (a damaged byte can do that)
-        raise NpzError(f"array {name!r} has a malformed .npy header ({exc})") from None
+        raise NpzError(f"array {name!r} has a malformed .npy header ({str(exc).splitlines()[0] if str(exc) else exc!r})"
+                       ) from None
     dtype = np.dtype(dtype)
     if dtype.hasobject:
         raise PickledArrayError(f"array {name!r} holds pickled (object) data, which abhm never loads")
@@ -204,3 +207,21 @@ def json_depth(text: str) -> int:
         return 0
     step = np.isin(data, (ord("["), ord("{"))).astype(np.int64) - np.isin(data, (ord("]"), ord("}")))
     return int(np.cumsum(step).max(initial=0))
+
+
+def read_npy(path: Path, *, dtype: str | np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+    """A bare ``.npy`` file, bounded as an archive's entry: the header is read and checked first
+    (no object or structured dtypes, exactly ``dtype`` and ``shape``), then the file must hold
+    exactly that many bytes, and only then is the data read."""
+    with open(path, "rb") as fp:
+        header = _read_header(fp, Path(path).name)
+        offset = fp.tell()
+        if header.dtype != np.dtype(dtype):
+            raise NpzError(f"the array is {header.dtype}, expected {np.dtype(dtype)}")
+        if header.shape != shape:
+            raise NpzError(f"the array has shape {header.shape}, expected {shape}")
+        size = os.fstat(fp.fileno()).st_size
+        if size != offset + header.nbytes:
+            raise NpzError(f"the file holds {size} bytes, its header declares {offset + header.nbytes}")
+        data = fp.read(header.nbytes)
+    return np.frombuffer(data, dtype=header.dtype).reshape(header.shape, order="F" if header.fortran else "C")
