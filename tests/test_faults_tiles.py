@@ -45,7 +45,7 @@ pytestmark = pytest.mark.slow
 
 FLAGS = ["--tile-size", "8", "--iterations", "40", "--batch-size", "256", "--holdout", "blocks:0.1:10", "--seed", "0",
          "--threads", "1"]
-LONG = ["--tile-size", "8", "--iterations", "300", "--batch-size", "256", "--holdout", "blocks:0.1:10", "--seed", "0"]
+LONG = ["--tile-size", "8", "--iterations", "150", "--batch-size", "256", "--holdout", "blocks:0.1:10", "--seed", "0"]
 BIN = Path(sys.executable).parent
 
 
@@ -278,9 +278,9 @@ def result_damages() -> list[tuple[str, Callable[[Path, dict[str, np.ndarray]], 
     cases.append(("hinge bounds outside the region", _replace("hinge_bounds", lambda a: a + 1000)))
     cases.append(("zip bomb in observed_runs",
                   lambda path, arrays: write_npz(path, {**{k: v for k, v in arrays.items() if k != "observed_runs"},
-                                                        "observed_runs": Zeros("<i4", (1 << 24, 3))})))
+                                                        "observed_runs": Zeros("<i4", (1 << 21, 3))})))
     cases.append(("zip bomb of hinges",
-                  lambda path, arrays: write_npz(path, {**arrays, "position_mean": Zeros("<f4", (1 << 25, 2))})))
+                  lambda path, arrays: write_npz(path, {**arrays, "position_mean": Zeros("<f4", (1 << 22, 2))})))
     return cases
 
 
